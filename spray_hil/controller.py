@@ -1,0 +1,180 @@
+"""The robot's tracking controller: one object, run unchanged offline, in HIL and on the robot.
+
+Per control cycle k (time t_k, period T) it takes only what a real controller
+has — the two encoder counts sampled at the SYNC of t_k and the reference — and
+returns the two voltages to send. Timing follows synchronous CAN drives: a
+command sent in cycle k becomes active at the SYNC of t_{k+1}, so
+
+    voltage over [t_k, t_{k+1})   = output of cycle k−1   (already on its way)
+    output of cycle k             acts over [t_{k+1}, t_{k+2})
+
+The controller therefore predicts every wheel's state to t_{k+1} with its
+observer (using the voltage already committed for [t_k, t_{k+1})) and evaluates
+guidance and the per-wheel law there: the one-period transport delay is
+compensated exactly on the nominal model, for every law alike.
+
+Pipeline: encoder counts → odometry (eq. 10, :mod:`spray_hil.kinematics`) and
+observers (:mod:`spray_hil.observer`) → prediction to t_{k+1} → guidance by the
+paper's inverse kinematics (:mod:`spray_hil.guidance`) → per-wheel law
+(:mod:`spray_hil.sliding_mode`, :mod:`spray_hil.fuzzy`, :mod:`spray_hil.pid`) →
+saturation that scales both wheels together to keep the commanded curvature.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+
+from spray_hil.config import Config, ControllerKind
+from spray_hil.errors import ConfigError
+from spray_hil.guidance import Guidance
+from spray_hil.kinematics import Pose, odometry_step
+from spray_hil.motor import coefficients, effective_inertia
+from spray_hil.observer import WheelEstimate, WheelModel, WheelObserver, make_wheel_model
+from spray_hil.trajectories import ReferenceSample, Trajectory
+from spray_hil.wheel_law import WheelLaw, WheelReference
+
+# name → "module:Class"; imported on demand so a law's module is only loaded when used
+LAWS: dict[str, str] = {
+    "ssmc": "spray_hil.sliding_mode:SmoothSlidingMode",
+    "smc": "spray_hil.sliding_mode:ConventionalSlidingMode",
+    "ssmc-literal": "spray_hil.sliding_mode:LiteralSmoothSlidingMode",
+    "fuzzy": "spray_hil.fuzzy:FuzzyController",
+    "pid": "spray_hil.pid:PidController",
+}
+
+
+def law_class(kind: str) -> type[WheelLaw]:
+    try:
+        module, name = LAWS[kind].split(":")
+    except KeyError as exc:
+        raise ConfigError(f"controller.kind: unknown controller {kind!r}; known: {', '.join(sorted(LAWS))}") from exc
+    cls: type[WheelLaw] = getattr(importlib.import_module(module), name)
+    return cls
+
+
+def nominal_wheel_model(cfg: Config, period_s: float | None = None) -> WheelModel:
+    """The controller's model of one drive: paper motor constants, reflected robot inertia."""
+    t = cfg.controller.period_ns * 1e-9 if period_s is None else period_s
+    k = coefficients(cfg.motor, effective_inertia(cfg))
+    vmax = cfg.controller.voltage_margin * cfg.drive.supply_voltage_v
+    return make_wheel_model(k, t, cfg.drive.encoder_counts_per_rev, vmax)
+
+
+@dataclass(frozen=True, slots=True)
+class WheelInternals:
+    estimate: WheelEstimate  # at t_k
+    desired_angle_rad: float  # at t_{k+1}
+    error_rad: float
+    error_rate_rad_s: float
+    error_accel_rad_s2: float
+    sliding_s: float
+    voltage_v: float  # sent, after saturation
+    unsaturated_v: float
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    voltage_v: tuple[float, float]
+    pose: Pose  # odometry estimate at t_k
+    pose_error: tuple[float, float, float]  # (x_e, y_e, θ_e) at t_{k+1}, robot frame
+    reference: ReferenceSample  # at t_{k+1}
+    left: WheelInternals
+    right: WheelInternals
+    saturated: bool
+    fault: str = ""
+
+
+def saturate_pair(u_left: float, u_right: float, limit_v: float) -> tuple[float, float, bool]:
+    """Scale both voltages by one factor so the larger fits the limit (keeps their ratio)."""
+    peak = max(abs(u_left), abs(u_right))
+    if peak <= limit_v:
+        return u_left, u_right, False
+    k = limit_v / peak
+    return u_left * k, u_right * k, True
+
+
+class TrackingController:
+    """Reference → voltages. ``reset`` once with the first counts, then ``step`` every period."""
+
+    def __init__(self, cfg: Config, trajectory: Trajectory, initial_pose: Pose) -> None:
+        self.cfg = cfg
+        self.kind: ControllerKind = cfg.controller.kind
+        self.period_ns = cfg.controller.period_ns
+        self._t = self.period_ns * 1e-9
+        self.model = nominal_wheel_model(cfg)
+        cls = law_class(self.kind)
+        self.laws = (cls(self.model, cfg.controller), cls(self.model, cfg.controller))
+        self.observers = (WheelObserver(self.model, cfg.controller.observer), WheelObserver(self.model, cfg.controller.observer))
+        self.guidance = Guidance(cfg)
+        self.trajectory = trajectory
+        self._initial_pose = initial_pose
+        self._motor_rad_per_count = 2.0 * math.pi / cfg.drive.encoder_counts_per_rev
+        self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
+        self._r, self._b = cfg.robot.wheel_radius_m, cfg.robot.half_track_m
+        self._limit = self.model.voltage_limit_v
+        self._started = False
+        self.reset((0, 0))
+
+    def reset(self, counts: tuple[int, int], pose: Pose | None = None) -> None:
+        """Start (or restart) from these counts at a known pose; all voltages zero."""
+        self.pose = self._initial_pose if pose is None else pose
+        self._counts = counts
+        for obs, c in zip(self.observers, counts):
+            obs.reset(c)
+        for law in self.laws:
+            law.reset()
+        self._u_last = (0.0, 0.0)  # over [t_{k-1}, t_k)
+        self._u_active = (0.0, 0.0)  # over [t_k, t_{k+1})
+        self._started = False
+
+    def hold_zero(self) -> None:
+        """Safe state: the committed voltages are zero from now on (the drives were told so)."""
+        self._u_last = self._u_active = (0.0, 0.0)
+
+    def step(self, t_ns: int, counts: tuple[int, int]) -> ControlOutput:
+        k_wheel = self._wheel_per_motor
+        if self._started:
+            est = (self.observers[0].update(counts[0], self._u_last[0]), self.observers[1].update(counts[1], self._u_last[1]))
+            dl = (counts[0] - self._counts[0]) * self._motor_rad_per_count * k_wheel
+            dr = (counts[1] - self._counts[1]) * self._motor_rad_per_count * k_wheel
+            self.pose = odometry_step(self.pose, dl, dr, self._r, self._b)
+        else:
+            for obs, c in zip(self.observers, counts):
+                obs.reset(c)
+            est = (self.observers[0].estimate(), self.observers[1].estimate())
+            self._started = True
+        self._counts = counts
+        pred = (self.observers[0].predict(self._u_active[0]), self.observers[1].predict(self._u_active[1]))
+        pose_next = odometry_step(
+            self.pose, (pred[0].angle_rad - est[0].angle_rad) * k_wheel, (pred[1].angle_rad - est[1].angle_rad) * k_wheel, self._r, self._b
+        )
+        ref = self.trajectory.sample(t_ns * 1e-9 + self._t)
+        e_left, e_right, xe, ye, the = self.guidance.navigation(ref, pose_next)
+        ff_left, ff_right = self.guidance.motor_feedforward(ref)
+        refs = (
+            WheelReference(pred[0].angle_rad + e_left, *ff_left),
+            WheelReference(pred[1].angle_rad + e_right, *ff_right),
+        )
+        outs = (self.laws[0].voltage(refs[0], pred[0]), self.laws[1].voltage(refs[1], pred[1]))
+        fault = ""
+        raw = [outs[0].voltage_v, outs[1].voltage_v]
+        for i in (0, 1):
+            if not math.isfinite(raw[i]):
+                raw[i] = 0.0
+                fault = "non-finite control output"
+        ul, ur, saturated = saturate_pair(raw[0], raw[1], self._limit)
+        self.laws[0].applied(ul)
+        self.laws[1].applied(ur)
+        self._u_last, self._u_active = self._u_active, (ul, ur)
+        internals = []
+        for i, u in ((0, ul), (1, ur)):
+            r, p = refs[i], pred[i]
+            internals.append(
+                WheelInternals(
+                    est[i], r.angle_rad, r.angle_rad - p.angle_rad, r.rate_rad_s - p.speed_rad_s,
+                    r.accel_rad_s2 - p.accel_rad_s2, outs[i].sliding_s, u, raw[i],
+                )
+            )
+        return ControlOutput((ul, ur), self.pose, (xe, ye, the), ref, internals[0], internals[1], saturated, fault)

@@ -1,0 +1,54 @@
+"""Outer kinematic layer: from the reference and the estimated pose to desired motor motion.
+
+The paper (§3.1, Fig. 3) turns the desired pose into desired motor angular
+displacements by inverse kinematics and lets each wheel's sliding mode loop
+drive its angle error to zero. Applied to the pose error, the paper's eqs. 3–9
+give each wheel the displacement of the arc that carries the robot onto the
+reference. Taken literally (chord √(x_e² + y_e²), turn θ_e) that arc never
+removes a lateral offset with the heading already right, and never drives back
+when the robot is ahead. spray-hil therefore feeds the same inverse kinematics
+with the *navigation angle* (the paper's own term for θ′):
+
+    θ′ = θ_e + atan(y_e / Δ)        (line of sight at look-ahead Δ, clipped)
+    arc = x_e / sinc(θ′/2)           (eq. 5 × θ′, along-track, signed)
+    (L_left, L_right) = arc ∓ b·θ′   (eqs. 6–7),   e_i = N·L_i / r   (eq. 8)
+
+Each e_i is the motor angle still to travel; it vanishes exactly when the robot
+is on the reference point with the reference heading. The rates of the desired
+motion come from the reference twist (feed-forward of eq. 10, inverted), so
+θd′, θd″, θd‴ are analytic.
+"""
+
+from __future__ import annotations
+
+import math
+
+from spray_hil.config import Config
+from spray_hil.kinematics import Pose, arc_wheel_displacements, sinc, tracking_error
+from spray_hil.trajectories import ReferenceSample
+
+
+class Guidance:
+    """Per-wheel motor-angle errors and reference motor motion (all floats, no allocation-heavy work)."""
+
+    def __init__(self, cfg: Config) -> None:
+        self._b = cfg.robot.half_track_m
+        self._k = cfg.drive.gear_ratio / cfg.robot.wheel_radius_m  # motor rad per metre of wheel travel
+        self._lookahead = cfg.controller.guidance.lookahead_m
+        self._max_nav = cfg.controller.guidance.max_navigation_angle_rad
+
+    def navigation(self, ref: ReferenceSample, pose: Pose) -> tuple[float, float, float, float, float]:
+        """(e_left, e_right) motor angles to go, and the pose error (x_e, y_e, θ_e)."""
+        xe, ye, the = tracking_error(ref.pose, pose)
+        nav = the + math.atan(ye / self._lookahead)
+        nav = min(max(nav, -self._max_nav), self._max_nav)
+        arc = xe / sinc(0.5 * nav)
+        left, right = arc_wheel_displacements(arc, nav, self._b)
+        return self._k * left, self._k * right, xe, ye, the
+
+    def motor_feedforward(self, ref: ReferenceSample) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """((θ′, θ″, θ‴) left, (θ′, θ″, θ‴) right) of the motors for the reference twist."""
+        k, b = self._k, self._b
+        left = (k * (ref.v_m_s - b * ref.omega_rad_s), k * (ref.dv_m_s2 - b * ref.domega_rad_s2), k * (ref.ddv_m_s3 - b * ref.ddomega_rad_s3))
+        right = (k * (ref.v_m_s + b * ref.omega_rad_s), k * (ref.dv_m_s2 + b * ref.domega_rad_s2), k * (ref.ddv_m_s3 + b * ref.ddomega_rad_s3))
+        return left, right

@@ -1,0 +1,132 @@
+"""Per-wheel state observer: angle, speed, acceleration and input disturbance from encoder counts.
+
+Design notes §3.3: the sliding surface needs ė and ë, and differencing quantized
+encoder counts twice is hopeless. The controller knows the voltages it applied
+and the motor model, so a steady-state Kalman filter on the ZOH-discretized
+model of eq. 17, augmented with an input-referred disturbance d (volts, a random
+walk that absorbs load torque, friction, unmodelled body coupling and parameter
+error), estimates z = [θ, θ′, θ″, d] from the angle alone:
+
+    z(k+1) = F·z(k) + G·u(k),     y(k) = θ(k) + quantization noise
+
+The measurement noise is the encoder's quantization variance q²/12. Measurements
+are taken at the SYNC instants; a voltage computed in cycle k acts over
+[t(k+1), t(k+2)) (one period of transport delay, see :mod:`spray_hil.controller`),
+so the observer also provides the one-step prediction z(k+1|k) that the control
+laws act on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from spray_hil.config import ObserverConfig
+from spray_hil.motor import MotorCoefficients
+
+
+@dataclass(frozen=True, slots=True)
+class WheelModel:
+    """The controller's nominal model of one drive, discretized at the control period."""
+
+    coeffs: MotorCoefficients
+    period_s: float
+    phi: NDArray[np.float64]  # 3×3, x = [θ, θ′, θ″]
+    gamma: NDArray[np.float64]  # 3
+    counts_per_rad: float
+    voltage_limit_v: float
+
+
+def discretize(coeffs: MotorCoefficients, period_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Exact zero-order-hold discretization of eq. 17."""
+    a, b = coeffs.state_matrices()
+    aug = np.zeros((4, 4))
+    aug[:3, :3] = a * period_s
+    aug[:3, 3] = b * period_s
+    e = scipy.linalg.expm(aug)
+    return e[:3, :3].copy(), e[:3, 3].copy()
+
+
+def make_wheel_model(coeffs: MotorCoefficients, period_s: float, counts_per_rev: int, voltage_limit_v: float) -> WheelModel:
+    phi, gamma = discretize(coeffs, period_s)
+    return WheelModel(coeffs, period_s, phi, gamma, counts_per_rev / (2.0 * math.pi), voltage_limit_v)
+
+
+@dataclass(frozen=True, slots=True)
+class WheelEstimate:
+    """Estimated motor state at one instant; ``disturbance_v`` is input-referred."""
+
+    angle_rad: float
+    speed_rad_s: float
+    accel_rad_s2: float
+    disturbance_v: float
+
+
+def kalman_gain(model: WheelModel, cfg: ObserverConfig) -> NDArray[np.float64]:
+    """Steady-state (predictor-corrector) Kalman gain of the augmented model."""
+    f, g = augmented(model)
+    t = model.period_s
+    q = np.diag([0.0, 0.0, cfg.acceleration_std_rad_s3_per_sqrt_s**2 * t, cfg.disturbance_std_v_per_sqrt_s**2 * t])
+    q[0, 0] = q[1, 1] = 1e-12  # keeps the Riccati equation well posed
+    quantum = 1.0 / model.counts_per_rad
+    r = np.array([[quantum**2 / 12.0 + (cfg.extra_measurement_std_counts * quantum) ** 2]])
+    h = np.array([[1.0, 0.0, 0.0, 0.0]])
+    p = scipy.linalg.solve_discrete_are(f.T, h.T, q, r)
+    return (p @ h.T @ np.linalg.inv(h @ p @ h.T + r)).ravel()
+
+
+def augmented(model: WheelModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """F, G of z = [θ, θ′, θ″, d]: the disturbance enters where the voltage does."""
+    f = np.eye(4)
+    f[:3, :3] = model.phi
+    f[:3, 3] = model.gamma
+    g = np.zeros(4)
+    g[:3] = model.gamma
+    return f, g
+
+
+class WheelObserver:
+    """Steady-state Kalman observer for one wheel (all arithmetic on plain floats)."""
+
+    def __init__(self, model: WheelModel, cfg: ObserverConfig) -> None:
+        f, g = augmented(model)
+        self._f = [[float(v) for v in row] for row in f]
+        self._g = [float(v) for v in g]
+        self._k = [float(v) for v in kalman_gain(model, cfg)]
+        self._z = [0.0, 0.0, 0.0, 0.0]
+        self._rad_per_count = 1.0 / model.counts_per_rad
+
+    def reset(self, counts: int) -> None:
+        self._z = [(counts + 0.5) * self._rad_per_count, 0.0, 0.0, 0.0]
+
+    def _propagate(self, z: list[float], u: float) -> list[float]:
+        f, g = self._f, self._g
+        return [f[i][0] * z[0] + f[i][1] * z[1] + f[i][2] * z[2] + f[i][3] * z[3] + g[i] * u for i in range(4)]
+
+    def update(self, counts: int, applied_v: float) -> WheelEstimate:
+        """Predict with the voltage applied over the last period, correct with the new count."""
+        z = self._propagate(self._z, applied_v)
+        # bin centre: the encoder floors the angle
+        innovation = (counts + 0.5) * self._rad_per_count - z[0]
+        k = self._k
+        self._z = [z[0] + k[0] * innovation, z[1] + k[1] * innovation, z[2] + k[2] * innovation, z[3] + k[3] * innovation]
+        return self.estimate()
+
+    def get_state(self) -> tuple[float, ...]:
+        return tuple(self._z)
+
+    def set_state(self, state: tuple[float, ...]) -> None:
+        self._z = [float(v) for v in state]
+
+    def estimate(self) -> WheelEstimate:
+        z = self._z
+        return WheelEstimate(z[0], z[1], z[2], z[3])
+
+    def predict(self, applied_v: float) -> WheelEstimate:
+        """z(k+1|k) for the voltage that acts over the coming period."""
+        z = self._propagate(self._z, applied_v)
+        return WheelEstimate(z[0], z[1], z[2], z[3])

@@ -1,0 +1,552 @@
+"""Drive CAN protocol: pure codec, configuration and bus-load arithmetic.
+
+The source of truth for the wire layout is ``spray_hil/spray_drive.dbc`` (the
+tests decode this codec's frames with cantools against it, both directions);
+``docs/protocol.md`` explains the protocol. Summary (classical CAN, 11-bit ids,
+little-endian, default ids for node n):
+
+=========  ==========  ===  =========================================================
+message    id          DLC  payload
+=========  ==========  ===  =========================================================
+NMT        0x000       3    command u8, node u8 (0 = all), CRC
+SYNC       0x080       2    counter u8, CRC
+Feedback   0x180 + n   8    counts u32, current i12 (10 mA), state u2, fresh, clipped,
+                            cycle echo u8, CRC
+Command    0x200 + n   4    voltage i16 (1 mV), alive u4, enable bit, 3 reserved, CRC
+Heartbeat  0x700 + n   7    state u8, fault flags u8, rejected u16, last reject u8,
+                            counter u8, CRC
+=========  ==========  ===  =========================================================
+
+Every frame ends in a CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF) byte
+computed over ``[id & 0xFF, id >> 8] + payload[:-1]``: folding the id in means
+a frame replayed under another node's id fails the check. Stateful checks (the
+alive-counter window, the watchdog) live in :mod:`spray_hil.drive_logic`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from spray_hil.errors import FrameError
+from spray_hil.frames import STD_ID_MAX, CanFrame
+
+BROADCAST_NODE = 0
+VOLTAGE_SCALE_V = 0.001  # one raw unit of CmdVoltage
+CURRENT_SCALE_A = 0.01  # one raw unit of FbCurrent
+CURRENT_RAW_MIN, CURRENT_RAW_MAX = -2048, 2047  # signed 12-bit
+CURRENT_MIN_A, CURRENT_MAX_A = CURRENT_RAW_MIN * CURRENT_SCALE_A, CURRENT_RAW_MAX * CURRENT_SCALE_A
+ALIVE_MODULUS = 16
+SYNC_MODULUS = 256
+
+DLC_NMT, DLC_SYNC, DLC_FEEDBACK, DLC_COMMAND, DLC_HEARTBEAT = 3, 2, 8, 4, 7
+
+
+class RejectReason(IntEnum):
+    """Why a received frame was not acted on. The value is the heartbeat's HbLastReject code."""
+
+    UNKNOWN_ID = 1
+    EXTENDED_ID = 2  # 29-bit frame where this protocol only uses 11-bit ids
+    REMOTE_FRAME = 3
+    ERROR_FRAME = 4
+    WRONG_DLC = 5
+    BAD_CRC = 6
+    RESERVED_BITS = 7
+    OUT_OF_RANGE = 8
+    NON_FINITE = 9
+    REPEATED_COUNTER = 10  # alive counter equal to the last accepted one
+    STALE_COUNTER = 11  # alive counter outside the forward window (replay / stale)
+    INVALID_FRAME = 12  # not even a classical CAN frame (FD, > 8 bytes)
+
+    def __str__(self) -> str:
+        return self.name.lower()
+
+
+class FrameRejected(FrameError):
+    """A frame failed validation; ``reason`` says why, ``frame`` is the culprit (if any)."""
+
+    def __init__(self, reason: RejectReason, detail: str, frame: CanFrame | None = None) -> None:
+        where = "" if frame is None else f"frame {_frame_text(frame)}: "
+        super().__init__(f"{where}{reason}: {detail}")
+        self.reason = reason
+        self.frame = frame
+
+
+class DriveState(IntEnum):
+    DISABLED = 0
+    ENABLED = 1
+    FAULT = 2
+
+
+class FaultFlags(IntFlag):
+    """Latched fault bits (heartbeat byte 1); cleared only by NMT CLEAR_FAULT."""
+
+    NONE = 0
+    WATCHDOG = 0x01
+    ESTOP = 0x02
+    BAD_FRAMES = 0x04  # too many consecutive bad command frames
+    OVERCURRENT = 0x08
+    SUPPLY = 0x10
+    OVERTEMP = 0x20
+    ENCODER = 0x40
+    INTERNAL = 0x80
+
+
+class NmtCommandCode(IntEnum):
+    ENABLE = 1
+    DISABLE = 2
+    CLEAR_FAULT = 3
+    ESTOP = 4
+
+
+class ProtocolConfig(BaseModel):
+    """Ids and ranges of the drive protocol (embedded in the main config)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    nmt_id: int = Field(0x000, ge=0, le=STD_ID_MAX)
+    sync_id: int = Field(0x080, ge=0, le=STD_ID_MAX)
+    feedback_base_id: int = Field(0x180, ge=0, le=STD_ID_MAX)
+    command_base_id: int = Field(0x200, ge=0, le=STD_ID_MAX)
+    heartbeat_base_id: int = Field(0x700, ge=0, le=STD_ID_MAX)
+    left_node_id: int = Field(1, ge=1, le=127)
+    right_node_id: int = Field(2, ge=1, le=127)
+    voltage_limit_v: float = Field(24.0, gt=0.0, le=32.767, description="|command| bound, V")
+    counts_width_bits: int = Field(32, ge=8, le=32, description="encoder counter wraps at 2^width")
+    alive_window: int = Field(3, ge=1, le=ALIVE_MODULUS - 2, description="max forward step of the alive counter")
+
+    @model_validator(mode="after")
+    def _ids_distinct(self) -> ProtocolConfig:
+        if self.left_node_id == self.right_node_id:
+            raise ValueError(f"left_node_id and right_node_id must differ (both {self.left_node_id})")
+        ids: dict[int, str] = {}
+        for name, ident in self.all_ids().items():
+            if ident > STD_ID_MAX:
+                raise ValueError(f"{name} id 0x{ident:X} exceeds the 11-bit range")
+            if ident in ids:
+                raise ValueError(f"{name} and {ids[ident]} share the CAN id 0x{ident:X}")
+            ids[ident] = name
+        return self
+
+    @property
+    def node_ids(self) -> tuple[int, int]:
+        return (self.left_node_id, self.right_node_id)
+
+    def command_id(self, node_id: int) -> int:
+        return self.command_base_id + node_id
+
+    def feedback_id(self, node_id: int) -> int:
+        return self.feedback_base_id + node_id
+
+    def heartbeat_id(self, node_id: int) -> int:
+        return self.heartbeat_base_id + node_id
+
+    def all_ids(self) -> dict[str, int]:
+        out = {"nmt": self.nmt_id, "sync": self.sync_id}
+        for node in self.node_ids:
+            out[f"command[{node}]"] = self.command_id(node)
+            out[f"feedback[{node}]"] = self.feedback_id(node)
+            out[f"heartbeat[{node}]"] = self.heartbeat_id(node)
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class VoltageCommand:
+    node_id: int
+    voltage_v: float
+    enable: bool
+    alive: int  # 0..15
+
+
+@dataclass(frozen=True, slots=True)
+class Feedback:
+    node_id: int
+    cycle_echo: int  # low 8 bits of the SYNC counter
+    counts_raw: int  # 0 .. 2^counts_width - 1, wrapping
+    current_a: float
+    state: DriveState
+    cmd_fresh: bool = False
+    current_clipped: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    node_id: int
+    state: DriveState
+    faults: FaultFlags
+    rejected_total: int = 0  # saturates at 65535
+    last_reject: RejectReason | None = None
+    counter: int = 0  # 0..255
+
+
+@dataclass(frozen=True, slots=True)
+class NmtCommand:
+    command: NmtCommandCode
+    node_id: int = BROADCAST_NODE  # 0 = every node
+
+    def targets(self, node_id: int) -> bool:
+        return self.node_id in (BROADCAST_NODE, node_id)
+
+
+@dataclass(frozen=True, slots=True)
+class Sync:
+    counter: int  # 0..255
+
+
+Message = VoltageCommand | Feedback | Heartbeat | NmtCommand | Sync
+
+
+# --------------------------------------------------------------------- CRC
+def _crc8_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8H2F = _crc8_table(0x2F)
+
+
+def crc8_autosar(data: bytes) -> int:
+    """CRC-8/AUTOSAR (8H2F): poly 0x2F, init 0xFF, no reflection, xorout 0xFF.
+
+    Check value: ``crc8_autosar(b"123456789") == 0xDF``. Chosen over SAE J1850
+    (0x1D) because 0x2F keeps Hamming distance 4 over the short payloads here.
+    """
+    crc = 0xFF
+    for byte in data:
+        crc = _CRC8H2F[crc ^ byte]
+    return crc ^ 0xFF
+
+
+def frame_crc(arbitration_id: int, body: bytes) -> int:
+    """CRC of a frame: over the 11-bit id (little-endian, 2 bytes) then the payload sans CRC byte."""
+    return crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
+
+
+def _seal(arbitration_id: int, body: bytes, timestamp_ns: int) -> CanFrame:
+    return CanFrame(arbitration_id, body + bytes((frame_crc(arbitration_id, body),)), timestamp_ns=timestamp_ns)
+
+
+# ------------------------------------------------------------------ encode
+def _check_node(node_id: int, cfg: ProtocolConfig, *, allow_broadcast: bool = False) -> None:
+    allowed = cfg.node_ids + ((BROADCAST_NODE,) if allow_broadcast else ())
+    if node_id not in allowed:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"node id {node_id!r} is not one of {allowed}")
+
+
+def _check_uint(name: str, value: int, limit: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < limit:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"{name}={value!r} outside 0..{limit - 1}")
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise FrameRejected(RejectReason.NON_FINITE, f"{name} is {value}")
+    return value
+
+
+def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    _check_node(msg.node_id, cfg)
+    _check_uint("alive", msg.alive, ALIVE_MODULUS)
+    volts = _finite("voltage_v", msg.voltage_v)
+    raw = round(volts / VOLTAGE_SCALE_V)
+    if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
+    body = raw.to_bytes(2, "little", signed=True) + bytes((msg.alive | (0x10 if msg.enable else 0),))
+    return _seal(cfg.command_id(msg.node_id), body, timestamp_ns)
+
+
+def current_to_raw(current_a: float) -> tuple[int, bool]:
+    """Saturating conversion a drive uses for its measurement: ``(raw, clipped)``."""
+    raw = round(_finite("current_a", current_a) / CURRENT_SCALE_A)
+    clipped = min(max(raw, CURRENT_RAW_MIN), CURRENT_RAW_MAX)
+    return clipped, clipped != raw
+
+
+def encode_feedback(msg: Feedback, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    _check_node(msg.node_id, cfg)
+    _check_uint("cycle_echo", msg.cycle_echo, SYNC_MODULUS)
+    _check_uint("counts_raw", msg.counts_raw, 1 << cfg.counts_width_bits)
+    raw, clipped = current_to_raw(msg.current_a)
+    if clipped:
+        raise FrameRejected(
+            RejectReason.OUT_OF_RANGE,
+            f"current {msg.current_a} A outside {CURRENT_MIN_A}..{CURRENT_MAX_A} A (saturate with current_to_raw)",
+        )
+    status = (int(DriveState(msg.state)) | (0x4 if msg.cmd_fresh else 0) | (0x8 if msg.current_clipped else 0)) << 12
+    word = (raw & 0xFFF) | status
+    body = msg.counts_raw.to_bytes(4, "little") + word.to_bytes(2, "little") + bytes((msg.cycle_echo,))
+    return _seal(cfg.feedback_id(msg.node_id), body, timestamp_ns)
+
+
+def encode_heartbeat(msg: Heartbeat, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    _check_node(msg.node_id, cfg)
+    _check_uint("counter", msg.counter, 256)
+    _check_uint("faults", int(msg.faults), 256)
+    rejected = min(max(int(msg.rejected_total), 0), 0xFFFF)
+    last = 0 if msg.last_reject is None else int(RejectReason(msg.last_reject))
+    body = (
+        bytes((int(DriveState(msg.state)), int(msg.faults)))
+        + rejected.to_bytes(2, "little")
+        + bytes((last, msg.counter))
+    )
+    return _seal(cfg.heartbeat_id(msg.node_id), body, timestamp_ns)
+
+
+def encode_nmt(msg: NmtCommand, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    _check_node(msg.node_id, cfg, allow_broadcast=True)
+    return _seal(cfg.nmt_id, bytes((int(NmtCommandCode(msg.command)), msg.node_id)), timestamp_ns)
+
+
+def encode_sync(msg: Sync, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    _check_uint("sync counter", msg.counter, SYNC_MODULUS)
+    return _seal(cfg.sync_id, bytes((msg.counter,)), timestamp_ns)
+
+
+def encode(msg: Message, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
+    """Encode any protocol message (dispatch on its type)."""
+    encoder = _ENCODERS.get(type(msg))
+    if encoder is None:
+        raise FrameError(f"cannot encode {type(msg).__name__}: not a protocol message")
+    return encoder(msg, cfg, timestamp_ns)  # type: ignore[operator]
+
+
+_ENCODERS = {
+    VoltageCommand: encode_command,
+    Feedback: encode_feedback,
+    Heartbeat: encode_heartbeat,
+    NmtCommand: encode_nmt,
+    Sync: encode_sync,
+}
+
+
+# ------------------------------------------------------------------ decode
+@functools.lru_cache(maxsize=32)
+def _id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
+    table = {cfg.nmt_id: ("nmt", BROADCAST_NODE), cfg.sync_id: ("sync", BROADCAST_NODE)}
+    for node in cfg.node_ids:
+        table[cfg.command_id(node)] = ("command", node)
+        table[cfg.feedback_id(node)] = ("feedback", node)
+        table[cfg.heartbeat_id(node)] = ("heartbeat", node)
+    return table
+
+
+_DLC = {"nmt": DLC_NMT, "sync": DLC_SYNC, "feedback": DLC_FEEDBACK, "command": DLC_COMMAND, "heartbeat": DLC_HEARTBEAT}
+
+
+def classify(frame: CanFrame, cfg: ProtocolConfig) -> tuple[str, int] | None:
+    """``(kind, node_id)`` the frame's id number belongs to, ignoring flags; None if unknown.
+
+    Used to attribute a rejected frame (e.g. an RTR or a 29-bit frame carrying a
+    command id) to the node it targets.
+    """
+    return _id_table(cfg).get(frame.arbitration_id)
+
+
+def decode(frame: CanFrame, cfg: ProtocolConfig) -> Message:
+    """Decode and validate one frame; raises :class:`FrameRejected` with the reason."""
+    if frame.is_error_frame:
+        raise FrameRejected(RejectReason.ERROR_FRAME, "bus error frame", frame)
+    if frame.is_extended_id:
+        raise FrameRejected(RejectReason.EXTENDED_ID, "protocol uses 11-bit ids only", frame)
+    if frame.is_remote_frame:
+        raise FrameRejected(RejectReason.REMOTE_FRAME, "RTR frames are not part of the protocol", frame)
+    entry = classify(frame, cfg)
+    if entry is None:
+        raise FrameRejected(RejectReason.UNKNOWN_ID, "id not in the protocol configuration", frame)
+    kind, node = entry
+    data = frame.data
+    if len(data) != _DLC[kind]:
+        raise FrameRejected(RejectReason.WRONG_DLC, f"{kind} needs DLC {_DLC[kind]}, got {len(data)}", frame)
+    expected = frame_crc(frame.arbitration_id, data[:-1])
+    if data[-1] != expected:
+        raise FrameRejected(RejectReason.BAD_CRC, f"CRC 0x{data[-1]:02X}, expected 0x{expected:02X}", frame)
+    return _DECODERS[kind](frame, node, cfg)
+
+
+def _decode_command(frame: CanFrame, node: int, cfg: ProtocolConfig) -> VoltageCommand:
+    data = frame.data
+    if data[2] & 0xE0:
+        raise FrameRejected(RejectReason.RESERVED_BITS, f"byte 2 = 0x{data[2]:02X} has reserved bits 5..7 set", frame)
+    raw = int.from_bytes(data[0:2], "little", signed=True)
+    if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
+        raise FrameRejected(
+            RejectReason.OUT_OF_RANGE, f"voltage {raw * VOLTAGE_SCALE_V:.3f} V beyond ±{cfg.voltage_limit_v} V", frame
+        )
+    return VoltageCommand(node, raw * VOLTAGE_SCALE_V, bool(data[2] & 0x10), data[2] & 0x0F)
+
+
+def _decode_feedback(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Feedback:
+    data = frame.data
+    counts = int.from_bytes(data[0:4], "little")
+    if counts >> cfg.counts_width_bits:
+        raise FrameRejected(
+            RejectReason.OUT_OF_RANGE, f"counts 0x{counts:08X} exceed the {cfg.counts_width_bits}-bit counter", frame
+        )
+    word = int.from_bytes(data[4:6], "little")
+    raw = word & 0xFFF
+    raw = raw - 0x1000 if raw & 0x800 else raw
+    state = (word >> 12) & 0x3
+    if state > DriveState.FAULT:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"drive state code {state}", frame)
+    return Feedback(
+        node, data[6], counts, raw * CURRENT_SCALE_A, DriveState(state), bool(word & 0x4000), bool(word & 0x8000)
+    )
+
+
+def _decode_heartbeat(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Heartbeat:
+    data = frame.data
+    if data[0] > DriveState.FAULT:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"drive state code {data[0]}", frame)
+    last: RejectReason | None = None
+    if data[4]:
+        try:
+            last = RejectReason(data[4])
+        except ValueError:
+            raise FrameRejected(RejectReason.OUT_OF_RANGE, f"reject reason code {data[4]}", frame) from None
+    return Heartbeat(
+        node, DriveState(data[0]), FaultFlags(data[1]), int.from_bytes(data[2:4], "little"), last, data[5]
+    )
+
+
+def _decode_nmt(frame: CanFrame, node: int, cfg: ProtocolConfig) -> NmtCommand:
+    code, target = frame.data[0], frame.data[1]
+    if code not in NmtCommandCode._value2member_map_:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"NMT command code {code}", frame)
+    if target > 127:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"NMT node id {target} > 127", frame)
+    return NmtCommand(NmtCommandCode(code), target)
+
+
+def _decode_sync(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Sync:
+    return Sync(frame.data[0])
+
+
+_DECODERS = {
+    "command": _decode_command,
+    "feedback": _decode_feedback,
+    "heartbeat": _decode_heartbeat,
+    "nmt": _decode_nmt,
+    "sync": _decode_sync,
+}
+
+
+def _frame_text(frame: CanFrame) -> str:
+    ident = f"{frame.arbitration_id:08X}" if frame.is_extended_id else f"{frame.arbitration_id:03X}"
+    flags = "R" if frame.is_remote_frame else ("E" if frame.is_error_frame else "")
+    return f"{ident}#{flags}{frame.data.hex().upper()}"
+
+
+# ----------------------------------------------------------------- helpers
+def alive_step(last: int | None, new: int, window: int) -> RejectReason | None:
+    """Judge an alive counter against the last accepted one (None = no reference yet).
+
+    Accepted iff ``(new - last) mod 16`` is in ``1..window``: 0 is a repeat,
+    anything larger a stale or replayed frame (a backwards step shows up as a
+    large forward one). Returns None when acceptable, else the reason.
+    """
+    if last is None:
+        return None
+    step = (new - last) % ALIVE_MODULUS
+    if step == 0:
+        return RejectReason.REPEATED_COUNTER
+    return None if step <= window else RejectReason.STALE_COUNTER
+
+
+def unwrap_counts(prev_raw: int, raw: int, width: int) -> int:
+    """Signed delta from ``prev_raw`` to ``raw`` of a ``width``-bit wrapping counter.
+
+    The result lies in ``[-2^(width-1), 2^(width-1))``: correct as long as the
+    shaft moved less than half the counter range between two samples.
+    """
+    if not 1 <= width <= 64:
+        raise ValueError(f"counter width {width} outside 1..64")
+    modulus = 1 << width
+    delta = (raw - prev_raw) % modulus
+    return delta - modulus if delta >= modulus >> 1 else delta
+
+
+def sign_extend(raw: int, width: int) -> int:
+    """Interpret a raw ``width``-bit counter as two's complement (start value of an unwrapped count)."""
+    return raw - (1 << width) if raw >> (width - 1) & 1 else raw
+
+
+# ---------------------------------------------------------------- bus load
+def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
+    """Worst-case length in bits of one classical data frame, incl. stuffing and interframe space.
+
+    Davis et al. (2007): the 34 (standard) or 54 (extended) stuffable header
+    and CRC bits plus 8·dlc data bits can carry one stuff bit per 4 bits after
+    the first; 13 fixed-form bits follow (CRC delimiter, ACK, EOF, 3-bit IFS).
+    Standard id, 8 bytes: 135 bits; extended, 8 bytes: 160 bits.
+    """
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"classical CAN DLC {dlc} outside 0..8")
+    stuffable = (54 if extended else 34) + 8 * dlc
+    return stuffable + (stuffable - 1) // 4 + 13
+
+
+@dataclass(frozen=True, slots=True)
+class BusLoad:
+    """Bus occupancy of the synchronous control exchange at one control rate and bitrate."""
+
+    bitrate_bps: int
+    control_rate_hz: float
+    bits_per_cycle: int  # n commands + SYNC + n feedbacks, worst case
+    heartbeat_bits_per_s: float
+    load: float  # fraction of the bitrate, 0..(>1 means it does not fit)
+    cycle_airtime_ns: int  # time the per-cycle frames occupy the wire
+
+    @property
+    def max_rate_hz_at_half_load(self) -> float:
+        return max_control_rate_hz(self.bitrate_bps, 0.5, self.bits_per_cycle, self.heartbeat_bits_per_s)
+
+
+def cycle_bits(n_drives: int = 2) -> int:
+    """Worst-case bits of one control cycle: n commands, one SYNC, n feedbacks."""
+    return n_drives * (frame_bits_worst_case(DLC_COMMAND) + frame_bits_worst_case(DLC_FEEDBACK)) + (
+        frame_bits_worst_case(DLC_SYNC)
+    )
+
+
+def heartbeat_bits_per_s(n_drives: int = 2, heartbeat_period_ns: int = 100_000_000) -> float:
+    if heartbeat_period_ns <= 0:
+        raise ValueError(f"heartbeat_period_ns must be > 0, got {heartbeat_period_ns}")
+    return n_drives * frame_bits_worst_case(DLC_HEARTBEAT) * 1e9 / heartbeat_period_ns
+
+
+def max_control_rate_hz(bitrate_bps: int, load: float, bits_per_cycle: int, hb_bits_per_s: float) -> float:
+    """Highest control rate whose traffic (heartbeats included) stays within ``load`` of the bitrate."""
+    return max(0.0, (load * bitrate_bps - hb_bits_per_s) / bits_per_cycle)
+
+
+def bus_load(
+    control_rate_hz: float,
+    bitrate_bps: int,
+    n_drives: int = 2,
+    heartbeat_period_ns: int = 100_000_000,
+) -> BusLoad:
+    """Worst-case bus load of ``n_drives`` drives exchanging commands/SYNC/feedback every cycle."""
+    if not (math.isfinite(control_rate_hz) and control_rate_hz > 0):
+        raise ValueError(f"control_rate_hz must be a positive number, got {control_rate_hz}")
+    if bitrate_bps <= 0 or n_drives <= 0:
+        raise ValueError(f"bitrate_bps ({bitrate_bps}) and n_drives ({n_drives}) must be > 0")
+    bits = cycle_bits(n_drives)
+    hb = heartbeat_bits_per_s(n_drives, heartbeat_period_ns)
+    return BusLoad(
+        bitrate_bps=bitrate_bps,
+        control_rate_hz=control_rate_hz,
+        bits_per_cycle=bits,
+        heartbeat_bits_per_s=hb,
+        load=(bits * control_rate_hz + hb) / bitrate_bps,
+        cycle_airtime_ns=round(bits * 1e9 / bitrate_bps),
+    )

@@ -1,0 +1,276 @@
+"""The control loop's per-cycle state sample and its JSON wire form.
+
+Pure value types: the control loop fills one :class:`LoopState` per cycle;
+telemetry (Zenoh) and the flight recorder (MCAP) carry it as compact JSON with
+the envelope ``{"schema": "spray_hil.LoopState", "schema_version": 1, ...}``.
+
+JSON cannot carry NaN or infinities; a non-finite float (a diverging
+controller is exactly when telemetry matters) is written as ``null`` and read
+back as NaN. The field tables below are the single source of truth for the
+JSON Schemas shipped in :mod:`spray_hil.schemas`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from operator import attrgetter
+from typing import Any, Final
+
+from spray_hil.errors import FrameError
+
+SCHEMA_VERSION: Final = 1
+LOOP_STATE_SCHEMA: Final = "spray_hil.LoopState"
+FAULT_EVENT_SCHEMA: Final = "spray_hil.FaultEvent"
+
+#: Field kinds: "float" (JSON number, or null for non-finite), "int",
+#: "uint" (int >= 0), "str", "bool", "wheel" (a nested WheelState).
+WHEEL_FIELDS: Final[tuple[tuple[str, str], ...]] = (
+    ("motor_angle_rad", "float"),
+    ("wheel_angle_rad", "float"),
+    ("motor_speed_rad_s", "float"),
+    ("wheel_speed_rad_s", "float"),
+    ("desired_motor_angle_rad", "float"),
+    ("error_rad", "float"),
+    ("error_rate_rad_s", "float"),
+    ("error_accel_rad_s2", "float"),
+    ("sliding_s", "float"),
+    ("voltage_v", "float"),
+    ("current_a", "float"),
+    ("drive_state", "str"),
+    ("fault_flags", "uint"),
+)
+
+LOOP_FIELDS: Final[tuple[tuple[str, str], ...]] = (
+    ("schema_version", "uint"),
+    ("robot", "str"),
+    ("t_ns", "int"),
+    ("cycle", "uint"),
+    ("controller", "str"),
+    ("scenario", "str"),
+    ("ref_x_m", "float"),
+    ("ref_y_m", "float"),
+    ("ref_theta_rad", "float"),
+    ("x_m", "float"),
+    ("y_m", "float"),
+    ("theta_rad", "float"),
+    ("err_x_m", "float"),
+    ("err_y_m", "float"),
+    ("err_theta_rad", "float"),
+    ("position_error_m", "float"),
+    ("left", "wheel"),
+    ("right", "wheel"),
+    ("period_ns", "uint"),
+    ("jitter_ns", "int"),
+    ("latency_ns", "int"),
+    ("compute_ns", "uint"),
+    ("overruns", "uint"),
+    ("safe_state", "bool"),
+    ("fault", "str"),
+)
+
+FAULT_FIELDS: Final[tuple[tuple[str, str], ...]] = (
+    ("t_ns", "int"),
+    ("source", "str"),
+    ("code", "str"),
+    ("reason", "str"),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class WheelState:
+    """One wheel's drive and controller state in one cycle (motor side unless named wheel)."""
+
+    motor_angle_rad: float
+    wheel_angle_rad: float
+    motor_speed_rad_s: float
+    wheel_speed_rad_s: float
+    desired_motor_angle_rad: float
+    error_rad: float
+    error_rate_rad_s: float
+    error_accel_rad_s2: float
+    sliding_s: float
+    voltage_v: float
+    current_a: float
+    drive_state: str
+    fault_flags: int
+
+
+@dataclass(frozen=True, slots=True)
+class LoopState:
+    """Everything the control loop knows at the end of one cycle; ``fault`` is "" when none."""
+
+    schema_version: int
+    robot: str
+    t_ns: int
+    cycle: int
+    controller: str
+    scenario: str
+    ref_x_m: float
+    ref_y_m: float
+    ref_theta_rad: float
+    x_m: float
+    y_m: float
+    theta_rad: float
+    err_x_m: float
+    err_y_m: float
+    err_theta_rad: float
+    position_error_m: float
+    left: WheelState
+    right: WheelState
+    period_ns: int
+    jitter_ns: int
+    latency_ns: int
+    compute_ns: int
+    overruns: int
+    safe_state: bool
+    fault: str
+
+
+@dataclass(frozen=True, slots=True)
+class FaultEvent:
+    """A fault declared by ``source`` (a drive, the watchdog, the controller) at ``t_ns``."""
+
+    t_ns: int
+    source: str
+    code: str
+    reason: str
+
+
+_WHEEL_NAMES: Final = tuple(n for n, _ in WHEEL_FIELDS)
+_LOOP_NAMES: Final = tuple(n for n, _ in LOOP_FIELDS)
+_FAULT_NAMES: Final = tuple(n for n, _ in FAULT_FIELDS)
+_get_wheel: Final = attrgetter(*_WHEEL_NAMES)
+_get_loop: Final = attrgetter(*_LOOP_NAMES)
+_get_fault: Final = attrgetter(*_FAULT_NAMES)
+# One reusable encoder: json.dumps with non-default arguments builds a new
+# encoder per call, which is a measurable share of the per-message cost.
+_FAST_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=True)
+_STRICT_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
+def _wheel_dict(wheel: WheelState) -> dict[str, Any]:
+    return dict(zip(_WHEEL_NAMES, _get_wheel(wheel)))
+
+
+def to_json_dict(state: LoopState) -> dict[str, Any]:
+    """The JSON object (envelope included) for ``state``; floats are left as they are."""
+    d: dict[str, Any] = {"schema": LOOP_STATE_SCHEMA}
+    d.update(zip(_LOOP_NAMES, _get_loop(state)))
+    d["left"] = _wheel_dict(state.left)
+    d["right"] = _wheel_dict(state.right)
+    return d
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def dumps_compact(obj: Any) -> bytes:
+    """Compact JSON bytes; non-finite floats become ``null`` so the output is valid JSON."""
+    text = _FAST_ENCODER.encode(obj)
+    # The C encoder is fast but writes NaN/Infinity tokens; re-encode only in
+    # that rare case (a string field containing "NaN" merely takes the slow path).
+    if "NaN" in text or "Infinity" in text:
+        text = _STRICT_ENCODER.encode(_finite_or_none(obj))
+    return text.encode()
+
+
+def to_json_bytes(state: LoopState) -> bytes:
+    """Compact UTF-8 JSON for ``state`` (about 1.3 kB; a few µs to encode)."""
+    return dumps_compact(to_json_dict(state))
+
+
+def _check(where: str, kind: str, value: Any) -> Any:
+    """Return ``value`` converted to its Python type, or raise FrameError naming ``where``."""
+    if kind == "float":
+        if value is None:
+            return math.nan
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise FrameError(f"{where}: expected a number or null, got {value!r}")
+        return float(value)
+    if kind in ("int", "uint"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise FrameError(f"{where}: expected an integer, got {value!r}")
+        if kind == "uint" and value < 0:
+            raise FrameError(f"{where}: expected a non-negative integer, got {value}")
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise FrameError(f"{where}: expected a string, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise FrameError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if kind == "wheel":
+        return _wheel_from(where, value)
+    raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - table bug
+
+
+def _fields_from(
+    where: str, d: Any, fields: tuple[tuple[str, str], ...], ignore: frozenset[str] = frozenset()
+) -> dict[str, Any]:
+    if not isinstance(d, dict):
+        raise FrameError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    expected = {n for n, _ in fields}
+    present = set(d) - ignore
+    missing = sorted(expected - present)
+    if missing:
+        raise FrameError(f"{where}: missing field(s) {', '.join(missing)}")
+    extra = sorted(present - expected)
+    if extra:
+        raise FrameError(f"{where}: unknown field(s) {', '.join(extra)}")
+    return {n: _check(f"{where}.{n}", k, d[n]) for n, k in fields}
+
+
+def _wheel_from(where: str, d: Any) -> WheelState:
+    return WheelState(**_fields_from(where, d, WHEEL_FIELDS))
+
+
+def _check_envelope(where: str, d: Any, schema: str) -> None:
+    if not isinstance(d, dict):
+        raise FrameError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    if d.get("schema") != schema:
+        raise FrameError(f"{where}: schema is {d.get('schema')!r}, expected {schema!r}")
+    version = d.get("schema_version")
+    if version != SCHEMA_VERSION or isinstance(version, bool):
+        raise FrameError(
+            f"{where}: unsupported schema_version {version!r} (this build reads {SCHEMA_VERSION})"
+        )
+
+
+def from_json_dict(d: Any) -> LoopState:
+    """Parse and validate a LoopState JSON object; FrameError names the offending field."""
+    _check_envelope("LoopState", d, LOOP_STATE_SCHEMA)
+    return LoopState(**_fields_from("LoopState", d, LOOP_FIELDS, frozenset({"schema"})))
+
+
+def from_json_bytes(data: bytes | str) -> LoopState:
+    """Parse LoopState JSON text; FrameError on malformed JSON or fields."""
+    try:
+        d = json.loads(data)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise FrameError(f"LoopState: not valid JSON: {exc}") from exc
+    return from_json_dict(d)
+
+
+def fault_to_json_dict(event: FaultEvent) -> dict[str, Any]:
+    """The JSON object (envelope included) for a fault event."""
+    d: dict[str, Any] = {"schema": FAULT_EVENT_SCHEMA, "schema_version": SCHEMA_VERSION}
+    d.update(zip(_FAULT_NAMES, _get_fault(event)))
+    return d
+
+
+def fault_from_json_dict(d: Any) -> FaultEvent:
+    """Parse and validate a FaultEvent JSON object; FrameError names the offending field."""
+    _check_envelope("FaultEvent", d, FAULT_EVENT_SCHEMA)
+    ignore = frozenset({"schema", "schema_version"})
+    return FaultEvent(**_fields_from("FaultEvent", d, FAULT_FIELDS, ignore))
