@@ -1,0 +1,230 @@
+"""The drive-pair interface the controller talks to.
+
+Like python-can's ``BusABC``: :class:`DrivePair` owns the public behaviour
+(argument checks, lifecycle, encoder unwrapping, error wrapping) and a backend
+implements a small internal surface (``_control``, ``_exchange``, ``_health``,
+``_shutdown``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+from types import MappingProxyType, TracebackType
+from typing import TYPE_CHECKING, Any, Self
+
+from spray_hil.errors import BusError
+from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, sign_extend, unwrap_counts
+
+if TYPE_CHECKING:
+    from drivers.transport import TransportConfig
+    from spray_hil.protocol import ProtocolConfig
+
+
+class DriveAction(Enum):
+    ENABLE = "enable"
+    DISABLE = "disable"
+    CLEAR_FAULT = "clear_fault"
+    ESTOP = "estop"
+
+
+@dataclass(frozen=True, slots=True)
+class WheelCommand:
+    """Terminal voltages for the next control period. ``enable=False`` keeps the drives'
+    watchdogs fed while requesting 0 V."""
+
+    left_v: float
+    right_v: float
+    enable: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class RawWheelFeedback:
+    """What a backend returns from one exchange (counts still wrapping)."""
+
+    cycle: int
+    raw_counts: tuple[int, int]
+    current_a: tuple[float, float]
+    drive_state: tuple[DriveState, DriveState]
+    fault_flags: tuple[int, int]
+    cmd_fresh: tuple[bool, bool]
+    sync_sent_ns: int
+    received_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class WheelFeedback:
+    """Both drives' samples for one SYNC.
+
+    ``counts`` are continuous motor-shaft encoder counts (never jump at the
+    register wrap); ``raw_counts`` the register values. ``fault_flags`` come
+    from each drive's latest heartbeat (0 before the first one).
+    ``sync_sent_ns`` is taken just before SYNC is handed to the bus,
+    ``received_ns`` when the second feedback frame arrived (driver clock).
+    """
+
+    cycle: int
+    counts: tuple[int, int]
+    raw_counts: tuple[int, int]
+    current_a: tuple[float, float]
+    drive_state: tuple[DriveState, DriveState]
+    fault_flags: tuple[int, int]
+    sync_sent_ns: int
+    received_ns: int
+    cmd_fresh: tuple[bool, bool] = (False, False)
+
+
+@dataclass(frozen=True, slots=True)
+class NodeHealth:
+    node_id: int
+    last_heartbeat: Heartbeat | None
+    heartbeat_age_ns: int | None  # None before the first heartbeat
+    heartbeat_alive: bool  # a heartbeat arrived within the heartbeat timeout
+    feedback_age_ns: int | None
+
+    @property
+    def state(self) -> DriveState | None:
+        return None if self.last_heartbeat is None else self.last_heartbeat.state
+
+    @property
+    def faults(self) -> FaultFlags:
+        return FaultFlags.NONE if self.last_heartbeat is None else self.last_heartbeat.faults
+
+
+@dataclass(frozen=True, slots=True)
+class DriveHealth:
+    """Snapshot of the link and both drives. ``rejected`` counts frames this driver
+    refused, by reason (codec reasons plus ``stale_feedback``/``duplicate_feedback``);
+    each drive's own count is in its heartbeat."""
+
+    link_up: bool
+    nodes: tuple[NodeHealth, NodeHealth]
+    rejected: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
+    timeouts: int = 0
+    cycles: int = 0
+    link_error: str | None = None
+
+
+class CountUnwrapper:
+    """Turns a wrapping ``width``-bit counter into a continuous count (first sample sign-extended)."""
+
+    __slots__ = ("_width", "_raw", "_total")
+
+    def __init__(self, width: int) -> None:
+        self._width = width
+        self._raw: int | None = None
+        self._total = 0
+
+    def update(self, raw: int) -> int:
+        if self._raw is None:
+            self._total = sign_extend(raw, self._width)
+        else:
+            self._total += unwrap_counts(self._raw, raw, self._width)
+        self._raw = raw
+        return self._total
+
+
+class DrivePair(ABC):
+    """Two wheel drives (left, right) driven in lock-step with the control loop."""
+
+    def __init__(self, counts_width_bits: int = 32) -> None:
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self._unwrap = (CountUnwrapper(counts_width_bits), CountUnwrapper(counts_width_bits))
+
+    @classmethod
+    def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> Self:
+        """Construct a driver from configuration (the registry's common factory)."""
+        raise NotImplementedError(f"{cls.__name__} does not support open()")
+
+    # ---------------------------------------------------------- lifecycle
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._shutdown()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise BusError(f"{type(self).__name__}.{what}() on a closed driver")
+
+    # ------------------------------------------------------------ control
+    def enable(self) -> None:
+        self._check_open("enable")
+        self._control(DriveAction.ENABLE)
+
+    def disable(self) -> None:
+        self._check_open("disable")
+        self._control(DriveAction.DISABLE)
+
+    def clear_fault(self) -> None:
+        self._check_open("clear_fault")
+        self._control(DriveAction.CLEAR_FAULT)
+
+    def estop(self) -> None:
+        self._check_open("estop")
+        self._control(DriveAction.ESTOP)
+
+    def cycle(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> WheelFeedback:
+        """One control cycle: send ``command`` (None: send none), SYNC(cycle_index), and
+        return both drives' feedback for it.
+
+        Raises ``TimeoutError_`` if a feedback is missing after ``timeout_ns`` and
+        ``BusError`` if the link is gone.
+        """
+        self._check_open("cycle")
+        if command is not None:
+            if not isinstance(command, WheelCommand):
+                raise TypeError(f"command must be a WheelCommand or None, got {type(command).__name__}")
+            for name, volts in (("left_v", command.left_v), ("right_v", command.right_v)):
+                if not math.isfinite(volts):
+                    raise ValueError(f"WheelCommand.{name} is {volts}; refusing to send a non-finite voltage")
+        if isinstance(cycle_index, bool) or not isinstance(cycle_index, int) or cycle_index < 0:
+            raise ValueError(f"cycle_index must be a non-negative int, got {cycle_index!r}")
+        if isinstance(timeout_ns, bool) or not isinstance(timeout_ns, int) or timeout_ns <= 0:
+            raise ValueError(f"timeout_ns must be a positive int, got {timeout_ns!r}")
+        raw = self._exchange(command, cycle_index, timeout_ns)
+        counts = (self._unwrap[0].update(raw.raw_counts[0]), self._unwrap[1].update(raw.raw_counts[1]))
+        return WheelFeedback(
+            cycle=raw.cycle,
+            counts=counts,
+            raw_counts=raw.raw_counts,
+            current_a=raw.current_a,
+            drive_state=raw.drive_state,
+            fault_flags=raw.fault_flags,
+            sync_sent_ns=raw.sync_sent_ns,
+            received_ns=raw.received_ns,
+            cmd_fresh=raw.cmd_fresh,
+        )
+
+    def health(self) -> DriveHealth:
+        """A consistent snapshot; callable from any thread, also after close."""
+        return self._health()
+
+    # ------------------------------------------------------ backend surface
+    @abstractmethod
+    def _control(self, action: DriveAction) -> None: ...
+
+    @abstractmethod
+    def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback: ...
+
+    @abstractmethod
+    def _health(self) -> DriveHealth: ...
+
+    @abstractmethod
+    def _shutdown(self) -> None: ...

@@ -1,0 +1,163 @@
+"""Opening python-can buses from a validated config, and CanFrame <-> can.Message.
+
+Only three interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
+CAN support), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub
+or a real daemon) and ``virtual`` (in-process). ``udp_multicast`` cannot be
+configured: it would send traffic off the machine.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import time
+from typing import Any, Literal
+
+import can
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from spray_hil.errors import BusError, ConfigError, FrameError
+from spray_hil.frames import CanFrame
+
+ALLOWED_INTERFACES = ("socketcan", "socketcand", "virtual")
+SOCKETCAND_DEFAULT_PORT = 29536
+
+
+class TransportConfig(BaseModel):
+    """Where the CAN bus is. ``bitrate_bps`` documents the physical bus (used for the
+    bus-load budget); SocketCAN takes its bitrate from ``ip link``, not from here."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    interface: Literal["socketcan", "socketcand", "virtual"] = "virtual"
+    channel: str = Field("vcan0", min_length=1)
+    host: str = "127.0.0.1"
+    port: int = Field(SOCKETCAND_DEFAULT_PORT, ge=1, le=65535)
+    bitrate_bps: int = Field(1_000_000, gt=0)
+    receive_own_messages: bool = False
+    tcp_tune: bool = Field(True, description="socketcand: TCP_NODELAY / QUICKACK for low latency")
+    connect_timeout_ns: int = Field(10_000_000_000, gt=0, description="socketcand: wait this long for the server")
+    allow_remote: bool = Field(False, description="socketcand: permit a non-loopback host")
+
+    @model_validator(mode="after")
+    def _loopback_unless_allowed(self) -> TransportConfig:
+        if self.interface == "socketcand" and not self.allow_remote and not _is_loopback(self.host):
+            raise ValueError(
+                f"socketcand host {self.host!r} is not a loopback address; set allow_remote: true to reach another machine"
+            )
+        return self
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def socketcan_available() -> tuple[bool, str]:
+    """``(True, "")`` if this kernel can create AF_CAN raw sockets, else ``(False, why)``."""
+    family = getattr(socket, "AF_CAN", None)
+    if family is None:
+        return False, "this Python/OS has no socket.AF_CAN (SocketCAN is Linux-only)"
+    try:
+        sock = socket.socket(family, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"the kernel refuses AF_CAN sockets ({exc}); it was built without CONFIG_CAN"
+    sock.close()
+    return True, ""
+
+
+def _wait_for_server(host: str, port: int, timeout_ns: int) -> None:
+    """Poll until a TCP server accepts on host:port: python-can's own connect loop spins
+    for 10 s and ends in a bare TimeoutError, which names neither host nor cause."""
+    deadline = time.monotonic_ns() + timeout_ns
+    last: OSError | None = None
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=1.0):
+                return
+        except OSError as exc:
+            last = exc
+        if time.monotonic_ns() >= deadline:
+            raise BusError(
+                f"no socketcand server reachable at {host}:{port} within {timeout_ns / 1e9:.1f} s: {last}"
+            ) from last
+        time.sleep(0.05)
+
+
+def open_bus(cfg: TransportConfig) -> can.BusABC:
+    """Open the configured bus; every failure becomes a :class:`BusError` naming interface and channel."""
+    if cfg.interface not in ALLOWED_INTERFACES:  # also guards model_construct()ed configs
+        raise ConfigError(f"transport.interface {cfg.interface!r} is not one of {ALLOWED_INTERFACES}")
+    kwargs: dict[str, Any] = {"receive_own_messages": cfg.receive_own_messages}
+    where = f"{cfg.interface} channel {cfg.channel!r}"
+    if cfg.interface == "socketcan":
+        ok, why = socketcan_available()
+        if not ok:
+            raise BusError(f"cannot open {where}: SocketCAN unavailable: {why}")
+    elif cfg.interface == "socketcand":
+        where += f" at {cfg.host}:{cfg.port}"
+        _wait_for_server(cfg.host, cfg.port, cfg.connect_timeout_ns)
+        kwargs.update(host=cfg.host, port=cfg.port, tcp_tune=cfg.tcp_tune)
+        kwargs.pop("receive_own_messages")  # the server decides about echo
+    try:
+        return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TimeoutError) as exc:
+        raise BusError(f"cannot open {where}: {exc}") from exc
+
+
+def frame_to_message(frame: CanFrame) -> can.Message:
+    return can.Message(
+        arbitration_id=frame.arbitration_id,
+        data=frame.data,
+        is_extended_id=frame.is_extended_id,
+        is_remote_frame=frame.is_remote_frame,
+        is_error_frame=frame.is_error_frame,
+        dlc=len(frame.data),
+        timestamp=frame.timestamp_ns / 1e9,
+    )
+
+
+def message_to_frame(msg: can.Message, timestamp_ns: int | None = None) -> CanFrame:
+    """Convert a received message; ``timestamp_ns`` overrides the bus's float timestamp.
+
+    Raises :class:`FrameError` for anything that is not a classical CAN frame.
+    """
+    if msg.is_fd:
+        raise FrameError(f"CAN FD frame 0x{msg.arbitration_id:X} on a classical CAN protocol")
+    data = b"" if msg.is_remote_frame else bytes(msg.data[: msg.dlc])
+    ts = timestamp_ns if timestamp_ns is not None else max(0, round(msg.timestamp * 1e9))
+    return CanFrame(
+        arbitration_id=msg.arbitration_id,
+        data=data,
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+        timestamp_ns=ts,
+    )
+
+
+def link_dead_reason(bus: can.BusABC) -> str | None:
+    """Why the link under ``bus`` is known to be dead, or None if alive or unknowable.
+
+    python-can's socketcand client returns None from ``recv`` on a closed TCP
+    connection exactly as on a timeout, so the socket is asked directly: a
+    non-blocking peek returning b"" means the peer closed it.
+    """
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    if isinstance(sock, socket.socket):
+        if sock.fileno() < 0:
+            return "socketcand connection closed locally"
+        try:
+            peeked = sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            return f"socketcand connection failed: {exc}"
+        return "socketcand server closed the connection" if peeked == b"" else None
+    if getattr(bus, "_open", True) is False:  # VirtualBus after shutdown
+        return "bus was shut down"
+    return None
