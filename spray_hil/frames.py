@@ -106,7 +106,7 @@ def parse_candump(line: str) -> tuple[str, CanFrame]:
     body = match["body"]
     extended = len(ident_txt) == 8
     error = extended and bool(ident & CAN_ERR_FLAG)
-    if len(body) % 2:
+    if body != "R" and len(body) % 2:
         raise FrameError(f"candump line has an odd number of hex digits: {line!r}")
     ts_ns = int(match["sec"]) * 1_000_000_000 + int(match["usec"]) * 1000
     frame = CanFrame(

@@ -1,26 +1,14 @@
 """Drive CAN protocol: pure codec, configuration and bus-load arithmetic.
 
-The source of truth for the wire layout is ``spray_hil/spray_drive.dbc`` (the
-tests decode this codec's frames with cantools against it, both directions);
-``docs/protocol.md`` explains the protocol. Summary (classical CAN, 11-bit ids,
-little-endian, default ids for node n):
-
-=========  ==========  ===  =========================================================
-message    id          DLC  payload
-=========  ==========  ===  =========================================================
-NMT        0x000       3    command u8, node u8 (0 = all), CRC
-SYNC       0x080       2    counter u8, CRC
-Feedback   0x180 + n   8    counts u32, current i12 (10 mA), state u2, fresh, clipped,
-                            cycle echo u8, CRC
-Command    0x200 + n   4    voltage i16 (1 mV), alive u4, enable bit, 3 reserved, CRC
-Heartbeat  0x700 + n   7    state u8, fault flags u8, rejected u16, last reject u8,
-                            counter u8, CRC
-=========  ==========  ===  =========================================================
-
-Every frame ends in a CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF) byte
-computed over ``[id & 0xFF, id >> 8] + payload[:-1]``: folding the id in means
-a frame replayed under another node's id fails the check. Stateful checks (the
-alive-counter window, the watchdog) live in :mod:`spray_hil.drive_logic`.
+The wire layout's source of truth is ``spray_hil/spray_drive.dbc`` (the tests
+decode this codec's frames with cantools against it, both directions);
+``docs/protocol.md`` has the frame table, state machine and bus-load budget.
+Default ids for node n: NMT 0x000, SYNC 0x080, Feedback 0x180+n, Command
+0x200+n, Heartbeat 0x700+n; 11-bit ids, little-endian, every frame ending in a
+CRC-8/AUTOSAR byte over ``[id & 0xFF, id >> 8] + payload[:-1]`` (the id is
+folded in so a frame replayed under another node's id fails the check).
+Stateful checks (alive-counter window, watchdog) live in
+:mod:`spray_hil.drive_logic`.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 import pytest
-from conftest import Rig, unique_channel, wait_for
+from drive_fakes import Rig, unique_channel, wait_for
 
 from drivers.base import WheelCommand
 from drivers.can_drive import CanDrivePair

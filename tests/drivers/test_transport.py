@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 import pytest
-from conftest import unique_channel
+from drive_fakes import unique_channel
 from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError

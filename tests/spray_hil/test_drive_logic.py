@@ -1,0 +1,299 @@
+"""Drive firmware state machine: watchdog, alive counters, faults, output rules."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from spray_hil.drive_logic import DriveLogicConfig, DriveNode
+from spray_hil.frames import CanFrame
+from spray_hil.protocol import (
+    DriveState,
+    FaultFlags,
+    FrameRejected,
+    Heartbeat,
+    NmtCommand,
+    NmtCommandCode,
+    ProtocolConfig,
+    RejectReason,
+    Sync,
+    VoltageCommand,
+    encode,
+    frame_crc,
+)
+
+P = ProtocolConfig()
+MS = 1_000_000
+WD = 50 * MS
+
+
+def node(**kw) -> DriveNode:
+    return DriveNode(1, P, DriveLogicConfig(watchdog_timeout_ns=WD, **kw))
+
+
+def cmd(volts: float, alive: int, node_id: int = 1, enable: bool = True) -> CanFrame:
+    return encode(VoltageCommand(node_id, volts, enable, alive), P)
+
+
+def nmt(code: NmtCommandCode, node_id: int = 1) -> CanFrame:
+    return encode(NmtCommand(code, node_id), P)
+
+
+def sealed(ident: int, body: bytes, **flags: bool) -> CanFrame:
+    return CanFrame(ident, body + bytes((frame_crc(ident, body),)), **flags)
+
+
+def enabled(**kw) -> DriveNode:
+    n = node(**kw)
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 0)
+    assert n.state is DriveState.ENABLED
+    return n
+
+
+def test_disabled_drive_outputs_zero_even_with_commands() -> None:
+    n = node()
+    assert n.on_frame(cmd(5.0, 0), 1 * MS) == VoltageCommand(1, 5.0, True, 0)
+    assert n.on_sync(0, 2 * MS) == 0.0
+    assert n.output_voltage_v == 0.0 and n.accepted_commands == 1
+    assert n.feedback(0, 0, 0.0).state is DriveState.DISABLED
+
+
+def test_command_before_sync_k_is_the_output_from_sync_k() -> None:
+    n = enabled()
+    assert n.on_sync(0, 1 * MS) == 0.0  # nothing received since enable
+    assert not n.feedback(0, 0, 0.0).cmd_fresh
+    n.on_frame(cmd(3.0, 0), 2 * MS)
+    assert n.output_voltage_v == 0.0  # not before the SYNC
+    assert n.on_sync(1, 3 * MS) == 3.0
+    assert n.feedback(1, 0, 0.0).cmd_fresh
+    # no new command: held (the watchdog bounds how long), but not "fresh"
+    assert n.on_sync(2, 4 * MS) == 3.0
+    assert not n.feedback(2, 0, 0.0).cmd_fresh
+    n.on_frame(cmd(-2.0, 1), 5 * MS)
+    n.on_frame(cmd(-4.0, 2), 6 * MS)  # the most recent one wins
+    assert n.on_sync(3, 7 * MS) == -4.0
+
+
+def test_output_is_clamped_to_supply_and_enable_flag_zeroes_it() -> None:
+    n = enabled(supply_voltage_v=12.0)
+    n.on_frame(cmd(20.0, 0), 1 * MS)
+    assert n.on_sync(0, 2 * MS) == 12.0
+    n.on_frame(cmd(-20.0, 1), 3 * MS)
+    assert n.on_sync(1, 4 * MS) == -12.0
+    n.on_frame(cmd(5.0, 2, enable=False), 5 * MS)
+    assert n.on_sync(2, 6 * MS) == 0.0
+    # the enable=False command fed the watchdog
+    n.tick(5 * MS + WD)
+    assert n.state is DriveState.ENABLED
+
+
+def test_watchdog_expiry_latches_fault() -> None:
+    n = enabled()
+    n.on_frame(cmd(2.0, 0), 10 * MS)
+    n.on_sync(0, 11 * MS)
+    n.tick(10 * MS + WD)  # exactly the timeout: still fine
+    assert n.state is DriveState.ENABLED and n.output_voltage_v == 2.0
+    n.tick(10 * MS + WD + 1)
+    assert n.state is DriveState.FAULT and n.faults == FaultFlags.WATCHDOG
+    assert n.output_voltage_v == 0.0
+    # later valid commands do not revive it
+    assert n.on_frame(cmd(2.0, 1), 100 * MS) is None
+    assert n.on_sync(5, 101 * MS) == 0.0
+    assert n.ignored_frames == 1
+    hb = n.heartbeat(102 * MS)
+    assert (hb.state, hb.faults) == (DriveState.FAULT, FaultFlags.WATCHDOG)
+
+
+def test_watchdog_runs_from_enable_and_is_checked_on_every_input() -> None:
+    n = enabled()
+    # a command arriving after the deadline must not be accepted first and checked later
+    assert n.on_frame(cmd(2.0, 0), WD + 1) is None
+    assert n.state is DriveState.FAULT and FaultFlags.WATCHDOG in n.faults
+
+
+def _invalid_frames() -> list[tuple[CanFrame, RejectReason | None]]:
+    good = cmd(1.0, 1)
+    hb = encode(Heartbeat(2, DriveState.ENABLED, FaultFlags.NONE), P)
+    return [
+        (hb, None),  # another node's heartbeat: not for us, not a rejection
+        (encode(Sync(3), P), None),
+        (cmd(1.0, 7, node_id=2), None),  # the other drive's command
+        (CanFrame(0x201, b"", is_remote_frame=True), RejectReason.REMOTE_FRAME),  # poll
+        (CanFrame(0x201, good.data, is_extended_id=True), RejectReason.EXTENDED_ID),
+        (CanFrame(0x201, good.data[:-1] + b"\x00"), RejectReason.BAD_CRC),
+        (CanFrame(0x201, good.data + b"\x00"), RejectReason.WRONG_DLC),
+        (sealed(0x201, (30_000).to_bytes(2, "little", signed=True) + b"\x12"), RejectReason.OUT_OF_RANGE),
+        (sealed(0x201, (1000).to_bytes(2, "little", signed=True) + b"\xf2"), RejectReason.RESERVED_BITS),
+        (CanFrame(0x201, b"\x00", is_error_frame=True), RejectReason.ERROR_FRAME),
+        (CanFrame(0x5A5, b"garbage!"), RejectReason.UNKNOWN_ID),
+        (cmd(1.0, 0), RejectReason.REPEATED_COUNTER),  # replay of the accepted frame
+        (cmd(1.0, 12), RejectReason.STALE_COUNTER),
+    ]
+
+
+def test_only_valid_commands_feed_the_watchdog() -> None:
+    n = enabled(bad_frame_trip_count=1000)
+    n.on_frame(cmd(1.0, 0), 1 * MS)
+    frames = _invalid_frames()
+    t = 1 * MS
+    for _ in range(4):
+        for frame, _reason in frames:
+            t += WD // (2 * len(frames))
+            n.on_frame(frame, t)
+    assert t > 1 * MS + WD
+    assert n.state is DriveState.FAULT and n.faults == FaultFlags.WATCHDOG
+    expected = {reason for _, reason in frames if reason is not None}
+    assert set(n.rejected) == expected
+    assert n.accepted_commands == 1
+
+
+def test_every_rejection_is_counted_by_reason() -> None:
+    n = enabled(bad_frame_trip_count=1000)
+    n.on_frame(cmd(1.0, 0), 1 * MS)
+    for frame, reason in _invalid_frames():
+        before = dict(n.rejected)
+        n.on_frame(frame, 2 * MS)
+        after = dict(n.rejected)
+        if reason is None:
+            assert after == before
+        else:
+            assert after.get(reason, 0) == before.get(reason, 0) + 1, reason
+    assert n.rejected_total == sum(1 for _, r in _invalid_frames() if r is not None)
+    hb = n.heartbeat(3 * MS)
+    assert hb.rejected_total == n.rejected_total and hb.last_reject is RejectReason.STALE_COUNTER
+
+
+def test_consecutive_bad_command_frames_trip() -> None:
+    n = enabled(bad_frame_trip_count=3)
+    bad = CanFrame(0x201, bytes(4))  # bad CRC on our command id
+    n.on_frame(cmd(1.0, 0), 1 * MS)
+    n.on_frame(bad, 2 * MS)
+    n.on_frame(bad, 3 * MS)
+    n.on_frame(cmd(1.0, 1), 4 * MS)  # resets the run
+    n.on_frame(bad, 5 * MS)
+    n.on_frame(bad, 6 * MS)
+    for _ in range(10):  # bad frames elsewhere do not count toward the trip
+        n.on_frame(CanFrame(0x181, bytes(8)), 7 * MS)
+        n.on_frame(CanFrame(0x333, b"x"), 7 * MS)
+    assert n.state is DriveState.ENABLED and n.consecutive_bad == 2
+    n.on_frame(CanFrame(0x201, b"", is_remote_frame=True), 8 * MS)
+    assert n.state is DriveState.FAULT and n.faults == FaultFlags.BAD_FRAMES
+
+
+def test_replayed_alive_counter_rejected() -> None:
+    n = enabled()
+    for alive, volts in ((0, 1.0), (1, 2.0), (2, 3.0)):
+        n.on_frame(cmd(volts, alive), (alive + 1) * MS)
+    assert n.on_frame(cmd(9.0, 1), 5 * MS) is None  # replay of an older frame
+    assert n.on_frame(cmd(9.0, 2), 6 * MS) is None  # duplicate of the newest
+    assert n.on_sync(0, 7 * MS) == 3.0
+    assert n.rejected == {RejectReason.STALE_COUNTER: 1, RejectReason.REPEATED_COUNTER: 1}
+    n.on_frame(cmd(4.0, 5), 8 * MS)  # step of 3 = window: accepted
+    assert n.on_sync(1, 9 * MS) == 4.0
+
+
+def test_enable_resets_the_alive_reference() -> None:
+    n = enabled()
+    n.on_frame(cmd(1.0, 6), 1 * MS)
+    n.on_frame(nmt(NmtCommandCode.DISABLE), 2 * MS)
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 3 * MS)
+    assert n.on_frame(cmd(1.5, 5), 4 * MS) is not None  # would be stale without the reset
+    assert n.on_sync(0, 5 * MS) == 1.5
+
+
+def test_clear_fault_then_enable_then_fresh_commands_needed() -> None:
+    n = enabled()
+    n.on_frame(cmd(5.0, 0), 1 * MS)
+    n.on_sync(0, 2 * MS)
+    n.on_frame(nmt(NmtCommandCode.ESTOP, 0), 3 * MS)  # broadcast e-stop
+    assert n.state is DriveState.FAULT and n.faults == FaultFlags.ESTOP and n.output_voltage_v == 0.0
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 4 * MS)  # refused while latched
+    assert n.state is DriveState.FAULT and n.ignored_frames == 1
+    n.on_frame(nmt(NmtCommandCode.CLEAR_FAULT), 5 * MS)
+    assert n.state is DriveState.DISABLED and n.faults == FaultFlags.NONE
+    n.on_frame(cmd(5.0, 1), 6 * MS)  # valid, but the drive is disabled
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 7 * MS)
+    assert n.on_sync(1, 8 * MS) == 0.0  # nothing from before ENABLE is applied
+    n.on_frame(cmd(2.5, 9), 9 * MS)
+    assert n.on_sync(2, 10 * MS) == 2.5
+
+
+def test_nmt_addressing() -> None:
+    n = node()
+    n.on_frame(nmt(NmtCommandCode.ENABLE, node_id=2), 1 * MS)
+    assert n.state is DriveState.DISABLED
+    assert n.on_frame(nmt(NmtCommandCode.ENABLE, node_id=0), 2 * MS) == NmtCommand(NmtCommandCode.ENABLE, 0)
+    assert n.state is DriveState.ENABLED
+    n.on_frame(nmt(NmtCommandCode.DISABLE), 3 * MS)
+    assert n.state is DriveState.DISABLED
+
+
+def test_power_stage_fault() -> None:
+    n = enabled()
+    n.raise_fault(FaultFlags.OVERCURRENT, 1 * MS)
+    n.raise_fault(FaultFlags.OVERTEMP, 2 * MS)
+    assert n.faults == FaultFlags.OVERCURRENT | FaultFlags.OVERTEMP
+    with pytest.raises(ValueError):
+        n.raise_fault(FaultFlags.NONE, 3 * MS)
+
+
+def test_feedback_wraps_counts_saturates_current_and_echoes_cycle() -> None:
+    n = DriveNode(2, ProtocolConfig(counts_width_bits=16), DriveLogicConfig())
+    fb = n.feedback(cycle=300, counts_raw=70_000, current_a=-25.0)
+    assert (fb.node_id, fb.cycle_echo, fb.counts_raw) == (2, 300 % 256, 70_000 % 65_536)
+    assert fb.current_a == pytest.approx(-20.48) and fb.current_clipped
+    fb = n.feedback(cycle=1, counts_raw=-1, current_a=1.234)
+    assert fb.counts_raw == 0xFFFF and fb.current_a == pytest.approx(1.23) and not fb.current_clipped
+    encode(fb, ProtocolConfig(counts_width_bits=16))  # always encodable
+    with pytest.raises(FrameRejected) as info:
+        n.feedback(1, 0, math.nan)
+    assert info.value.reason is RejectReason.NON_FINITE
+
+
+def test_heartbeat_counter_and_period() -> None:
+    n = node(heartbeat_period_ns=100 * MS)
+    assert n.heartbeat_due(0)
+    counters = [n.heartbeat(t * 100 * MS).counter for t in range(258)]
+    assert counters[:3] == [0, 1, 2] and counters[256:] == [0, 1]
+    last = 257 * 100 * MS
+    assert not n.heartbeat_due(last + 99 * MS) and n.heartbeat_due(last + 100 * MS)
+
+
+def test_inputs_are_checked() -> None:
+    with pytest.raises(ValueError, match="node id 9"):
+        DriveNode(9, P)
+    n = node()
+    with pytest.raises(TypeError, match="now_ns"):
+        n.tick(1.5)  # type: ignore[arg-type]
+
+
+_any_frame = st.one_of(
+    st.builds(lambda v, a: cmd(v, a), st.floats(-24, 24), st.integers(0, 15)),
+    st.builds(nmt, st.sampled_from(list(NmtCommandCode)), st.sampled_from([0, 1, 2])),
+    st.builds(lambda c: encode(Sync(c), P), st.integers(0, 255)),
+    st.builds(
+        lambda i, d, e: CanFrame(i, d, is_extended_id=e),
+        st.sampled_from([0x000, 0x080, 0x181, 0x201, 0x202, 0x701, 0x123]),
+        st.binary(max_size=8),
+        st.booleans(),
+    ),
+)
+
+
+@given(
+    supply=st.floats(1.0, 48.0),
+    events=st.lists(st.tuples(_any_frame, st.integers(0, 30 * MS), st.booleans()), max_size=60),
+)
+def test_output_is_always_safe(supply: float, events) -> None:
+    n = node(supply_voltage_v=supply, bad_frame_trip_count=4)
+    t = 0
+    for frame, dt, sync in events:
+        t += dt
+        n.on_frame(frame, t)
+        v = n.on_sync(0, t) if sync else n.output_voltage_v
+        assert math.isfinite(v) and abs(v) <= supply
+        if n.state is not DriveState.ENABLED:
+            assert v == 0.0
