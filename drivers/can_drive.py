@@ -89,6 +89,7 @@ class CanDrivePair(DrivePair):
         self._poll_slice_ns = poll_slice_ns
         self._nodes = protocol.node_ids
         self._alive = {node: ALIVE_MODULUS - 1 for node in self._nodes}  # first command carries 0
+        self._send_lock = threading.Lock()  # estop() may come from another thread than cycle()
         self._lock = threading.Lock()  # guards the health bookkeeping below
         self._heartbeats: dict[int, tuple[Heartbeat, int]] = {}
         self._feedback_rx_ns: dict[int, int] = {}
@@ -232,7 +233,8 @@ class CanDrivePair(DrivePair):
 
     def _send(self, frame: CanFrame) -> None:
         try:
-            self._bus.send(frame_to_message(frame))
+            with self._send_lock:
+                self._bus.send(frame_to_message(frame))
         except (can.CanError, OSError) as exc:
             self._mark_down(f"send failed: {exc}")
             raise BusError(f"sending {frame} on {self._bus.channel_info}: {exc}") from exc
