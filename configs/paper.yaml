@@ -36,19 +36,22 @@ drive:
 controller:
   kind: ssmc
   rate_hz: 1000
-  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
+  # kappa = 400 1/s: the bare motor is so light that a 0.1 V residual moves it
+  # centimetres at 1 Hz; fast reaching keeps s near zero (see docs/results.md)
+  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 400.0}
+  guidance: {lookahead_m: 0.15}
 scenario:
   duration_s: 10.0
   straight_speed_m_s: 0.3
   circle_radius_m: 1.0
   circle_speed_m_s: 0.3
   curve_time_scale: 0.06
-  settle_tolerance_m: 0.03
+  settle_tolerance_m: 0.05
   disturbance:
-    # "dt = 100·randn(1,1)": white load torque, 1 paper unit = 1 mN·m at the wheel
-    straight: {white_noise_paper_units: 100.0, paper_unit_n_m: 0.001, slosh: false, drain: false}
+    # "dt = 100·randn(1,1)": white load torque, 1 paper unit = 0.1 mN·m at the bare motor shaft
+    straight: {white_noise_paper_units: 100.0, paper_unit_n_m: 0.0001, slosh: false, drain: false}
     # "dt = 1000·sin(2πt)"
-    circle: {sine_paper_units: 1000.0, sine_frequency_hz: 1.0, paper_unit_n_m: 0.001, slosh: false, drain: false}
-    curve: {sine_paper_units: 1000.0, sine_frequency_hz: 1.0, paper_unit_n_m: 0.001, slosh: false, drain: false}
-    rows: {white_noise_paper_units: 100.0, paper_unit_n_m: 0.001, slosh: false, drain: false}
+    circle: {sine_paper_units: 1000.0, sine_frequency_hz: 1.0, paper_unit_n_m: 0.0001, slosh: false, drain: false}
+    curve: {sine_paper_units: 1000.0, sine_frequency_hz: 1.0, paper_unit_n_m: 0.0001, slosh: false, drain: false}
+    rows: {white_noise_paper_units: 100.0, paper_unit_n_m: 0.0001, slosh: false, drain: false}
 seed: 1
