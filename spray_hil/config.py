@@ -177,6 +177,7 @@ class DisturbanceConfig(Frozen):
     white_noise_period_s: float = Field(0.01, gt=0, description="zero-order hold of the white noise")
     sine_paper_units: float = Field(0.0, ge=0)
     sine_frequency_hz: float = Field(1.0, ge=0)
+    constant_load_n_m: float = Field(0.0, ge=-100, le=100, description="steady load at each wheel (a slope, a hose)")
     rough_soil_std_n_m: float = Field(0.0, ge=0, description="coloured terrain torque at the wheel")
     rough_soil_correlation_m: float = Field(0.05, gt=0, description="correlation length of the soil")
     motor_mismatch: float = Field(0.0, ge=-0.5, le=0.5, description="right motor constants scaled by 1+x, left by 1-x")

@@ -65,8 +65,10 @@ class Disturbances:
     def wheel_torques_n_m(self, t_s: float, travel_left_m: float, travel_right_m: float) -> tuple[float, float]:
         """Load torques opposing the wheels (positive brakes forward motion), N·m at the axle."""
         wl, wr = self._white(t_s)
-        sine = self._sine_amp * math.sin(2.0 * math.pi * self._cfg.sine_frequency_hz * t_s) if self._sine_amp else 0.0
+        common = self._cfg.constant_load_n_m
+        if self._sine_amp:
+            common += self._sine_amp * math.sin(2.0 * math.pi * self._cfg.sine_frequency_hz * t_s)
         return (
-            wl + sine + self._soil(0, travel_left_m),
-            wr + sine + self._soil(1, travel_right_m),
+            wl + common + self._soil(0, travel_left_m),
+            wr + common + self._soil(1, travel_right_m),
         )

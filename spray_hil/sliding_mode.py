@@ -37,7 +37,8 @@ As T → 0, S·Γ → C·T/A1, u_eq tends to eq. 19 and γ_d → κ·A1/C: the p
 and well below the sampling rate), so the closed loop is stable for every
 rate from 250 Hz to 2 kHz by construction: on the nominal model the s-dynamics
 have the single eigenvalue λ and the remaining ones are the sampled zeros of
-S·(zI − Φ)⁻¹·Γ, i.e. the sliding dynamics exp(T·roots(s² + c1·s + c2)).
+S·(zI − Φ)⁻¹·Γ, which lie within 10⁻⁴ of the sampled sliding dynamics
+exp(T·roots(s² + c1·s + c2)).
 ``spray-hil analyze`` computes the eigenvalues of the whole linearized loop
 (plant, observer, one-period delay, law) numerically from this code.
 
