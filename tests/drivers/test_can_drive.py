@@ -106,13 +106,13 @@ def test_silent_node_times_out_and_names_it(make_rig) -> None:
 
 def test_wrong_cycle_echo_is_not_accepted(make_rig) -> None:
     rig: Rig = make_rig()
-    rig.drives.faults.echo_offset = 1
+    rig.drives.faults.echo_offset = 5
     with pytest.raises(TimeoutError_):
         rig.driver.cycle(None, 0, 200_000_000)
-    assert rig.driver.health().rejected["stale_feedback"] >= 2
     rig.drives.faults.echo_offset = 0
-    # the stale frames are not mistaken for cycle 1's either
+    # the wrong-echo frames (sent before cycle 1's, same FIFO) are read and refused in cycle 1
     assert rig.driver.cycle(None, 1, TIMEOUT_NS).cycle == 1
+    assert rig.driver.health().rejected["stale_feedback"] == 2
 
 
 def test_garbage_and_duplicates_are_counted_and_ignored(make_rig, protocol) -> None:

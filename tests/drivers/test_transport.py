@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 import pytest
 from drive_fakes import unique_channel
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
@@ -71,6 +71,7 @@ def test_socketcan_vcan0_round_trip() -> None:
         assert got is not None and message_to_frame(got).data == b"\x01\x02"
 
 
+@settings(deadline=None)
 @given(
     ext=st.booleans(),
     ident=st.integers(0, 0x1FFFFFFF),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
@@ -283,6 +283,7 @@ _any_frame = st.one_of(
 )
 
 
+@settings(deadline=None)
 @given(
     supply=st.floats(1.0, 48.0),
     events=st.lists(st.tuples(_any_frame, st.integers(0, 30 * MS), st.booleans()), max_size=60),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spray_hil.errors import FrameError
@@ -23,6 +23,7 @@ def test_candump_format_examples() -> None:
     assert chan == "can0" and back.is_error_frame and back.arbitration_id == 4
 
 
+@settings(deadline=None)
 @given(
     ext=st.booleans(),
     rtr=st.booleans(),

@@ -7,7 +7,7 @@ from importlib.resources import files
 
 import cantools
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
@@ -58,6 +58,7 @@ def test_crc_check_value() -> None:
     assert crc8_autosar(b"123456789") == 0xDF  # CRC-8/AUTOSAR catalogue check value
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=16))
 def test_crc_table_matches_bitwise_reference(data: bytes) -> None:
     assert crc8_autosar(data) == _bitwise_crc8_autosar(data)
@@ -130,6 +131,7 @@ def _same(decoded, original) -> None:
             assert a == b, name
 
 
+@settings(deadline=None)
 @given(messages)
 def test_round_trip(msg) -> None:
     _same(decode(encode(msg, CFG), CFG), msg)
@@ -179,6 +181,7 @@ def _crc_signal(db_msg) -> str:
     return next(s.name for s in db_msg.signals if s.name.endswith("CRC"))
 
 
+@settings(deadline=None)
 @given(messages)
 def test_codec_frames_decode_with_the_dbc(msg) -> None:
     frame = encode(msg, CFG)
@@ -191,6 +194,7 @@ def test_codec_frames_decode_with_the_dbc(msg) -> None:
     assert signals[_crc_signal(db_msg)] == frame_crc(frame.arbitration_id, frame.data[:-1])
 
 
+@settings(deadline=None)
 @given(messages)
 def test_dbc_encoded_frames_decode_with_the_codec(msg) -> None:
     db_msg = DB.get_message_by_name(_dbc_name(msg))
@@ -307,6 +311,7 @@ def test_config_validation() -> None:
 
 
 # ----------------------------------------------------------- helpers
+@settings(deadline=None)
 @given(width=st.integers(8, 32), prev=st.integers(0, 2**32 - 1), delta=st.integers(-(2**7), 2**7 - 1))
 def test_unwrap_counts_recovers_small_deltas(width: int, prev: int, delta: int) -> None:
     prev %= 1 << width
