@@ -1,0 +1,475 @@
+"""The socketcand hub with stock python-can clients, raw sockets and child processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+from can.interfaces.socketcand.socketcand import (
+    convert_ascii_message_to_can_message,
+    convert_can_message_to_ascii_message,
+)
+from hypothesis import given
+from hypothesis import strategies as st
+
+from spray_hil.errors import ConfigError
+from virtual_bus.hub import (
+    READY_PREFIX,
+    STATS_SCHEMA,
+    CanFrame,
+    SocketcandHub,
+    frame_bits,
+    parse_ready_line,
+    query_stats,
+)
+from virtual_bus.hub_core import extract_messages, format_frame, parse_frame_command
+
+REPO = Path(__file__).resolve().parents[2]
+MARKER = 0x7FF
+
+
+def msg(can_id: int, data: bytes = b"", ext: bool = False) -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=ext)
+
+
+def client_stats(hub: SocketcandHub, state: str = "raw") -> list[dict]:
+    return [c for c in hub.stats()["clients"] if c["state"] == state]
+
+
+# -- codec, against python-can's own socketcand conversion functions ------------------------
+
+frames = st.builds(
+    lambda ext, can_id, data: (ext, can_id & (0x1FFFFFFF if ext else 0x7FF), data),
+    st.booleans(), st.integers(0, 0x1FFFFFFF), st.binary(max_size=8),
+)
+
+
+@given(frames)
+def test_stock_client_send_lines_parse_to_the_same_frame(frame: tuple[bool, int, bytes]) -> None:
+    ext, can_id, data = frame
+    line = convert_can_message_to_ascii_message(msg(can_id, data, ext))
+    words = line[1:-1].split()
+    parsed = parse_frame_command(words[0], words[1:])
+    assert (parsed.can_id, parsed.extended, parsed.data, parsed.remote) == (can_id, ext, data, False)
+
+
+@given(frames, st.integers(0, 2**62))
+def test_hub_frame_lines_parse_in_the_stock_client(frame: tuple[bool, int, bytes], t_ns: int) -> None:
+    ext, can_id, data = frame
+    line = format_frame(CanFrame(can_id, ext, data, dlc=len(data)), t_ns).decode()
+    parsed = convert_ascii_message_to_can_message(line)
+    assert parsed is not None
+    assert (parsed.arbitration_id, parsed.is_extended_id, bytes(parsed.data)) == (can_id, ext, data)
+    assert parsed.timestamp == pytest.approx(t_ns // 1000 / 1e6, abs=1e-6, rel=1e-15)
+
+
+@given(st.lists(st.sampled_from([b"< send 123 0 >", b"< echo >", b"< send 1ABCDEF0 2 1 ff >"]), max_size=20),
+       st.lists(st.integers(0, 400), max_size=10))
+def test_framing_is_independent_of_how_tcp_splits_the_stream(msgs: list[bytes], cuts: list[int]) -> None:
+    stream = b" \n".join(msgs)
+    buf, got = bytearray(), []
+    points = sorted({min(c, len(stream)) for c in cuts} | {len(stream)})
+    prev = 0
+    for point in points:
+        buf += stream[prev:point]
+        prev = point
+        out, bad, garbage = extract_messages(buf, 256)
+        assert (bad, garbage) == (0, 0)
+        got += out
+    assert got == msgs and not buf
+
+
+def test_framing_counts_garbage_and_bad_messages() -> None:
+    buf = bytearray(b"junk < send 1 0 > <<> < send " + b"1" * 300 + b" >x< echo >< unterminated")
+    out, bad, garbage = extract_messages(buf, 256)
+    assert out == [b"< send 1 0 >", b"<>", b"< echo >"]
+    assert bad == 2  # "<" restarted by "<", and the over-long send
+    assert garbage == len("junk") + len("x")
+    assert bytes(buf) == b"< unterminated"
+
+
+@pytest.mark.parametrize("args", [[], ["123"], ["zz", "0"], ["800", "0"], ["123", "9"], ["123", "2", "01"],
+                                  ["123", "1", "100"], ["123", "1", "g"], ["FFFFFFFF", "0"], ["123", "-1"]])
+def test_malformed_send_commands_are_rejected(args: list[str]) -> None:
+    with pytest.raises(ValueError):
+        parse_frame_command("send", args)
+
+
+def test_worst_case_stuffed_frame_lengths() -> None:
+    # Davis et al. 2007: 135 bits for an 8-byte standard frame, 160 for an extended one.
+    assert [frame_bits(n, False) for n in (0, 1, 8)] == [55, 65, 135]
+    assert [frame_bits(n, True) for n in (0, 1, 8)] == [80, 90, 160]
+    with pytest.raises(ValueError):
+        frame_bits(9, False)
+
+
+def test_arbitration_order_lower_id_wins_and_standard_beats_extended() -> None:
+    std_low, std_high = CanFrame(0x100, False), CanFrame(0x101, False)
+    ext_same_base, ext_lower_base = CanFrame(0x100 << 18, True), CanFrame(0x0FF << 18 | 0x3FFFF, True)
+    order = sorted([ext_same_base, std_high, ext_lower_base, std_low], key=lambda f: f.arbitration_key)
+    assert order == [ext_lower_base, std_low, ext_same_base, std_high]
+
+
+# -- routing with stock python-can clients -----------------------------------------------------
+
+def test_frame_reaches_every_other_client_but_not_its_sender(hub, bus_factory, recv_frames, recv_until) -> None:
+    a, b, c = bus_factory(hub), bus_factory(hub), bus_factory(hub)
+    a.send(msg(0x123, b"\x01\x02"))
+    a.send(msg(0x1ABCDEF0, b"", ext=True))
+    for bus in (b, c):
+        got = recv_frames(bus, 2)
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == [
+            (0x123, False, b"\x01\x02"), (0x1ABCDEF0, True, b"")]
+    b.send(msg(MARKER))
+    # Delivery to a client is FIFO, so had A received its own frames they would precede the marker.
+    assert [m.arbitration_id for m in recv_until(a, MARKER)] == [MARKER]
+
+
+def test_counts_and_bus_load_for_known_traffic(hub_factory, bus_factory, recv_frames) -> None:
+    hub = hub_factory(bitrate_bps=500_000)
+    a, b, c = bus_factory(hub), bus_factory(hub), bus_factory(hub)
+    for i in range(10):
+        a.send(msg(0x200 + i, bytes(range(8))))
+    for i in range(5):
+        a.send(msg(0x1000 + i, b"", ext=True))
+    assert len(recv_frames(b, 15)) == 15 and len(recv_frames(c, 15)) == 15
+    stats = hub.stats()
+    ch = stats["channels"]["can0"]
+    assert stats["schema"] == STATS_SCHEMA
+    assert (ch["frames_in"], ch["frames_routed"], ch["frames_out"]) == (15, 15, 30)
+    assert ch["bus_bits"] == 10 * 135 + 5 * 80 == stats["totals"]["bus_bits"]
+    assert ch["bus_load"] * 500_000 * stats["uptime_s"] == pytest.approx(1750, rel=1e-3)
+    senders = [cl for cl in stats["clients"] if cl["frames_in"]]
+    assert len(senders) == 1 and senders[0]["data_bytes_in"] == 80 and senders[0]["frames_out"] == 0
+    receivers = [cl for cl in stats["clients"] if cl["frames_out"]]
+    assert [(r["frames_out"], r["data_bytes_out"]) for r in receivers] == [(15, 80), (15, 80)]
+    assert stats["totals"]["frames_in"] == 15 and stats["totals"]["frames_out"] == 30
+    assert hub.frames_routed() == hub.frames_routed("can0") == 15 and hub.frames_routed("other") == 0
+
+
+def test_channels_are_separate_buses(hub, bus_factory, recv_frames, recv_until) -> None:
+    a, b = bus_factory(hub, "can0"), bus_factory(hub, "can0")
+    c, d = bus_factory(hub, "can1"), bus_factory(hub, "can1")
+    a.send(msg(0x111, b"\xaa"))
+    assert [m.arbitration_id for m in recv_frames(b, 1)] == [0x111]
+    c.send(msg(MARKER))
+    assert [m.arbitration_id for m in recv_until(d, MARKER)] == [MARKER]
+    chans = hub.stats()["channels"]
+    assert chans["can0"]["frames_routed"] == 1 and chans["can1"]["frames_routed"] == 1
+
+
+def test_channel_allow_list_refuses_other_buses(hub_factory, bus_factory) -> None:
+    hub = hub_factory(channels=["can0"])
+    bus_factory(hub, "can0")
+    with pytest.raises(can.CanError, match="could not open bus"):
+        bus_factory(hub, "vcan9")
+
+
+def test_max_clients_refuses_extra_connections(hub_factory, bus_factory) -> None:
+    hub = hub_factory(max_clients=2)
+    bus_factory(hub), bus_factory(hub)
+    with pytest.raises(can.CanError, match="too many clients"):
+        bus_factory(hub)
+    assert hub.stats()["totals"]["clients_rejected"] == 1
+
+
+ECHO_CHILD = r"""
+import sys, can
+port, count = int(sys.argv[1]), int(sys.argv[2])
+bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+for _ in range(count):
+    m = bus.recv(timeout=20)
+    while m is not None and m.is_error_frame:
+        m = bus.recv(timeout=20)
+    if m is None:
+        sys.exit("echo child: timed out")
+    bus.send(can.Message(arbitration_id=m.arbitration_id + 1, data=m.data, is_extended_id=m.is_extended_id))
+bus.shutdown()
+"""
+
+SENDER_CHILD = r"""
+import sys, can
+port, count = int(sys.argv[1]), int(sys.argv[2])
+bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+sent = {0x1ABC0000 + 2 * i for i in range(count)}  # even ids; the echo child answers on odd ones
+for can_id in sorted(sent):
+    bus.send(can.Message(arbitration_id=can_id, data=can_id.to_bytes(4, "big"), is_extended_id=True))
+echoes = own = 0
+while echoes < count:
+    m = bus.recv(timeout=20)
+    if m is None:
+        sys.exit("sender child: timed out")
+    own += m.arbitration_id in sent
+    echoes += (m.arbitration_id - 1) in sent
+print(f"own={own} echoes={echoes}")
+bus.shutdown()
+"""
+
+
+def test_child_processes_exchange_frames_through_the_hub(hub, bus_factory, recv_frames) -> None:
+    b = bus_factory(hub)
+    echo = subprocess.Popen([sys.executable, "-c", ECHO_CHILD, str(hub.port), "80"])
+    try:
+        hub.wait_for_clients(2)
+        for i in range(50):
+            b.send(msg(0x100, i.to_bytes(2, "big")))
+        echoed = recv_frames(b, 50)
+        expected = [(0x101, i.to_bytes(2, "big")) for i in range(50)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in echoed] == expected
+        sender = subprocess.run([sys.executable, "-c", SENDER_CHILD, str(hub.port), "30"],
+                                capture_output=True, text=True, timeout=60)
+        assert sender.returncode == 0, sender.stderr
+        assert sender.stdout.split() == ["own=0", "echoes=30"]  # nothing of its own came back
+        seen = recv_frames(b, 60)
+        originals = [0x1ABC0000 + 2 * i for i in range(30)]
+        assert [m.arbitration_id for m in seen if m.arbitration_id % 2 == 0] == originals
+        assert [m.arbitration_id for m in seen if m.arbitration_id % 2 == 1] == [i + 1 for i in originals]
+        assert all(m.is_extended_id and bytes(m.data) == (m.arbitration_id & ~1).to_bytes(4, "big") for m in seen)
+        assert echo.wait(timeout=30) == 0
+    finally:
+        echo.kill()
+        echo.wait()
+
+
+# -- broken traffic ----------------------------------------------------------------------------
+
+def test_lines_split_across_tcp_segments_are_reassembled(hub, bus_factory, raw_factory, recv_frames) -> None:
+    b = bus_factory(hub)
+    raw = raw_factory(hub).handshake()
+    for piece in (b"< se", b"nd 12", b"3 2 0", b"1 ", b"f", b"e >", b"< send 1ABCD", b"EF0 0 >"):
+        raw.sock.sendall(piece)
+        time.sleep(0.01)  # separate segments (TCP_NODELAY is on)
+    got = recv_frames(b, 2)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x123, b"\x01\xfe"), (0x1ABCDEF0, b"")]
+
+
+def test_garbage_and_malformed_lines_are_counted_and_ignored(hub, bus_factory, raw_factory, recv_until) -> None:
+    a, b = bus_factory(hub), bus_factory(hub)
+    raw = raw_factory(hub).handshake()
+    bad = [b"< >", b"< send >", b"< send zz 1 00 >", b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"< send 800 0 >",
+           b"< send 123 2 01 >", b"< send 123 1 \xc3\xa9 >", b"< fdsend 123 0 1 11 >",
+           b"<<>",  # two: a "<" restarted by "<", then an empty "<>"
+           b"< send " + b"0" * 400 + b" >", b"\x00\xff\x80 noise"]
+    raw.sock.sendall(b"".join(bad) + b"< send 321 1 42 >")
+    raw.expect(b"< error unknown command >")  # the fdsend
+    got = recv_until(b, 0x321)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x321, b"\x42")]
+    a.send(msg(0x10))  # the stock clients are unaffected
+    assert [m.arbitration_id for m in recv_until(b, 0x10)] == [0x10]
+    (stats,) = [c for c in client_stats(hub) if c["bad_lines"]]
+    assert stats["bad_lines"] == 11 and stats["garbage_bytes"] == len(b"\x00\xff\x80noise")
+    assert stats["frames_in"] == 1
+
+
+def test_overlong_unterminated_line_is_discarded(hub, bus_factory, raw_factory, recv_until) -> None:
+    b = bus_factory(hub)
+    raw = raw_factory(hub).handshake()
+    raw.sock.sendall(b"< send 123 8 " + b"11 " * 2000)
+    raw.sock.sendall(b"< send 124 0 >")
+    assert [m.arbitration_id for m in recv_until(b, 0x124)] == [0x124]
+    assert hub.stats()["totals"]["bad_lines"] >= 1
+
+
+def test_silent_client_neither_blocks_others_nor_stays_forever(hub_factory, bus_factory, raw_factory,
+                                                               recv_frames) -> None:
+    hub = hub_factory(handshake_timeout_s=0.5)
+    silent = raw_factory(hub)
+    silent.expect(b"< hi >")
+    a, b = bus_factory(hub), bus_factory(hub)
+    a.send(msg(0x55, b"\x01"))
+    assert len(recv_frames(b, 1)) == 1
+    assert silent.closed_by_peer()
+    assert hub.stats()["totals"]["handshake_timeouts"] == 1
+
+
+def test_client_disconnecting_mid_frame_is_harmless(hub, bus_factory, raw_factory, recv_until) -> None:
+    a, b = bus_factory(hub), bus_factory(hub)
+    raw = raw_factory(hub).handshake()
+    raw.sock.sendall(b"< send 123 8 11 22 33")
+    raw.close()
+    a.send(msg(0x77))
+    assert [m.arbitration_id for m in recv_until(b, 0x77)] == [0x77]
+    assert hub.stats()["channels"]["can0"]["frames_in"] == 1
+
+
+def test_flooding_client_does_not_starve_the_bus(hub, bus_factory, raw_factory, recv_until, wait_until) -> None:
+    a, b = bus_factory(hub), bus_factory(hub)
+    received: list[can.Message] = []
+    reader = threading.Thread(target=lambda: received.extend(recv_until(b, MARKER, timeout_s=60.0)))
+    reader.start()
+    flooder = raw_factory(hub).handshake()
+    flooder.sock.sendall(b"garbage without brackets " * 40_000)
+    flooder.sock.sendall(b"< send 700 1 ee >" * 20_000)
+    wait_until(lambda: hub.stats()["totals"]["frames_in"] == 20_000, "the flood to be read")
+    wait_until(lambda: all(c["queue_depth"] == 0 for c in client_stats(hub)), "queues to drain")
+    a.send(msg(MARKER))
+    reader.join(timeout=60.0)
+    assert received and received[-1].arbitration_id == MARKER
+    (b_stats,) = [c for c in client_stats(hub) if c["frames_out"] and c["frames_in"] == 0]
+    flood_seen = sum(m.arbitration_id == 0x700 for m in received)
+    # A reader slower than the flood may lose frames, but every one is accounted for.
+    assert flood_seen + b_stats["queue_drops"] == 20_000 and b_stats["frames_out"] == flood_seen + 1
+    (f_stats,) = [c for c in client_stats(hub) if c["frames_in"] == 20_000]
+    assert f_stats["garbage_bytes"] == 40_000 * len("garbagewithoutbrackets")
+
+
+def test_slow_reader_loses_frames_but_does_not_stall_others(hub_factory, bus_factory, raw_factory,
+                                                            wait_until) -> None:
+    hub = hub_factory(client_queue_frames=256)
+    a, b = bus_factory(hub), bus_factory(hub)
+    slow = raw_factory(hub, rcvbuf=4096).handshake()  # never reads again
+    received: list[can.Message] = []
+
+    def read_b() -> None:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not (received and received[-1].arbitration_id == MARKER):
+            m = b.recv(timeout=1.0)
+            if m is not None:
+                received.append(m)
+
+    reader = threading.Thread(target=read_b)
+    reader.start()
+
+    def slow_drops() -> int:
+        return max(c["queue_drops"] for c in client_stats(hub))
+
+    sent = 0
+    while slow_drops() == 0 and sent < 100_000:
+        for _ in range(250):  # paced so that B keeps up: only the slow reader may fall behind
+            a.send(msg(0x300, sent.to_bytes(4, "big") + b"\x00" * 4))
+            sent += 1
+        wait_until(lambda: len(received) == sent, f"B to receive {sent} frames")
+    a.send(msg(MARKER))
+    reader.join(timeout=60.0)
+    assert slow_drops() > 0
+    got = [int.from_bytes(m.data[:4], "big") for m in received if m.arbitration_id == 0x300]
+    assert got == list(range(sent)) and received[-1].arbitration_id == MARKER
+    (b_stats,) = [c for c in client_stats(hub) if c["frames_out"] == sent + 1]
+    assert b_stats["queue_drops"] == 0
+    (slow_stats,) = [c for c in client_stats(hub) if c["queue_drops"]]
+    assert slow_stats["frames_out"] + slow_stats["queue_drops"] == sent + 1
+    slow.close()
+
+
+def test_wire_emulation_never_exceeds_the_bit_rate(hub_factory, bus_factory, recv_frames) -> None:
+    hub = hub_factory(bitrate_bps=10_000, emulate_bitrate=True, tx_queue_frames=4)
+    a, b, c = bus_factory(hub), bus_factory(hub), bus_factory(hub)
+    for i in range(25):
+        a.send(msg(0x300, bytes([i] * 8)))
+        c.send(msg(0x100, bytes([i] * 8)))
+    got: list[can.Message] = []
+    while len(got) < 50:
+        chunk = recv_frames(b, 1, timeout_s=30.0)
+        assert chunk, f"only {len(got)} of 50 frames"
+        got += chunk
+        snap = hub.stats()
+        assert snap["channels"]["can0"]["bus_bits"] <= 10_000 * snap["uptime_s"]
+    for can_id in (0x100, 0x300):
+        assert [m.data[0] for m in got if m.arbitration_id == can_id] == list(range(25))  # per-sender FIFO
+    assert hub.stats()["channels"]["can0"]["bus_bits"] == 50 * 135
+
+
+# -- lifecycle, stats and the command line -------------------------------------------------------
+
+def test_close_is_idempotent_and_stats_survive_it(hub_factory, bus_factory, recv_frames) -> None:
+    hub = hub_factory()
+    a, b = bus_factory(hub), bus_factory(hub)
+    a.send(msg(1))
+    recv_frames(b, 1)
+    hub.close()
+    hub.close()
+    assert hub.frames_routed() == 1
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection((hub.host, hub.port), timeout=5.0).close()
+
+
+def _start_hub_process(*args: str) -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen([sys.executable, "-m", "virtual_bus.hub", "--port", "0", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    ready = parse_ready_line(line)
+    if ready is None:
+        proc.kill()
+        raise AssertionError(f"no ready line, got {line!r}; stderr: {proc.communicate()[1]}")
+    return proc, ready[1]
+
+
+def test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm(tmp_path, recv_frames) -> None:
+    stats_file = tmp_path / "hub.json"
+    proc, port = _start_hub_process("--stats-file", str(stats_file), "--stats-interval", "0.1",
+                                    "--stats-json", "--faults", str(REPO / "configs/faults/realistic.yaml"))
+    try:
+        a = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+        b = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+        for i in range(200):
+            a.send(msg(0x180, i.to_bytes(2, "big")))
+        a.send(msg(MARKER))
+        got = [m for m in recv_frames(b, 201, timeout_s=5.0) if m.arbitration_id in (0x180, MARKER)]
+        live = query_stats("127.0.0.1", port)
+        assert live["fault_seed"] == 20240601 and live["channels"]["can0"]["frames_in"] == 201
+        assert live["channels"]["can0"]["frames_routed"] == len(got)  # routed == what the only receiver logged
+        deadline = time.monotonic() + 10
+        while not (stats_file.exists() and json.loads(stats_file.read_text())["totals"]["frames_in"] == 201):
+            assert time.monotonic() < deadline, "stats file not updated"
+            time.sleep(0.02)
+        a.shutdown()
+        b.shutdown()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    final = json.loads(out.strip().splitlines()[-1])
+    assert final["channels"]["can0"]["frames_routed"] == len(got)
+    assert json.loads(stats_file.read_text())["totals"]["frames_routed"] == len(got)
+
+
+def test_hub_process_rejects_a_bad_fault_script(tmp_path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("drop:\n  - probability: 1.5\n")
+    proc = subprocess.run([sys.executable, "-m", "virtual_bus.hub", "--faults", str(bad)], cwd=REPO,
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2 and READY_PREFIX not in proc.stdout
+    assert str(bad) in proc.stderr and "drop.0.probability" in proc.stderr
+
+
+def test_hub_process_reports_a_busy_port() -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "virtual_bus.hub", "--port", str(port)], cwd=REPO,
+                              capture_output=True, text=True, timeout=30, env={**os.environ})
+    assert proc.returncode == 1 and f"127.0.0.1:{port}" in proc.stderr
+
+
+def test_raw_protocol_rtr_echo_stats_and_bcm_mode(hub, raw_factory) -> None:
+    sender, receiver = raw_factory(hub).handshake(), raw_factory(hub).handshake()
+    sender.sock.sendall(b"< sendrtr 1ABCDEF0 3 >< echo >")
+    sender.expect(b"< echo >")
+    receiver.expect(b"< rtr 1ABCDEF0 ")
+    receiver.expect(b" 3 >")
+    receiver.sock.sendall(b"< bcmmode >")  # leaves raw mode: receives nothing more
+    receiver.expect(b"< ok >")
+    sender.sock.sendall(b"< send 001 0 >< stats >")
+    sender.expect(b"< stats ")
+    sender.expect(b"} >")
+    stats = hub.stats()
+    assert stats["channels"]["can0"]["frames_routed"] == 2 and stats["channels"]["can0"]["frames_out"] == 1
+    assert stats["channels"]["can0"]["bus_bits"] == frame_bits(0, True) + frame_bits(0, False)
+
+
+def test_out_of_range_hub_settings_are_config_errors() -> None:
+    with pytest.raises(ConfigError, match=r"bitrate_bps=0, client_queue_frames=0"):
+        SocketcandHub(bitrate_bps=0, client_queue_frames=0)
+    with pytest.raises(ConfigError, match="invalid channel name"):
+        SocketcandHub(channels=["can 0"])

@@ -1,0 +1,1 @@
+"""Simulated CAN bus (socketcand-protocol hub, fault injection) and virtual drives."""
