@@ -46,7 +46,10 @@ drive:
   current_limit_a: 5.5
 controller:
   kind: ssmc
-  rate_hz: 1000
+  # 500 Hz: one cycle (2 commands, SYNC, 2 feedbacks) is 535 bits worst case, so
+  # 500 Hz loads a 500 kbit/s bus to 54 % and a 1 Mbit/s bus to 27 %; 1 kHz fits
+  # only at 1 Mbit/s (54 %), see docs/protocol.md
+  rate_hz: 500
   # kappa = 60 1/s: 12x the surface's natural frequency; faster reaching only feeds
   # encoder quantization into the voltage (the geared drive rejects load itself)
   ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}

@@ -8,7 +8,7 @@
 # - body: eq. 11/17 is the whole plant in the paper — no robot mass, no tank, no
 #   rolling resistance — so the body terms are zero;
 # - voltage range: the paper states none; its figures need a few volts at most with
-#   the coaxial reading, we allow a 48 V supply and a current limit that never binds;
+#   the coaxial reading, we allow a 32 V supply (the protocol carries ±32.767 V) and a current limit that never binds;
 # - encoder: not stated; a fine 16-bit encoder (65536 counts/rev) so quantization
 #   plays no part, as in a continuous-time MATLAB run.
 robot:
@@ -31,7 +31,7 @@ motor:
 drive:
   gear_ratio: 1.0
   encoder_counts_per_rev: 65536
-  supply_voltage_v: 48.0
+  supply_voltage_v: 32.0
   current_limit_a: 200.0
 controller:
   kind: ssmc

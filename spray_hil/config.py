@@ -85,6 +85,7 @@ class DriveConfig(Frozen):
     counter_bits: int = Field(32, ge=16, le=32)
     supply_voltage_v: float = Field(24.0, gt=0, le=600)
     current_limit_a: float = Field(5.5, gt=0, le=1000)
+    command_resolution_v: float = Field(0.001, ge=0, le=1, description="voltage step the drive's command carries")
 
 
 # ---------------------------------------------------------------- controller
@@ -220,7 +221,10 @@ class Config(Frozen):
     scenario: ScenarioConfig = ScenarioConfig()
     physics: PhysicsConfig = PhysicsConfig()
     seed: int = Field(1, ge=0, le=2**32 - 1)
-    extra: dict[str, Any] = Field(default_factory=dict, description="sections owned by the HIL runtime")
+    hil: dict[str, Any] = Field(
+        default_factory=dict,
+        description="bus, drive, loop, telemetry and recording sections; validated by spray_hil.runtime.hil_config",
+    )
 
     def disturbance_for(self, scenario: ScenarioName) -> DisturbanceConfig:
         return self.scenario.disturbance.get(scenario, DisturbanceConfig())

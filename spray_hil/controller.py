@@ -133,9 +133,24 @@ class TrackingController:
         """Safe state: the committed voltages are zero from now on (the drives were told so)."""
         self._u_last = self._u_active = (0.0, 0.0)
 
-    def step(self, t_ns: int, counts: tuple[int, int]) -> ControlOutput:
+    def step(self, t_ns: int, counts: tuple[int, int] | None) -> ControlOutput:
+        """One cycle; ``counts=None`` when the feedback of this cycle was lost (coast on the model)."""
         k_wheel = self._wheel_per_motor
-        if self._started:
+        if counts is None:
+            if not self._started:
+                raise ValueError("the first cycle needs encoder counts")
+            before = (self.observers[0].estimate().angle_rad, self.observers[1].estimate().angle_rad)
+            est = (self.observers[0].coast(self._u_last[0]), self.observers[1].coast(self._u_last[1]))
+            # advance a fractional "virtual count" so the next real count is not double-counted
+            per_count = self._motor_rad_per_count
+            counts = (
+                self._counts[0] + (est[0].angle_rad - before[0]) / per_count,  # type: ignore[assignment]
+                self._counts[1] + (est[1].angle_rad - before[1]) / per_count,
+            )
+            dl = (counts[0] - self._counts[0]) * per_count * k_wheel
+            dr = (counts[1] - self._counts[1]) * per_count * k_wheel
+            self.pose = odometry_step(self.pose, dl, dr, self._r, self._b)
+        elif self._started:
             est = (self.observers[0].update(counts[0], self._u_last[0]), self.observers[1].update(counts[1], self._u_last[1]))
             dl = (counts[0] - self._counts[0]) * self._motor_rad_per_count * k_wheel
             dr = (counts[1] - self._counts[1]) * self._motor_rad_per_count * k_wheel

@@ -19,7 +19,8 @@ Definitions (also in docs/results.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +38,16 @@ class RunTrace:
     current_a: NDArray[np.float64]  # (n, 2)
     sliding_s: NDArray[np.float64]  # (n, 2)
     motor_speed_rad_s: NDArray[np.float64]  # (n, 2)
+
+
+class _HasPath(Protocol):
+    def path_distance(self, x_m: float, y_m: float) -> float: ...
+
+
+def path_errors(trace: RunTrace, trajectory: _HasPath) -> RunTrace:
+    """The trace with its path error computed from the poses (kept off the control loop)."""
+    dist = np.fromiter((trajectory.path_distance(float(x), float(y)) for x, y in trace.pose[:, :2]), float, trace.t_s.size)
+    return replace(trace, path_error_m=dist)
 
 
 def settling_index(error: NDArray[np.float64], tolerance: float) -> int | None:

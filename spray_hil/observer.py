@@ -116,6 +116,11 @@ class WheelObserver:
         self._z = [z[0] + k[0] * innovation, z[1] + k[1] * innovation, z[2] + k[2] * innovation, z[3] + k[3] * innovation]
         return self.estimate()
 
+    def coast(self, applied_v: float) -> WheelEstimate:
+        """Predict without a measurement (its feedback frame was lost)."""
+        self._z = self._propagate(self._z, applied_v)
+        return self.estimate()
+
     def get_state(self) -> tuple[float, ...]:
         return tuple(self._z)
 

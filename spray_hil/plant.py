@@ -149,7 +149,10 @@ class RobotPlant:
         """What the drive's power stage applies: supply clamp, then the current limit."""
         motor = self._motors[wheel]
         vmax = self._cfg.drive.supply_voltage_v
-        u = min(max(command_v, -vmax), vmax)
+        res = self._cfg.drive.command_resolution_v
+        # the command frame carries whole steps (1 mV); the same rounding as the codec
+        u = round(command_v / res) * res if res > 0 else command_v
+        u = min(max(u, -vmax), vmax)
         emf = motor.back_emf_v_s_per_rad * float(self.x[2 + wheel])
         headroom = motor.resistance_ohm * self._cfg.drive.current_limit_a
         return min(max(u, emf - headroom), emf + headroom)

@@ -17,7 +17,7 @@ import numpy as np
 
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import TrackingController
-from spray_hil.metrics import RunTrace, compute_metrics
+from spray_hil.metrics import RunTrace, compute_metrics, path_errors
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 
@@ -90,7 +90,7 @@ def simulate(
         r = traj.sample(t_s)
         p = plant.pose
         rec.add(
-            t_s, (p.x_m, p.y_m, p.theta_rad), (r.x_m, r.y_m, r.theta_rad), traj.path_distance(p.x_m, p.y_m),
+            t_s, (p.x_m, p.y_m, p.theta_rad), (r.x_m, r.y_m, r.theta_rad), 0.0,
             out.voltage_v, plant.currents_a(), (out.left.sliding_s, out.right.sliding_s),
             (float(plant.x[2]), float(plant.x[3])),
         )
@@ -100,5 +100,5 @@ def simulate(
             progress(k, n)
     if progress is not None:
         progress(n, n)
-    trace = rec.trace()
+    trace = path_errors(rec.trace(), traj)
     return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))

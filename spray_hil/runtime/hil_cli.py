@@ -1,0 +1,364 @@
+"""``spray-hil bus``, ``drive-sim``, ``run`` and ``demo``: the HIL side of the CLI."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from spray_hil.config import Config
+from spray_hil.errors import BusError, ConfigError, DriveFaultError, SprayHilError
+from spray_hil.runtime.hil_config import HilConfig, load_run_config
+from spray_hil.runtime.sim_cli import CONTROLLERS, SCENARIOS, metrics_table, positive_float, seed_int
+
+DEMO_DEFAULT_S = 12.0
+
+
+def _transport_overrides(hil: HilConfig, args: argparse.Namespace) -> HilConfig:
+    upd: dict[str, Any] = {}
+    for name in ("interface", "host", "port", "channel"):
+        value = getattr(args, name, None)
+        if value is not None:
+            upd[name] = value
+    loop = hil.loop
+    if getattr(args, "time_mode", None):
+        loop = loop.model_copy(update={"time_mode": args.time_mode})
+    tel = hil.telemetry
+    if getattr(args, "telemetry_port", None) is not None:
+        tel = tel.model_copy(update={"listen": (f"tcp/127.0.0.1:{args.telemetry_port}",)})
+    if getattr(args, "no_telemetry", False):
+        tel = tel.model_copy(update={"enabled": False})
+    try:
+        transport = hil.transport.model_validate({**hil.transport.model_dump(), **upd})
+    except Exception as exc:  # pydantic's ValidationError: the override is the user's input
+        raise ConfigError(f"command line: bad bus option: {exc}") from exc
+    return hil.model_copy(update={"transport": transport, "loop": loop, "telemetry": tel})
+
+
+def _add_bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--interface", choices=("socketcand", "socketcan", "virtual"), help="python-can interface")
+    p.add_argument("--host", help="socketcand host (loopback unless the config allows remote)")
+    p.add_argument("--port", type=int, help="socketcand port")
+    p.add_argument("--channel", help="CAN channel (can0, vcan0, or the hub's bus name)")
+    p.add_argument("--time-mode", choices=("realtime", "lockstep"))
+
+
+def _quiet_socketcand_logger() -> None:
+    # the stock client warns on every partial TCP read while a backlog drains
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+
+
+# ------------------------------------------------------------------- bus
+
+
+def cmd_bus(args: argparse.Namespace) -> int:
+    from virtual_bus.hub import main as hub_main
+
+    return hub_main(args.hub_args)
+
+
+# ------------------------------------------------------------- drive-sim
+
+
+def cmd_drive_sim(args: argparse.Namespace) -> int:
+    from drivers.transport import open_bus
+    from virtual_bus.drive_sim import VirtualDrives
+
+    _quiet_socketcand_logger()
+    cfg, hil = load_run_config(args.config)
+    if args.seed is not None:
+        cfg = cfg.model_copy(update={"seed": args.seed})
+    hil = _transport_overrides(hil, args)
+    faults = None
+    if args.faults:
+        from virtual_bus.faults import load_fault_script
+
+        faults = load_fault_script(args.faults)
+    bus = open_bus(hil.transport)
+    drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: drives.stop())
+    print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids}", flush=True)
+    code = 0
+    try:
+        drives.serve(args.duration)
+    except BusError as exc:
+        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        bus.shutdown()
+    if args.json:
+        print(json.dumps(drives.summary()), flush=True)
+    return code
+
+
+# ------------------------------------------------------------------- run
+
+
+def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
+    from drivers.registry import get_driver_class
+
+    cls = get_driver_class(hil.loop.driver)
+    return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame)
+
+
+def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, log_path: Path | None, out_dir: Path | None) -> dict[str, Any]:
+    """One controller run against the configured drives; returns the JSON summary."""
+    from spray_hil.runtime.loop import ControlLoop
+
+    _quiet_socketcand_logger()
+    recorder = telemetry = None
+    summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}
+    try:
+        if log_path is not None and hil.recorder.enabled:
+            from spray_hil.runtime.recorder import FlightRecorder
+
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            dbc = (Path(__file__).resolve().parent.parent / "spray_drive.dbc").read_text()
+            recorder = FlightRecorder(log_path, config_json=_config_json(cfg, hil, scenario), dbc_text=dbc, queue_size=hil.recorder.queue_size)
+        if hil.telemetry.enabled:
+            from spray_hil.runtime.telemetry import TelemetryPublisher
+
+            telemetry = TelemetryPublisher(hil.telemetry, cfg.robot.name, cfg.controller.rate_hz)
+            telemetry.set_config(_config_json(cfg, hil, scenario))
+        tap = recorder.log_frame if recorder is not None else None
+        with _open_drives(cfg, hil, tap) as drives:
+            loop = ControlLoop(cfg, hil, scenario, drives, duration_s=duration, telemetry=telemetry, recorder=recorder)  # type: ignore[arg-type]
+            try:
+                result = loop.run()
+                summary.update(result.metrics)
+                summary["timing"] = result.timing
+                summary["stopped_by"] = result.stopped_by_signal
+                summary["fault"] = ""
+                trace = result.trace
+            except DriveFaultError as exc:
+                summary["fault"] = str(exc)
+                trace = None
+            summary["drive_health"] = _health_json(drives.health())
+        if out_dir is not None and trace is not None and trace.t_s.size > 1:
+            from spray_hil.runtime.figures import plot_run
+
+            summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir)]
+    finally:
+        if telemetry is not None:
+            summary["telemetry"] = telemetry.stats().__dict__ if hasattr(telemetry.stats(), "__dict__") else {}
+            telemetry.close()
+        if recorder is not None:
+            recorder.close()
+            summary["log"] = str(log_path)
+            summary["recorder_failed"] = recorder.failed_reason
+    return summary
+
+
+def _config_json(cfg: Config, hil: HilConfig, scenario: str) -> dict[str, Any]:
+    return {"scenario": scenario, "config": cfg.model_dump(mode="json"), "hil": hil.model_dump(mode="json")}
+
+
+def _health_json(health: Any) -> dict[str, Any]:
+    return {
+        "link_up": health.link_up,
+        "timeouts": health.timeouts,
+        "cycles": health.cycles,
+        "link_error": health.link_error,
+        "rejected": dict(health.rejected),
+        "nodes": [{"node": n.node_id, "state": None if n.state is None else n.state.name, "faults": int(n.faults)} for n in health.nodes],
+    }
+
+
+def _stamp() -> str:
+    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg, hil = load_run_config(args.config)
+    cfg = cfg.with_controller(args.controller)
+    if args.seed is not None:
+        cfg = cfg.model_copy(update={"seed": args.seed})
+    hil = _transport_overrides(hil, args)
+    log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
+    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None)
+    if args.json:
+        print(json.dumps(summary, default=str), flush=True)
+    else:
+        _print_summary(summary, cfg)
+    if summary["fault"]:
+        print(f"spray-hil run: safety stop: {summary['fault']}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run") -> None:
+    console = Console()
+    if "rms_position_error_m" in summary:
+        console.print(metrics_table([summary], f"{title}: {summary['scenario']} — {cfg.robot.name} (pose from odometry)"))
+    t = summary.get("timing")
+    if t:
+        table = Table(title="loop timing")
+        for col in ("mode", "rate [Hz]", "achieved [Hz]", "overruns", "jitter p50/p99/max [µs]", "cmd→feedback p50/p99 [µs]", "CPU/cycle [µs]"):
+            table.add_column(col, justify="right")
+        j, lat = t["jitter_us"], t["latency_us"]
+        table.add_row(
+            t["time_mode"], f"{t['rate_hz']:g}", f"{t['achieved_rate_hz']:.1f}", str(t["overruns"]),
+            f"{j['p50']:.0f} / {j['p99']:.0f} / {j['max']:.0f}", f"{lat['p50']:.0f} / {lat['p99']:.0f}", f"{t['cpu_us_per_cycle']:.0f}",
+        )
+        console.print(table)
+    for key in ("fault", "log"):
+        if summary.get(key):
+            console.print(f"{key}: {summary[key]}")
+    if summary.get("figures"):
+        console.print("figures: " + ", ".join(summary["figures"]))
+
+
+# ------------------------------------------------------------------ demo
+
+
+class _Proc:
+    """A child process whose first stdout line announces readiness."""
+
+    def __init__(self, argv: list[str], ready_prefix: str, timeout_s: float = 20.0) -> None:
+        self.argv = argv
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while True:
+            line = self.proc.stdout.readline()
+            if line.startswith(ready_prefix):
+                self.ready_line = line.strip()
+                return
+            if not line and self.proc.poll() is not None or time.monotonic() > deadline:
+                err = self.proc.stderr.read() if self.proc.stderr else ""
+                self.stop()
+                raise BusError(f"{' '.join(argv[:4])}…: did not start: {err.strip()[-500:]}")
+
+    def stop(self) -> tuple[str, str]:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            out, err = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+        return out, err
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Hub, virtual drives and controller as three processes on loopback, then the summary."""
+    from virtual_bus.hub import parse_ready_line
+
+    cfg, hil = load_run_config(args.config)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    common = ["--config", args.config] if args.config else []
+    hub_argv = [py, "-m", "virtual_bus.hub", "--port", "0", "--stats-json"]
+    if args.faults:
+        hub_argv += ["--faults", args.faults]
+    hub = _Proc(hub_argv, "socketcand-hub ready")
+    parsed = parse_ready_line(hub.ready_line)
+    assert parsed is not None
+    _, port = parsed
+    bus_args = ["--interface", "socketcand", "--host", "127.0.0.1", "--port", str(port), "--channel", "can0", "--time-mode", args.time_mode]
+    drive_argv = [py, "-m", "spray_hil.cli", "drive-sim", "--scenario", args.scenario, "--json", *common, *bus_args]
+    if args.faults:
+        drive_argv += ["--faults", args.faults]
+    console = Console(stderr=True)
+    drives = None
+    try:
+        drives = _Proc(drive_argv, "drive-sim ready")
+        log = out_dir / "demo.mcap"
+        run_argv = [py, "-m", "spray_hil.cli", "run", "--scenario", args.scenario, "--controller", args.controller,
+                    "--duration", str(args.duration), "--json", "--log", str(log), "--out", str(out_dir), *common, *bus_args]
+        if args.telemetry_port is not None:
+            run_argv += ["--telemetry-port", str(args.telemetry_port)]
+        if not args.json:
+            console.print(f"[bold]spray-hil demo[/]: hub on 127.0.0.1:{port}, virtual drives, controller "
+                          f"({args.controller}, {args.scenario}, {args.duration:g} s, {args.time_mode}); "
+                          f"watch live with: spray-hil telemetry --robot {cfg.robot.name}")
+        run = subprocess.run(run_argv, capture_output=True, text=True, timeout=args.duration * 20 + 60)
+    finally:
+        drive_out = drives.stop()[0] if drives is not None else ""
+        hub_out = hub.stop()[0]
+    try:
+        summary = json.loads(run.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError) as exc:
+        raise SprayHilError(f"demo: the controller process printed no summary (exit {run.returncode}): {run.stderr.strip()[-800:]}") from exc
+    summary["bus"] = _last_json(hub_out)
+    summary["drives"] = _last_json(drive_out)
+    summary["processes"] = {"controller_exit": run.returncode}
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        _print_summary(summary, cfg, "HIL demo")
+        bus = summary.get("bus") or {}
+        ch = (bus.get("channels") or {}).get("can0", {})
+        if ch:
+            Console().print(f"bus: {ch.get('frames_routed', 0)} frames routed, load {100 * ch.get('bus_load', 0):.1f} % of {bus.get('bitrate_bps', 0) / 1e6:g} Mbit/s")
+    return 3 if summary.get("fault") else 0
+
+
+def _last_json(text: str) -> dict[str, Any]:
+    for line in reversed(text.strip().splitlines()):
+        try:
+            value = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(value, dict):
+            return value
+    return {}
+
+
+# -------------------------------------------------------------- register
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bus", help="the socketcand-protocol CAN hub on 127.0.0.1 (see --help of the hub)", add_help=False)
+    p.add_argument("hub_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_bus)
+
+    p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--scenario", choices=SCENARIOS, default="straight", help="sets the robot's initial pose and disturbances")
+    p.add_argument("--seed", type=seed_int)
+    p.add_argument("--duration", type=positive_float, metavar="S", help="serve this long (default: until SIGTERM)")
+    p.add_argument("--faults", metavar="FILE", help="fault script (drive-level faults: silence, encoder glitches)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_drive_sim)
+
+    p = sub.add_parser("run", help="the real-time controller against the configured drives")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--scenario", choices=SCENARIOS, default="straight")
+    p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
+    p.add_argument("--seed", type=seed_int)
+    p.add_argument("--duration", type=positive_float, metavar="S")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--log", metavar="FILE", help="MCAP flight record (default out/run/<robot>-<time>.mcap)")
+    p.add_argument("--no-log", action="store_true")
+    p.add_argument("--out", metavar="DIR", help="write figures here")
+    p.add_argument("--telemetry-port", type=int, metavar="PORT", help="Zenoh listen port on 127.0.0.1")
+    p.add_argument("--no-telemetry", action="store_true")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="hub + virtual drives + controller on loopback, then a summary")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--scenario", choices=SCENARIOS, default="straight")
+    p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
+    p.add_argument("--duration", type=positive_float, default=DEMO_DEFAULT_S, metavar="S")
+    p.add_argument("--time-mode", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--faults", metavar="FILE", help="run the demo under a fault script")
+    p.add_argument("--telemetry-port", type=int, metavar="PORT")
+    p.add_argument("--out", default="out/demo", metavar="DIR")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)

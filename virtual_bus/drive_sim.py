@@ -1,0 +1,208 @@
+"""The virtual drive endpoint: two emulated 70 W / 33:1 servo drives on a CAN bus.
+
+Each drive runs the same firmware logic a real one would
+(:class:`spray_hil.drive_logic.DriveNode`: state machine, alive/CRC checks,
+command watchdog, heartbeats) in front of the ONE physics implementation that
+the offline simulator uses (:class:`spray_hil.plant.RobotPlant`: motors,
+gearboxes, body, tank, soil and the paper's disturbances).
+
+Time modes
+----------
+lockstep  physics advances exactly one control period per SYNC: SYNC(k) first
+          integrates [t_(k−1), t_k) with the voltages latched at SYNC(k−1), then
+          samples the encoders and latches the newest valid commands. The run
+          is then identical to the offline simulator whatever the machine's load.
+realtime  physics follows the wall clock in steps of one control period; SYNC
+          samples the encoders of the last completed step.
+
+The firmware's watchdog and heartbeats always use the wall clock (a dead
+controller stops sending SYNCs too, and the drives must still fall to 0 V). In
+lockstep the plant is frozen between SYNCs, so a late command moves nothing:
+the watchdog timeout is stretched to ``lockstep_watchdog_ns`` there, so that a
+loaded machine cannot turn a reproducible run into a watchdog trip.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from drivers.transport import frame_to_message, link_dead_reason, message_to_frame
+from spray_hil.config import Config, ScenarioName
+from spray_hil.drive_logic import DriveLogicConfig, DriveNode
+from spray_hil.errors import BusError, FrameError
+from spray_hil.frames import CanFrame
+from spray_hil.plant import RobotPlant
+from spray_hil.protocol import (
+    FaultFlags,
+    ProtocolConfig,
+    Sync,
+    encode_feedback,
+    encode_heartbeat,
+)
+from spray_hil.trajectories import make_trajectory
+from virtual_bus.faults import FaultScript
+
+_RECV_SLICE_S = 0.005
+
+
+@dataclass
+class DriveSimStats:
+    frames_rx: int = 0
+    frames_tx: int = 0
+    syncs: int = 0
+    physics_steps: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    faults: list[str] = field(default_factory=list)
+
+
+class VirtualDrives:
+    """Both drives on one python-can bus; call :meth:`serve` (blocking) or :meth:`step_frame`."""
+
+    def __init__(
+        self, bus: can.BusABC, cfg: Config, scenario: ScenarioName, protocol: ProtocolConfig,
+        logic: DriveLogicConfig, time_mode: str = "lockstep", clock_ns: "callable[[], int]" = time.monotonic_ns,  # type: ignore[valid-type]
+        lockstep_watchdog_ns: int = 2_000_000_000, faults: "FaultScript | None" = None,
+    ) -> None:
+        if time_mode == "lockstep" and logic.watchdog_timeout_ns < lockstep_watchdog_ns:
+            logic = logic.model_copy(update={"watchdog_timeout_ns": lockstep_watchdog_ns})
+        self._bus = bus
+        self._cfg = cfg
+        self._protocol = protocol
+        self._time_mode = time_mode
+        self._clock = clock_ns
+        traj = make_trajectory(scenario, cfg.scenario)
+        self.period_ns = cfg.controller.period_ns
+        self.plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, self.period_ns * 1e-9)
+        self.nodes = (DriveNode(protocol.left_node_id, protocol, logic), DriveNode(protocol.right_node_id, protocol, logic))
+        self.stats = DriveSimStats()
+        self._first_sync = True
+        self._t0_ns: int | None = None
+        self._stop = threading.Event()
+        self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
+        # drive-level faults of the fault script; their times count from the first frame
+        self._faults = faults
+        self._start_ns: int | None = None
+        self._glitches = [list(faults.encoder_glitches_for(n.node_id)) if faults else [] for n in self.nodes]
+        self._glitch_offset = [0, 0]
+
+    # ----------------------------------------------------------------- time
+
+    def _voltages(self) -> tuple[float, float]:
+        return self.nodes[0].output_voltage_v, self.nodes[1].output_voltage_v
+
+    def _advance_realtime(self, now_ns: int) -> None:
+        if self._t0_ns is None:
+            self._t0_ns = now_ns
+        due = (now_ns - self._t0_ns) // self.period_ns
+        while self.stats.physics_steps < due:
+            self.plant.step(*self._voltages())
+            self.stats.physics_steps += 1
+
+    # ------------------------------------------------------------------- io
+
+    def _silent(self, i: int, now_ns: int) -> bool:
+        if self._faults is None or self._start_ns is None:
+            return False
+        return self._faults.is_drive_silent(self.nodes[i].node_id, now_ns - self._start_ns)
+
+    def _apply_glitches(self, now_ns: int) -> None:
+        if self._start_ns is None:
+            return
+        for i, pending in enumerate(self._glitches):
+            while pending and pending[0].at_ns <= now_ns - self._start_ns:
+                self._glitch_offset[i] += pending.pop(0).jump_counts
+
+    def _send(self, frame: CanFrame) -> None:
+        try:
+            self._bus.send(frame_to_message(frame))
+        except can.CanError as exc:
+            raise BusError(f"virtual drives: send failed: {exc}") from exc
+        self.stats.frames_tx += 1
+
+    def _on_sync(self, msg: Sync, now_ns: int) -> None:
+        self.stats.syncs += 1
+        if self._time_mode == "lockstep":
+            if not self._first_sync:
+                self.plant.step(*self._voltages())
+                self.stats.physics_steps += 1
+        else:
+            self._advance_realtime(now_ns)
+        self._first_sync = False
+        counts = self.plant.encoder_counts()
+        currents = self.plant.currents_a()
+        self._apply_glitches(now_ns)
+        for i, node in enumerate(self.nodes):
+            node.on_sync(msg.counter, now_ns)
+            if self._silent(i, now_ns):
+                continue
+            fb = node.feedback(msg.counter, counts[i] + self._glitch_offset[i], currents[i])
+            self._send(encode_feedback(fb, self._protocol, now_ns))
+
+    def step_frame(self, frame: CanFrame, now_ns: int) -> None:
+        """Feed one received frame to both drives (SYNC: physics, feedback)."""
+        if self._start_ns is None:
+            self._start_ns = now_ns
+        self.stats.frames_rx += 1
+        sync: Sync | None = None
+        for node in self.nodes:
+            msg = node.on_frame(frame, now_ns)
+            if isinstance(msg, Sync):
+                sync = msg
+        if sync is not None:
+            self._on_sync(sync, now_ns)
+
+    def housekeeping(self, now_ns: int) -> None:
+        """Watchdogs, heartbeats, real-time physics."""
+        for i, node in enumerate(self.nodes):
+            node.tick(now_ns)
+            if node.faults != self._last_fault[i]:
+                self._last_fault[i] = node.faults
+                self.stats.faults.append(f"node {node.node_id}: {node.state.name} {node.faults!r}")
+            if node.heartbeat_due(now_ns) and not self._silent(i, now_ns):
+                self._send(encode_heartbeat(node.heartbeat(now_ns), self._protocol, now_ns))
+        if self._time_mode == "realtime" and self._t0_ns is not None:
+            self._advance_realtime(now_ns)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def serve(self, duration_s: float | None = None) -> None:
+        """Receive and answer until :meth:`stop`, the duration ends, or the bus dies."""
+        end = None if duration_s is None else self._clock() + int(duration_s * 1e9)
+        while not self._stop.is_set():
+            now = self._clock()
+            if end is not None and now >= end:
+                return
+            try:
+                msg = self._bus.recv(timeout=_RECV_SLICE_S)
+            except can.CanError as exc:
+                raise BusError(f"virtual drives: receive failed: {exc}") from exc
+            now = self._clock()
+            if msg is None:
+                dead = link_dead_reason(self._bus)
+                if dead is not None:
+                    raise BusError(f"virtual drives: bus link lost: {dead}")
+            else:
+                try:
+                    frame = message_to_frame(msg, now)
+                except FrameError:
+                    self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
+                    continue
+                self.step_frame(frame, now)
+            self.housekeeping(now)
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "frames_rx": self.stats.frames_rx,
+            "frames_tx": self.stats.frames_tx,
+            "syncs": self.stats.syncs,
+            "physics_steps": self.stats.physics_steps,
+            "rejected": {str(k): v for n in self.nodes for k, v in n.rejected.items()},
+            "states": [n.state.name for n in self.nodes],
+            "faults": self.stats.faults,
+            "output_voltage_v": list(self._voltages()),
+        }
