@@ -12,8 +12,12 @@ lockstep  physics advances exactly one control period per SYNC: SYNC(k) first
           integrates [t_(k−1), t_k) with the voltages latched at SYNC(k−1), then
           samples the encoders and latches the newest valid commands. The run
           is then identical to the offline simulator whatever the machine's load.
-realtime  physics follows the wall clock in steps of one control period; SYNC
-          samples the encoders of the last completed step.
+realtime  physics follows the wall clock in steps of one control period, timed
+          by the SYNCs as a real drive's sampling is: SYNC(k) advances the
+          plant by the whole periods since the previous SYNC (at least one;
+          two after a lost SYNC) and samples it; a controller that falls silent
+          no longer times anything, so from 1.5 periods after the last SYNC the
+          plant free-runs on the wall clock with the voltages it has.
 
 The firmware's watchdog and heartbeats always use the wall clock (a dead
 controller stops sending SYNCs too, and the drives must still fall to 0 V). In
@@ -80,7 +84,8 @@ class VirtualDrives:
         self.nodes = (DriveNode(protocol.left_node_id, protocol, logic), DriveNode(protocol.right_node_id, protocol, logic))
         self.stats = DriveSimStats()
         self._first_sync = True
-        self._t0_ns: int | None = None
+        self._t0_ns: int | None = None  # realtime: when the last SYNC came
+        self._free_steps = 0  # realtime: periods free-run since then
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         # drive-level faults of the fault script; their times count from the first frame
@@ -94,13 +99,24 @@ class VirtualDrives:
     def _voltages(self) -> tuple[float, float]:
         return self.nodes[0].output_voltage_v, self.nodes[1].output_voltage_v
 
-    def _advance_realtime(self, now_ns: int) -> None:
-        if self._t0_ns is None:
+    def _physics_step(self) -> None:
+        self.plant.step(*self._voltages())
+        self.stats.physics_steps += 1
+
+    def _advance_on_sync(self, now_ns: int) -> None:
+        if self._t0_ns is None:  # the first SYNC is t_0
             self._t0_ns = now_ns
-        due = (now_ns - self._t0_ns) // self.period_ns
-        while self.stats.physics_steps < due:
-            self.plant.step(*self._voltages())
-            self.stats.physics_steps += 1
+            return
+        periods = max(1, round((now_ns - self._t0_ns) / self.period_ns))
+        for _ in range(periods - self._free_steps):
+            self._physics_step()
+        self._t0_ns, self._free_steps = now_ns, 0
+
+    def _free_run(self, now_ns: int) -> None:
+        assert self._t0_ns is not None
+        while now_ns - self._t0_ns > (self._free_steps + 1.5) * self.period_ns:
+            self._physics_step()
+            self._free_steps += 1
 
     # ------------------------------------------------------------------- io
 
@@ -127,10 +143,9 @@ class VirtualDrives:
         self.stats.syncs += 1
         if self._time_mode == "lockstep":
             if not self._first_sync:
-                self.plant.step(*self._voltages())
-                self.stats.physics_steps += 1
+                self._physics_step()
         else:
-            self._advance_realtime(now_ns)
+            self._advance_on_sync(now_ns)
         self._first_sync = False
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
@@ -165,7 +180,7 @@ class VirtualDrives:
             if node.heartbeat_due(now_ns) and not self._silent(i, now_ns):
                 self._send(encode_heartbeat(node.heartbeat(now_ns), self._protocol, now_ns))
         if self._time_mode == "realtime" and self._t0_ns is not None:
-            self._advance_realtime(now_ns)
+            self._free_run(now_ns)
 
     def stop(self) -> None:
         self._stop.set()

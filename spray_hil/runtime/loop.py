@@ -164,6 +164,22 @@ class ControlLoop:
                 self._k = k
                 deadline = t0 + k * self.period_ns
                 if not self.lockstep:
+                    behind = (time.monotonic_ns() - deadline) // self.period_ns
+                    if behind >= 1 and k > 0:
+                        # the process was stalled: the drives' physics ran on without us. Coast the
+                        # controller through the lost periods (no bus I/O) and resume on the clock.
+                        if behind >= self.hil.loop.max_missed_feedback:
+                            fault = self._fault(time.monotonic_ns(), "overrun", f"control loop stalled for {behind} periods")
+                            break
+                        for _ in range(int(behind)):
+                            coasted = self.controller.step(k * self.period_ns, None)
+                            k += 1
+                        command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
+                        overruns += int(behind)
+                        if k >= n:
+                            break
+                        self._k = k
+                        deadline = t0 + k * self.period_ns
                     self._sleep_until(deadline)
                 start = time.monotonic_ns()
                 try:
@@ -198,8 +214,6 @@ class ControlLoop:
                 jitter[k] = start - deadline if not self.lockstep else 0
                 latency[k] = fb.received_ns - fb.sync_sent_ns if not coast else -1
                 compute[k] = done - fb.received_ns
-                if not self.lockstep and done > deadline + self.period_ns:
-                    overruns += 1
                 ref = self.trajectory.sample(t_ns * 1e-9)
                 p = out.pose
                 rec.add(t_ns * 1e-9, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), 0.0,
