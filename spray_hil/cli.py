@@ -41,10 +41,28 @@ def build_parser() -> argparse.ArgumentParser:
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)
+        elif hasattr(module, "main"):
+            # a module with its own argparse: hand it the rest of the command line
+            name_ = name.rsplit(".", 1)[1].removesuffix("_cli")
+            doc = (module.__doc__ or "").strip().splitlines()[0] if module.__doc__ else ""
+            p = sub.add_parser(name_, help=doc, add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+            p.set_defaults(func=lambda a, m=module: m.main(a.rest))
     return parser
 
 
+# commands with their own argparse: everything after the name is theirs
+_PASSTHROUGH = {"telemetry": "spray_hil.runtime.telemetry_cli", "bus": "virtual_bus.hub"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _PASSTHROUGH:
+        module = importlib.import_module(_PASSTHROUGH[argv[0]])
+        try:
+            return int(module.main(argv[1:]) or 0)
+        except KeyboardInterrupt:
+            return 130
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -46,7 +47,16 @@ def _transport_overrides(hil: HilConfig, args: argparse.Namespace) -> HilConfig:
     return hil.model_copy(update={"transport": transport, "loop": loop, "telemetry": tel})
 
 
+def _with_rate(cfg: Config, args: argparse.Namespace) -> Config:
+    if getattr(args, "rate", None) is None:
+        return cfg
+    from spray_hil.config import with_overrides
+
+    return with_overrides(cfg, {"controller": {"rate_hz": args.rate}}, "--rate")
+
+
 def _add_bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rate", type=positive_float, metavar="HZ", help="control rate (overrides the config)")
     p.add_argument("--interface", choices=("socketcand", "socketcan", "virtual"), help="python-can interface")
     p.add_argument("--host", help="socketcand host (loopback unless the config allows remote)")
     p.add_argument("--port", type=int, help="socketcand port")
@@ -62,12 +72,6 @@ def _quiet_socketcand_logger() -> None:
 # ------------------------------------------------------------------- bus
 
 
-def cmd_bus(args: argparse.Namespace) -> int:
-    from virtual_bus.hub import main as hub_main
-
-    return hub_main(args.hub_args)
-
-
 # ------------------------------------------------------------- drive-sim
 
 
@@ -77,6 +81,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
 
     _quiet_socketcand_logger()
     cfg, hil = load_run_config(args.config)
+    cfg = _with_rate(cfg, args)
     if args.seed is not None:
         cfg = cfg.model_copy(update={"seed": args.seed})
     hil = _transport_overrides(hil, args)
@@ -152,7 +157,8 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir)]
     finally:
         if telemetry is not None:
-            summary["telemetry"] = telemetry.stats().__dict__ if hasattr(telemetry.stats(), "__dict__") else {}
+            stats = telemetry.stats()
+            summary["telemetry"] = dataclasses.asdict(stats) if dataclasses.is_dataclass(stats) else dict(stats)
             telemetry.close()
         if recorder is not None:
             recorder.close()
@@ -182,7 +188,7 @@ def _stamp() -> str:
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg, hil = load_run_config(args.config)
-    cfg = cfg.with_controller(args.controller)
+    cfg = _with_rate(cfg.with_controller(args.controller), args)
     if args.seed is not None:
         cfg = cfg.model_copy(update={"seed": args.seed})
     hil = _transport_overrides(hil, args)
@@ -322,9 +328,8 @@ def _last_json(text: str) -> dict[str, Any]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("bus", help="the socketcand-protocol CAN hub on 127.0.0.1 (see --help of the hub)", add_help=False)
-    p.add_argument("hub_args", nargs=argparse.REMAINDER)
-    p.set_defaults(func=cmd_bus)
+    # `spray-hil bus ARGS` is handed to virtual_bus.hub.main before parsing (spray_hil.cli)
+    sub.add_parser("bus", help="the socketcand-protocol CAN hub on 127.0.0.1 (spray-hil bus --help)", add_help=False)
 
     p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
     p.add_argument("--config", metavar="FILE")

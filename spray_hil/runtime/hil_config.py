@@ -27,7 +27,8 @@ class LoopConfig(Frozen):
     driver: str = Field("can", description="drive family, from the spray_hil.drivers registry")
     feedback_timeout_fraction: float = Field(0.8, gt=0, le=10, description="wait for feedback this share of a period")
     lockstep_feedback_timeout_s: float = Field(2.0, gt=0, le=60, description="lockstep: how long a SYNC may take")
-    max_missed_feedback: int = Field(3, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
+    max_missed_feedback: int = Field(10, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
+    max_stall_s: float = Field(0.025, gt=0, le=10, description="a loop stalled longer → safe stop (drive watchdog: 50 ms)")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)
     spin_us: int = Field(300, ge=0, le=5000, description="busy-wait this long before each deadline")
 

@@ -85,6 +85,8 @@ class ControlLoop:
         self._stop = threading.Event()
         self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
+        self._health_every = max(1, round(10_000_000 / self.period_ns))
+        self._k = 0
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
@@ -112,7 +114,8 @@ class ControlLoop:
         for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
             if state == DriveState.FAULT:
                 return f"{side} drive reports FAULT (flags 0x{flags:02X})"
-        if not self.lockstep:
+        # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
+        if not self.lockstep and self._k % self._health_every == 0:
             for side, node in zip(("left", "right"), self.drives.health().nodes):
                 if node.last_heartbeat is not None and not node.heartbeat_alive:
                     return f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago)"
@@ -168,8 +171,11 @@ class ControlLoop:
                     if behind >= 1 and k > 0:
                         # the process was stalled: the drives' physics ran on without us. Coast the
                         # controller through the lost periods (no bus I/O) and resume on the clock.
-                        if behind >= self.hil.loop.max_missed_feedback:
-                            fault = self._fault(time.monotonic_ns(), "overrun", f"control loop stalled for {behind} periods")
+                        if behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
+                            fault = self._fault(
+                                time.monotonic_ns(), "overrun",
+                                f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
+                            )
                             break
                         for _ in range(int(behind)):
                             coasted = self.controller.step(k * self.period_ns, None)

@@ -53,7 +53,7 @@ def _relaxed(tmp_path: Path) -> Path:
     # a shared CI machine may stall a process for tens of ms: give the realtime test room
     return write_config(tmp_path, "asr", hil={
         "drive_logic": {"watchdog_timeout_ns": 300_000_000},
-        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50},
+        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
     })
 
 
@@ -101,7 +101,7 @@ def _heartbeats(port: int, seconds: float) -> list[tuple[float, Heartbeat]]:
 def test_killed_controller_leaves_drives_at_zero_with_a_latched_fault(hub: int, tmp_path: Path) -> None:
     cfg_path = write_config(tmp_path, "asr", hil={
         "drive_logic": {"watchdog_timeout_ns": 100_000_000},
-        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50},
+        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
     })
     drives = start_drives(hub, "realtime", cfg_path)
     ctrl = subprocess.Popen(
