@@ -36,9 +36,9 @@ drive:
 controller:
   kind: ssmc
   rate_hz: 1000
-  # kappa = 400 1/s: the bare motor is so light that a 0.1 V residual moves it
+  # kappa = 1000 1/s: the bare motor is so light that a 0.1 V residual moves it
   # centimetres at 1 Hz; fast reaching keeps s near zero (see docs/results.md)
-  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 400.0}
+  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 1000.0}
   guidance: {lookahead_m: 0.15}
 scenario:
   duration_s: 10.0
