@@ -24,12 +24,22 @@ controller stops sending SYNCs too, and the drives must still fall to 0 V). In
 lockstep the plant is frozen between SYNCs, so a late command moves nothing:
 the watchdog timeout is stretched to ``lockstep_watchdog_ns`` there, so that a
 loaded machine cannot turn a reproducible run into a watchdog trip.
+
+Safety record: for each node the summary keeps when its watchdog was last fed
+(a valid command while ENABLED, or the ENABLE itself), when it faulted and how
+long after that feed, every state transition, and its rejections by reason, so
+a test can check "0 V within 1.5 × the watchdog timeout" on the drive's own
+clock. :meth:`VirtualDrives.serve_reconnecting` keeps the firmware and the
+physics running while the bus is gone (as a real drive behind a dead gateway:
+the watchdog trips, the plant coasts) and re-attaches when it comes back.
 """
 
 from __future__ import annotations
 
+import copy
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -41,9 +51,12 @@ from spray_hil.errors import BusError, FrameError
 from spray_hil.frames import CanFrame
 from spray_hil.plant import RobotPlant
 from spray_hil.protocol import (
+    DriveState,
     FaultFlags,
+    NmtCommand,
     ProtocolConfig,
     Sync,
+    VoltageCommand,
     encode_feedback,
     encode_heartbeat,
 )
@@ -51,6 +64,7 @@ from spray_hil.trajectories import make_trajectory
 from virtual_bus.faults import FaultScript
 
 _RECV_SLICE_S = 0.005
+_RECONNECT_INTERVAL_S = 0.1
 
 
 @dataclass
@@ -61,6 +75,19 @@ class DriveSimStats:
     physics_steps: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     faults: list[str] = field(default_factory=list)
+    tx_offline: int = 0  # frames the firmware produced while the bus was gone
+    disconnects: int = 0
+    reconnects: int = 0
+
+
+@dataclass
+class NodeRecord:
+    """Safety bookkeeping of one node, on the endpoint's clock (ns)."""
+
+    watchdog_fed_ns: int | None = None  # last valid command while ENABLED, or the ENABLE
+    fault_ns: int | None = None  # when the current fault latched
+    fault_after_feed_ns: int | None = None  # fault_ns − watchdog_fed_ns
+    events: list[dict[str, object]] = field(default_factory=list)
 
 
 class VirtualDrives:
@@ -73,7 +100,8 @@ class VirtualDrives:
     ) -> None:
         if time_mode == "lockstep" and logic.watchdog_timeout_ns < lockstep_watchdog_ns:
             logic = logic.model_copy(update={"watchdog_timeout_ns": lockstep_watchdog_ns})
-        self._bus = bus
+        self._bus: can.BusABC | None = bus
+        self.logic = logic
         self._cfg = cfg
         self._protocol = protocol
         self._time_mode = time_mode
@@ -81,6 +109,8 @@ class VirtualDrives:
         traj = make_trajectory(scenario, cfg.scenario)
         self.period_ns = cfg.controller.period_ns
         self.plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, self.period_ns * 1e-9)
+        # the plant's first step may JIT-compile (hundreds of ms): a drive is ready before it talks
+        copy.deepcopy(self.plant).step(0.0, 0.0)
         self.nodes = (DriveNode(protocol.left_node_id, protocol, logic), DriveNode(protocol.right_node_id, protocol, logic))
         self.stats = DriveSimStats()
         self._first_sync = True
@@ -88,6 +118,8 @@ class VirtualDrives:
         self._free_steps = 0  # realtime: periods free-run since then
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
+        self._last_state = [n.state for n in self.nodes]
+        self.records = (NodeRecord(), NodeRecord())
         # drive-level faults of the fault script; their times count from the first frame
         self._faults = faults
         self._start_ns: int | None = None
@@ -133,11 +165,33 @@ class VirtualDrives:
                 self._glitch_offset[i] += pending.pop(0).jump_counts
 
     def _send(self, frame: CanFrame) -> None:
+        if self._bus is None:
+            self.stats.tx_offline += 1
+            return
         try:
             self._bus.send(frame_to_message(frame))
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:
             raise BusError(f"virtual drives: send failed: {exc}") from exc
         self.stats.frames_tx += 1
+
+    def _note(self, i: int, msg: object, now_ns: int) -> None:
+        """Book the node's watchdog feeds and state transitions after an input."""
+        node, rec = self.nodes[i], self.records[i]
+        state = node.state
+        if state is DriveState.ENABLED and (
+            isinstance(msg, VoltageCommand) or (isinstance(msg, NmtCommand) and self._last_state[i] is not state)
+        ):
+            rec.watchdog_fed_ns = now_ns
+        if state is not self._last_state[i] or node.faults != self._last_fault[i]:
+            if state is DriveState.FAULT and self._last_state[i] is not DriveState.FAULT:
+                rec.fault_ns = now_ns
+                fed = rec.watchdog_fed_ns
+                rec.fault_after_feed_ns = None if fed is None else now_ns - fed
+            rec.events.append({"t_ns": now_ns, "state": state.name, "faults": _flag_names(node.faults)})
+            self._last_state[i] = state
+        if node.faults != self._last_fault[i]:
+            self._last_fault[i] = node.faults
+            self.stats.faults.append(f"node {node.node_id}: {node.state.name} {node.faults!r}")
 
     def _on_sync(self, msg: Sync, now_ns: int) -> None:
         self.stats.syncs += 1
@@ -163,8 +217,9 @@ class VirtualDrives:
             self._start_ns = now_ns
         self.stats.frames_rx += 1
         sync: Sync | None = None
-        for node in self.nodes:
+        for i, node in enumerate(self.nodes):
             msg = node.on_frame(frame, now_ns)
+            self._note(i, msg, now_ns)
             if isinstance(msg, Sync):
                 sync = msg
         if sync is not None:
@@ -174,9 +229,7 @@ class VirtualDrives:
         """Watchdogs, heartbeats, real-time physics."""
         for i, node in enumerate(self.nodes):
             node.tick(now_ns)
-            if node.faults != self._last_fault[i]:
-                self._last_fault[i] = node.faults
-                self.stats.faults.append(f"node {node.node_id}: {node.state.name} {node.faults!r}")
+            self._note(i, None, now_ns)
             if node.heartbeat_due(now_ns) and not self._silent(i, now_ns):
                 self._send(encode_heartbeat(node.heartbeat(now_ns), self._protocol, now_ns))
         if self._time_mode == "realtime" and self._t0_ns is not None:
@@ -188,13 +241,18 @@ class VirtualDrives:
     def serve(self, duration_s: float | None = None) -> None:
         """Receive and answer until :meth:`stop`, the duration ends, or the bus dies."""
         end = None if duration_s is None else self._clock() + int(duration_s * 1e9)
+        self._serve_until(end)
+
+    def _serve_until(self, end: int | None) -> None:
+        if self._bus is None:
+            raise BusError("virtual drives: no bus attached")
         while not self._stop.is_set():
             now = self._clock()
             if end is not None and now >= end:
                 return
             try:
                 msg = self._bus.recv(timeout=_RECV_SLICE_S)
-            except can.CanError as exc:
+            except (can.CanError, OSError) as exc:
                 raise BusError(f"virtual drives: receive failed: {exc}") from exc
             now = self._clock()
             if msg is None:
@@ -210,14 +268,95 @@ class VirtualDrives:
                 self.step_frame(frame, now)
             self.housekeeping(now)
 
+    def serve_reconnecting(
+        self, open_bus: Callable[[], can.BusABC], duration_s: float | None = None,
+    ) -> None:
+        """Like :meth:`serve`, but a lost bus is re-opened (every 0.1 s) instead of ending the run.
+
+        While detached the firmware keeps ticking (its watchdog trips on the
+        missing commands) and real-time physics keeps free-running; heartbeats
+        and feedback due meanwhile are counted in ``tx_offline``, not queued.
+        """
+        end = None if duration_s is None else self._clock() + int(duration_s * 1e9)
+        while not self._stop.is_set():
+            if self._bus is None:
+                try:
+                    self._bus = open_bus()
+                except BusError:
+                    self._idle_until(self._clock() + int(_RECONNECT_INTERVAL_S * 1e9), end)
+                    continue
+                self.stats.reconnects += 1
+            try:
+                self._serve_until(end)
+                return
+            except BusError:
+                self.detach()
+                self.stats.disconnects += 1
+
+    def _idle_until(self, until_ns: int, end: int | None) -> None:
+        while not self._stop.is_set():
+            now = self._clock()
+            if now >= until_ns or (end is not None and now >= end):
+                return
+            self.housekeeping(now)
+            self._stop.wait(_RECV_SLICE_S)
+
+    def detach(self) -> None:
+        """Drop the bus (shut down, errors ignored: it is already broken)."""
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass
+
+    def close(self) -> None:
+        """Stop and shut the bus down; safe to call twice."""
+        self.stop()
+        self.detach()
+
+    def __enter__(self) -> "VirtualDrives":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def summary(self) -> dict[str, object]:
+        nodes = []
+        for node, rec in zip(self.nodes, self.records):
+            nodes.append({
+                "node": node.node_id,
+                "state": node.state.name,
+                "faults": _flag_names(node.faults),
+                "output_voltage_v": node.output_voltage_v,
+                "accepted_commands": node.accepted_commands,
+                "ignored_frames": node.ignored_frames,
+                "rejected": {str(k): v for k, v in sorted(node.rejected.items())},
+                "watchdog_fed_ns": rec.watchdog_fed_ns,
+                "fault_ns": rec.fault_ns,
+                "fault_after_feed_ns": rec.fault_after_feed_ns,
+                "events": rec.events,
+                "silent_ns": [
+                    [self._start_ns + e.start_ns, self._start_ns + e.stop_ns]
+                    for e in (self._faults.drive_silent_for(node.node_id) if self._faults else ())
+                ] if self._start_ns is not None else [],
+            })
         return {
             "frames_rx": self.stats.frames_rx,
             "frames_tx": self.stats.frames_tx,
             "syncs": self.stats.syncs,
             "physics_steps": self.stats.physics_steps,
-            "rejected": {str(k): v for n in self.nodes for k, v in n.rejected.items()},
+            "undecodable": self.stats.rejected.get("undecodable", 0),
             "states": [n.state.name for n in self.nodes],
             "faults": self.stats.faults,
             "output_voltage_v": list(self._voltages()),
+            "start_ns": self._start_ns,
+            "watchdog_timeout_ns": self.logic.watchdog_timeout_ns,
+            "link": {"disconnects": self.stats.disconnects, "reconnects": self.stats.reconnects,
+                     "tx_offline": self.stats.tx_offline},
+            "nodes": nodes,
         }
+
+
+def _flag_names(flags: FaultFlags) -> str:
+    return "|".join(f.name for f in FaultFlags if f and f in flags and f.name) or "NONE"

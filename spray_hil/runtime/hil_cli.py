@@ -97,12 +97,17 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids}", flush=True)
     code = 0
     try:
-        drives.serve(args.duration)
+        if args.reconnect:
+            # a drive outlives its bus: short connect attempts so SIGTERM is honoured promptly
+            retry = hil.transport.model_copy(update={"connect_timeout_ns": 200_000_000})
+            drives.serve_reconnecting(lambda: open_bus(retry), args.duration)
+        else:
+            drives.serve(args.duration)
     except BusError as exc:
         print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
         code = 1
     finally:
-        bus.shutdown()
+        drives.close()
     if args.json:
         print(json.dumps(drives.summary()), flush=True)
     return code
@@ -118,10 +123,34 @@ def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
     return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame)
 
 
-def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, log_path: Path | None, out_dir: Path | None) -> dict[str, Any]:
-    """One controller run against the configured drives; returns the JSON summary."""
+def _run_once(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, telemetry: Any, recorder: Any,
+              tap: Any, summary: dict[str, Any]) -> Any:
+    """One unsupervised ControlLoop; fills ``summary``, returns the trace (None after a fault)."""
     from spray_hil.runtime.loop import ControlLoop
 
+    trace = None
+    with _open_drives(cfg, hil, tap) as drives:
+        loop = ControlLoop(cfg, hil, scenario, drives, duration_s=duration, telemetry=telemetry, recorder=recorder)  # type: ignore[arg-type]
+        try:
+            result = loop.run()
+            summary.update(result.metrics)
+            summary["timing"] = result.timing
+            summary["stopped_by"] = result.stopped_by_signal
+            summary["fault"] = ""
+            trace = result.trace
+        except DriveFaultError as exc:
+            summary["fault"] = str(exc)
+            summary["fault_detail"] = loop.fault_detail
+        summary["drive_health"] = _health_json(drives.health())
+    return trace
+
+
+def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, log_path: Path | None, out_dir: Path | None,
+            supervise: bool = False) -> dict[str, Any]:
+    """One controller run against the configured drives; returns the JSON summary.
+
+    ``supervise``: outlive safety stops and lost links (:mod:`spray_hil.runtime.supervisor`).
+    """
     _quiet_socketcand_logger()
     recorder = telemetry = None
     summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}
@@ -138,19 +167,17 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             telemetry = TelemetryPublisher(hil.telemetry, cfg.robot.name, cfg.controller.rate_hz)
             telemetry.set_config(_config_json(cfg, hil, scenario))
         tap = recorder.log_frame if recorder is not None else None
-        with _open_drives(cfg, hil, tap) as drives:
-            loop = ControlLoop(cfg, hil, scenario, drives, duration_s=duration, telemetry=telemetry, recorder=recorder)  # type: ignore[arg-type]
-            try:
-                result = loop.run()
-                summary.update(result.metrics)
-                summary["timing"] = result.timing
-                summary["stopped_by"] = result.stopped_by_signal
-                summary["fault"] = ""
-                trace = result.trace
-            except DriveFaultError as exc:
-                summary["fault"] = str(exc)
-                trace = None
-            summary["drive_health"] = _health_json(drives.health())
+        trace = None
+        if supervise:
+            from spray_hil.runtime.supervisor import Supervisor
+
+            # reconnect attempts must be short: the supervisor backs off between them
+            fast = hil.model_copy(update={"transport": hil.transport.model_copy(update={"connect_timeout_ns": 250_000_000})})
+            sup = Supervisor(cfg, hil, scenario, lambda: _open_drives(cfg, fast, tap), duration_s=duration,  # type: ignore[arg-type]
+                             telemetry=telemetry, recorder=recorder)
+            summary.update(sup.run())
+        else:
+            trace = _run_once(cfg, hil, scenario, duration, telemetry, recorder, tap, summary)
         if out_dir is not None and trace is not None and trace.t_s.size > 1:
             from spray_hil.runtime.figures import plot_run
 
@@ -193,7 +220,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         cfg = cfg.model_copy(update={"seed": args.seed})
     hil = _transport_overrides(hil, args)
     log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
-    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None)
+    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None, args.supervise)
     if args.json:
         print(json.dumps(summary, default=str), flush=True)
     else:
@@ -337,6 +364,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=seed_int)
     p.add_argument("--duration", type=positive_float, metavar="S", help="serve this long (default: until SIGTERM)")
     p.add_argument("--faults", metavar="FILE", help="fault script (drive-level faults: silence, encoder glitches)")
+    p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     _add_bus_args(p)
     p.set_defaults(func=cmd_drive_sim)
@@ -353,6 +381,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", metavar="DIR", help="write figures here")
     p.add_argument("--telemetry-port", type=int, metavar="PORT", help="Zenoh listen port on 127.0.0.1")
     p.add_argument("--no-telemetry", action="store_true")
+    p.add_argument("--supervise", action="store_true",
+                   help="stay up after a safety stop or a lost bus: reconnect with backoff, keep the drives "
+                        "disabled, resume only on SIGUSR1 (kill -USR1 PID); SIGTERM ends with the summary")
     _add_bus_args(p)
     p.set_defaults(func=cmd_run)
 

@@ -8,10 +8,13 @@ the drives answer in lockstep)::
     telemetry.offer(state); recorder.log_state(state)         # hand-offs, never blocking
 
 Safety (design notes, issue "faults"): feedback missing for ``max_missed_feedback``
-cycles, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
+cycles or (real time) for more than 1.5 drive heartbeat periods, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
 non-finite control output, or SIGINT/SIGTERM end the loop in the safe state —
 zero voltage commanded, drives disabled, the reason recorded — and, for faults,
-:class:`~spray_hil.errors.DriveFaultError` (exit status 3).
+:class:`~spray_hil.errors.DriveFaultError` (exit status 3); ``fault_detail`` then
+says what was detected when (monotonic ns) and when feedback was last complete.
+A supervisor resumes a stopped run with ``start_cycle``/``start_pose``: the
+reference continues from that cycle and odometry from that pose.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import ControlOutput, TrackingController
 from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
+from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
 from spray_hil.protocol import DriveState
 from spray_hil.runtime.hil_config import HilConfig
@@ -70,6 +74,7 @@ class ControlLoop:
         duration_s: float | None = None, telemetry: Any = None, recorder: Any = None,
         keep_history: bool = False, install_signal_handlers: bool = True,
         on_cycle: Callable[[int, ControlOutput], None] | None = None,
+        start_cycle: int = 0, start_pose: Pose | None = None,
     ) -> None:
         self.cfg, self.hil, self.scenario, self.drives = cfg, hil, scenario, drives
         self.duration_s = cfg.scenario.duration_s if duration_s is None else duration_s
@@ -86,7 +91,20 @@ class ControlLoop:
         self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
         self._health_every = max(1, round(10_000_000 / self.period_ns))
-        self._k = 0
+        if start_cycle < 0:
+            raise ValueError(f"start_cycle must be >= 0, got {start_cycle}")
+        self._k0, self._start_pose = start_cycle, start_pose
+        self._k = start_cycle
+        # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
+        # missed cycles the loop tolerates otherwise (issue "faults")
+        self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
+        self._last_feedback_ns: int | None = None
+        self.fault_detail: dict[str, Any] | None = None
+
+    @property
+    def cycle_reached(self) -> int:
+        """The cycle the loop was in when it ended (where a resumed run starts)."""
+        return self._k
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
@@ -95,6 +113,10 @@ class ControlLoop:
     # ----------------------------------------------------------------- safety
 
     def _fault(self, t_ns: int, code: str, reason: str) -> str:
+        self.fault_detail = {
+            "code": code, "reason": reason, "cycle": self._k, "detected_ns": time.monotonic_ns(),
+            "last_feedback_ns": self._last_feedback_ns,
+        }
         if self.recorder is not None:
             self.recorder.log_fault(t_ns, "controller", code, reason)
         if self.telemetry is not None:
@@ -104,11 +126,17 @@ class ControlLoop:
     def _safe_stop(self) -> None:
         """Zero voltage with enable cleared, then disable; every step tolerates a dead bus."""
         self.controller.hold_zero()
+        states: list[str] | None = None
         for action in (lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, self.period_ns), self.drives.disable):
             try:
-                action()
+                fb = action()
+                if fb is not None:
+                    states = [DriveState(s).name for s in fb.drive_state]
             except (BusError, TimeoutError_, DriveFaultError, ValueError):
                 pass
+        if self.fault_detail is not None:
+            # what the drives said in answer to the stop (e.g. FAULT after a watchdog trip)
+            self.fault_detail["drive_states_at_stop"] = states
 
     def _check_drives(self, fb: WheelFeedback) -> str:
         for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
@@ -135,9 +163,10 @@ class ControlLoop:
     def _startup(self) -> WheelFeedback:
         timeout = int(self.hil.loop.startup_timeout_s * 1e9)
         self.drives.clear_fault()
-        fb = self.drives.cycle(None, 0, timeout)
-        self.controller.reset(fb.counts)
+        fb = self.drives.cycle(None, self._k0, timeout)
+        self.controller.reset(fb.counts, self._start_pose)
         self.drives.enable()
+        self._last_feedback_ns = fb.received_ns
         return fb
 
     def run(self) -> LoopResult:
@@ -146,29 +175,30 @@ class ControlLoop:
         if self._signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
-        rec = TraceRecorder(n + 1)
-        jitter = np.zeros(n + 1, dtype=np.int64)
-        latency = np.zeros(n + 1, dtype=np.int64)
-        compute = np.zeros(n + 1, dtype=np.int64)
+        k0 = self._k0
+        rec = TraceRecorder(max(n - k0, 0) + 1)
+        jitter = np.zeros(max(n - k0, 0) + 1, dtype=np.int64)
+        latency = np.zeros_like(jitter)
+        compute = np.zeros_like(jitter)
         history_u: list[tuple[float, float]] = []
         history_c: list[tuple[int, int]] = []
-        fault, overruns, missed, total_missed = "", 0, 0, 0
+        fault, overruns, missed, total_missed, miss_start = "", 0, 0, 0, 0
         timeout_ns = int(self.hil.loop.lockstep_feedback_timeout_s * 1e9) if self.lockstep else max(
             1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns)
         )
-        self._k = 0
+        self._k = k0
         cpu0 = time.process_time_ns()
         try:
             fb = self._startup()
             command: WheelCommand | None = None
-            t0 = time.monotonic_ns()
-            k = 0
+            t0 = time.monotonic_ns() - k0 * self.period_ns
+            k = k0
             while k < n and not self._stop.is_set():
                 self._k = k
                 deadline = t0 + k * self.period_ns
                 if not self.lockstep:
                     behind = (time.monotonic_ns() - deadline) // self.period_ns
-                    if behind >= 1 and k > 0:
+                    if behind >= 1 and k > k0:
                         # the process was stalled: the drives' physics ran on without us. Coast the
                         # controller through the lost periods (no bus I/O) and resume on the clock.
                         if behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
@@ -189,8 +219,9 @@ class ControlLoop:
                     self._sleep_until(deadline)
                 start = time.monotonic_ns()
                 try:
-                    if k > 0:  # cycle 0's feedback came with the startup SYNC
+                    if k > k0:  # the first cycle's feedback came with the startup SYNC
                         fb = self.drives.cycle(command, k, timeout_ns)
+                        self._last_feedback_ns = fb.received_ns
                     missed = 0
                 except TimeoutError_ as exc:
                     missed += 1
@@ -198,13 +229,22 @@ class ControlLoop:
                     if missed >= self.hil.loop.max_missed_feedback:
                         fault = self._fault(start, "feedback_timeout", f"feedback missing for {missed} cycles: {exc}")
                         break
+                    if missed == 1:
+                        miss_start = start
+                    # silence counts from the last feedback, but not through a stall of our own
+                    silent_ns = time.monotonic_ns() - max(self._last_feedback_ns or start, miss_start - self.period_ns)
+                    if not self.lockstep and silent_ns > self.silence_limit_ns:
+                        fault = self._fault(start, "feedback_timeout", (
+                            f"feedback missing for {silent_ns / 1e6:.0f} ms ({missed} cycles; limit "
+                            f"{self.silence_limit_ns / 1e6:.0f} ms = 1.5 heartbeat periods): {exc}"))
+                        break
                     coast = True
                 except BusError as exc:
                     fault = self._fault(start, "bus_lost", f"bus link lost: {exc}")
                     break
                 else:
                     coast = False
-                if k > 0 and not coast:
+                if k > k0 and not coast:
                     fault = self._check_drives(fb)
                     if fault:
                         self._fault(start, "drive_fault", fault)
@@ -217,9 +257,10 @@ class ControlLoop:
                     break
                 command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
                 done = time.monotonic_ns()
-                jitter[k] = start - deadline if not self.lockstep else 0
-                latency[k] = fb.received_ns - fb.sync_sent_ns if not coast else -1
-                compute[k] = done - fb.received_ns
+                i = k - k0
+                jitter[i] = start - deadline if not self.lockstep else 0
+                latency[i] = fb.received_ns - fb.sync_sent_ns if not coast else -1
+                compute[i] = done - fb.received_ns
                 ref = self.trajectory.sample(t_ns * 1e-9)
                 p = out.pose
                 rec.add(t_ns * 1e-9, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), 0.0,
@@ -229,7 +270,7 @@ class ControlLoop:
                     history_u.append(out.voltage_v)
                     history_c.append(fb.counts)
                 if self.telemetry is not None or self.recorder is not None:
-                    state = self._state(k, t_ns, out, ref, fb, int(jitter[k]), int(latency[k]), int(compute[k]), overruns)
+                    state = self._state(k, t_ns, out, ref, fb, int(jitter[i]), int(latency[i]), int(compute[i]), overruns)
                     if self.telemetry is not None:
                         self.telemetry.offer(state)
                     if self.recorder is not None:
@@ -237,6 +278,7 @@ class ControlLoop:
                 if self._on_cycle is not None:
                     self._on_cycle(k, out)
                 k += 1
+            self._k = k
         except TimeoutError_ as exc:
             fault = self._fault(time.monotonic_ns(), "startup", f"drives did not answer at startup: {exc}")
         except BusError as exc:
@@ -252,7 +294,7 @@ class ControlLoop:
         if cycles > 1:
             trace = path_errors(trace, self.trajectory)
             metrics = compute_metrics(trace, self.cfg.scenario.settle_tolerance_m)
-        wall = (time.monotonic_ns() - t0) * 1e-9 if cycles else math.nan
+        wall = (time.monotonic_ns() - t0 - k0 * self.period_ns) * 1e-9 if cycles else math.nan
         timing = {
             "time_mode": self.hil.loop.time_mode,
             "rate_hz": self.cfg.controller.rate_hz,
