@@ -215,20 +215,31 @@ def _check(where: str, kind: str, value: Any) -> Any:
     raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - table bug
 
 
+_EXACT_TYPE: Final = {"float": float, "int": int, "uint": int, "str": str, "bool": bool}
+
+
 def _fields_from(
     where: str, d: Any, fields: tuple[tuple[str, str], ...], ignore: frozenset[str] = frozenset()
 ) -> dict[str, Any]:
     if not isinstance(d, dict):
         raise FrameError(f"{where}: expected a JSON object, got {type(d).__name__}")
     expected = {n for n, _ in fields}
-    present = set(d) - ignore
-    missing = sorted(expected - present)
-    if missing:
-        raise FrameError(f"{where}: missing field(s) {', '.join(missing)}")
-    extra = sorted(present - expected)
-    if extra:
-        raise FrameError(f"{where}: unknown field(s) {', '.join(extra)}")
-    return {n: _check(f"{where}.{n}", k, d[n]) for n, k in fields}
+    present = d.keys() - ignore
+    if present != expected:
+        missing = sorted(expected - present)
+        if missing:
+            raise FrameError(f"{where}: missing field(s) {', '.join(missing)}")
+        raise FrameError(f"{where}: unknown field(s) {', '.join(sorted(present - expected))}")
+    out: dict[str, Any] = {}
+    for name, kind in fields:
+        value = d[name]
+        # Fast path on the exact JSON type (reading a log parses every state);
+        # anything else goes through the full check with its error message.
+        if type(value) is _EXACT_TYPE.get(kind) and (kind != "uint" or value >= 0):
+            out[name] = value
+        else:
+            out[name] = _check(f"{where}.{name}", kind, value)
+    return out
 
 
 def _wheel_from(where: str, d: Any) -> WheelState:
@@ -274,3 +285,24 @@ def fault_from_json_dict(d: Any) -> FaultEvent:
     _check_envelope("FaultEvent", d, FAULT_EVENT_SCHEMA)
     ignore = frozenset({"schema", "schema_version"})
     return FaultEvent(**_fields_from("FaultEvent", d, FAULT_FIELDS, ignore))
+
+
+def example_state(robot: str = "asr-01", cycle: int = 0, t_ns: int = 0) -> LoopState:
+    """A plausible mid-run sample (straight-line scenario) for examples, benchmarks and tests."""
+    t_s = t_ns / 1e9
+
+    def wheel(sign: float) -> WheelState:
+        return WheelState(
+            motor_angle_rad=330.0 * t_s * sign, wheel_angle_rad=10.0 * t_s * sign,
+            motor_speed_rad_s=330.0 * sign, wheel_speed_rad_s=10.0 * sign,
+            desired_motor_angle_rad=330.0 * t_s * sign + 0.01, error_rad=0.01,
+            error_rate_rad_s=-0.2, error_accel_rad_s2=3.5, sliding_s=0.12,
+            voltage_v=22.5 * sign, current_a=1.4, drive_state="enabled", fault_flags=0)
+
+    return LoopState(
+        schema_version=SCHEMA_VERSION, robot=robot, t_ns=t_ns, cycle=cycle, controller="ssmc",
+        scenario="straight_line", ref_x_m=0.5 * t_s, ref_y_m=1.0, ref_theta_rad=0.0,
+        x_m=0.5 * t_s - 0.01, y_m=0.98, theta_rad=0.05, err_x_m=0.01, err_y_m=0.02,
+        err_theta_rad=-0.05, position_error_m=math.hypot(0.01, 0.02), left=wheel(1.0),
+        right=wheel(1.0), period_ns=1_000_000, jitter_ns=-1_500, latency_ns=350_000,
+        compute_ns=120_000, overruns=0, safe_state=False, fault="")

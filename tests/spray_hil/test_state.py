@@ -1,0 +1,175 @@
+"""LoopState / FaultEvent JSON codec and the shipped JSON Schemas."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import jsonschema
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spray_hil.errors import FrameError
+from spray_hil.schemas import SCHEMA_FILES, generate_schemas, load_schema, render, schema_bytes
+from spray_hil.state import (
+    FaultEvent,
+    LoopState,
+    WheelState,
+    example_state,
+    fault_from_json_dict,
+    fault_to_json_dict,
+    from_json_bytes,
+    from_json_dict,
+    to_json_bytes,
+    to_json_dict,
+)
+
+LOOP_VALIDATOR = jsonschema.Draft202012Validator(load_schema("loop_state"))
+FAULT_VALIDATOR = jsonschema.Draft202012Validator(load_schema("fault_event"))
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+text = st.text(max_size=20)
+i64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
+u64 = st.integers(min_value=0, max_value=2**64 - 1)
+
+
+def wheels(floats: st.SearchStrategy[float]) -> st.SearchStrategy[WheelState]:
+    return st.builds(WheelState, *([floats] * 11), drive_state=text, fault_flags=u64)
+
+
+def states(floats: st.SearchStrategy[float] = finite) -> st.SearchStrategy[LoopState]:
+    return st.builds(
+        LoopState, schema_version=st.just(1), robot=text, t_ns=i64, cycle=u64, controller=text,
+        scenario=text, ref_x_m=floats, ref_y_m=floats, ref_theta_rad=floats, x_m=floats,
+        y_m=floats, theta_rad=floats, err_x_m=floats, err_y_m=floats, err_theta_rad=floats,
+        position_error_m=floats, left=wheels(floats), right=wheels(floats), period_ns=u64,
+        jitter_ns=i64, latency_ns=i64, compute_ns=u64, overruns=u64, safe_state=st.booleans(),
+        fault=text)
+
+
+@settings(max_examples=200, deadline=None)
+@given(states())
+def test_round_trip_is_exact_and_validates(state: LoopState) -> None:
+    data = to_json_bytes(state)
+    assert b"\n" not in data
+    decoded = json.loads(data)
+    LOOP_VALIDATOR.validate(decoded)
+    assert decoded["schema"] == "spray_hil.LoopState" and decoded["schema_version"] == 1
+    assert from_json_dict(decoded) == state
+    assert from_json_bytes(data) == state
+
+
+@settings(max_examples=100, deadline=None)
+@given(states(any_float))
+def test_non_finite_floats_become_null_and_nan(state: LoopState) -> None:
+    data = to_json_bytes(state)
+    decoded = json.loads(data, parse_constant=_no_constants)  # strict JSON: no NaN/Infinity
+    LOOP_VALIDATOR.validate(decoded)
+    back = from_json_dict(decoded)
+    for name, value in _floats(state):
+        got = dict(_floats(back))[name]
+        assert got == value if math.isfinite(value) else math.isnan(got)
+
+
+def _no_constants(token: str) -> None:
+    raise AssertionError(f"non-standard JSON token {token}")
+
+
+def _floats(state: LoopState) -> list[tuple[str, float]]:
+    out = []
+    for f in dataclasses.fields(state):
+        value = getattr(state, f.name)
+        if isinstance(value, WheelState):
+            out += [(f"{f.name}.{g.name}", getattr(value, g.name))
+                    for g in dataclasses.fields(value) if isinstance(getattr(value, g.name), float)]
+        elif isinstance(value, float):
+            out.append((f.name, value))
+    return out
+
+
+def test_json_has_no_nan_tokens_even_when_strings_say_nan() -> None:
+    state = dataclasses.replace(example_state(), scenario="NaN Infinity", x_m=math.inf)
+    decoded = json.loads(to_json_bytes(state), parse_constant=_no_constants)
+    assert decoded["x_m"] is None and decoded["scenario"] == "NaN Infinity"
+
+
+def test_compact_output() -> None:
+    data = to_json_bytes(example_state())
+    assert b": " not in data and b", " not in data and len(data) < 1500
+
+
+def _mutated(path: tuple[str, ...], value: Any = None, delete: bool = False) -> dict[str, Any]:
+    d = to_json_dict(example_state())
+    d["left"] = dict(d["left"])
+    target = d
+    for key in path[:-1]:
+        target = target[key]
+    if delete:
+        del target[path[-1]]
+    else:
+        target[path[-1]] = value
+    return d
+
+
+@pytest.mark.parametrize(("path", "value", "delete", "message"), [
+    (("x_m",), None, True, "missing field(s) x_m"),
+    (("bogus",), 1, False, "unknown field(s) bogus"),
+    (("x_m",), "1.0", False, "LoopState.x_m: expected a number"),
+    (("cycle",), True, False, "LoopState.cycle: expected an integer"),
+    (("cycle",), -1, False, "LoopState.cycle: expected a non-negative integer"),
+    (("safe_state",), 0, False, "LoopState.safe_state: expected true/false"),
+    (("left", "voltage_v"), [], False, "LoopState.left.voltage_v: expected a number"),
+    (("left", "drive_state"), None, True, "LoopState.left: missing field(s) drive_state"),
+    (("right",), 3, False, "LoopState.right: expected a JSON object"),
+    (("schema",), "other", False, "schema is 'other'"),
+    (("schema_version",), 2, False, "unsupported schema_version 2"),
+])
+def test_bad_input_names_the_field(path: tuple[str, ...], value: Any, delete: bool,
+                                   message: str) -> None:
+    bad = _mutated(path, value, delete)
+    with pytest.raises(FrameError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        from_json_dict(bad)
+    # the schema rejects exactly what the parser rejects
+    assert not LOOP_VALIDATOR.is_valid(bad)
+
+
+def test_not_an_object_or_not_json() -> None:
+    with pytest.raises(FrameError, match="expected a JSON object"):
+        from_json_dict([1, 2])
+    with pytest.raises(FrameError, match="not valid JSON"):
+        from_json_bytes(b"{nope")
+
+
+@given(st.builds(FaultEvent, t_ns=i64, source=text, code=text, reason=text))
+def test_fault_event_round_trip(event: FaultEvent) -> None:
+    d = json.loads(json.dumps(fault_to_json_dict(event)))
+    FAULT_VALIDATOR.validate(d)
+    assert fault_from_json_dict(d) == event
+
+
+def test_fault_event_rejects_missing_reason() -> None:
+    d = fault_to_json_dict(FaultEvent(1, "left", "OC", "overcurrent"))
+    del d["reason"]
+    with pytest.raises(FrameError, match="FaultEvent: missing field"):
+        fault_from_json_dict(d)
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMA_FILES))
+def test_shipped_schema_files_are_current_and_valid(name: str) -> None:
+    assert schema_bytes(name).decode() == render(generate_schemas()[name]), (
+        "stale schema file: run python -m spray_hil.schemas")
+    schema = load_schema(name)
+    jsonschema.Draft202012Validator.check_schema(schema)
+    assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    assert schema["title"] == SCHEMA_FILES[name][0]
+
+
+def test_value_types_are_frozen() -> None:
+    state = example_state()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.x_m = 1.0  # type: ignore[misc]
+    assert not hasattr(state, "__dict__")  # slots
