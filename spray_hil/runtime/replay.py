@@ -92,7 +92,8 @@ def write_sim_log(path: Path, res: Any, cfg: Config) -> None:
     wheel_per_motor = 1.0 / cfg.drive.gear_ratio
     nan = math.nan
     dbc = (Path(__file__).resolve().parent.parent / "spray_drive.dbc").read_text()
-    with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc) as rec:
+    # the whole run is logged at once: wait for the writer rather than drop
+    with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc, on_full="wait") as rec:
         for k in range(tr.t_s.size):
             wheels = [
                 WheelState(nan, nan, float(tr.motor_speed_rad_s[k, i]), float(tr.motor_speed_rad_s[k, i]) * wheel_per_motor,
