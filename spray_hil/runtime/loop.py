@@ -126,17 +126,16 @@ class ControlLoop:
     def _safe_stop(self) -> None:
         """Zero voltage with enable cleared, then disable; every step tolerates a dead bus."""
         self.controller.hold_zero()
-        states: list[str] | None = None
+        answer: WheelFeedback | None = None
         for action in (lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, self.period_ns), self.drives.disable):
             try:
-                fb = action()
-                if fb is not None:
-                    states = [DriveState(s).name for s in fb.drive_state]
+                answer = action() or answer
             except (BusError, TimeoutError_, DriveFaultError, ValueError):
                 pass
         if self.fault_detail is not None:
             # what the drives said in answer to the stop (e.g. FAULT after a watchdog trip)
-            self.fault_detail["drive_states_at_stop"] = states
+            self.fault_detail["drive_states_at_stop"] = None if answer is None else [DriveState(s).name for s in answer.drive_state]
+            self.fault_detail["drive_flags_at_stop"] = None if answer is None else list(answer.fault_flags)
 
     def _check_drives(self, fb: WheelFeedback) -> str:
         for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
@@ -229,11 +228,17 @@ class ControlLoop:
                     if missed >= self.hil.loop.max_missed_feedback:
                         fault = self._fault(start, "feedback_timeout", f"feedback missing for {missed} cycles: {exc}")
                         break
-                    if missed == 1:
+                    now = time.monotonic_ns()
+                    if now - start > timeout_ns + self.hil.loop.max_stall_s * 1e9:
+                        # this wait overran its timeout by a stall of ours (the stall check at the top
+                        # of the loop judges it): the drives' silence is measured afresh from here
+                        miss_start = now + self.period_ns
+                    elif missed == 1:
                         miss_start = start
                     # silence counts from the last feedback, but not through a stall of our own
-                    silent_ns = time.monotonic_ns() - max(self._last_feedback_ns or start, miss_start - self.period_ns)
-                    if not self.lockstep and silent_ns > self.silence_limit_ns:
+                    silent_ns = now - max(self._last_feedback_ns or start, miss_start - self.period_ns)
+                    # stop before the next wait could take the silence past the limit
+                    if not self.lockstep and silent_ns + timeout_ns > self.silence_limit_ns:
                         fault = self._fault(start, "feedback_timeout", (
                             f"feedback missing for {silent_ns / 1e6:.0f} ms ({missed} cycles; limit "
                             f"{self.silence_limit_ns / 1e6:.0f} ms = 1.5 heartbeat periods): {exc}"))

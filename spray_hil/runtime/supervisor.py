@@ -166,10 +166,10 @@ class Supervisor:
         try:
             fb = drives.cycle(None, self._poll_k, self._poll_timeout_ns)
         except TimeoutError_:
-            view = "drives silent"
+            view = "silent"
         else:
             states = [DriveState(s).name for s in fb.drive_state]
-            view = "drives " + "/".join(states)
+            view = "/".join(states)
             if DriveState.ENABLED in fb.drive_state:
                 self._hold_safe(drives)
         if view != self._drive_view:
@@ -222,6 +222,7 @@ class Supervisor:
                     if self._drives is None:
                         break
                     connects += 1
+                    self._enable.clear()  # a request made while disconnected is stale
                     if connects > 1:
                         self._event("reconnected", f"connection {connects}")
                     if not armed:

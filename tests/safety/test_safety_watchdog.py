@@ -57,9 +57,7 @@ def _check_watchdog_record(node: dict) -> None:
 
 def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig, tmp_path: Path) -> None:
     port, children = rig
-    hil = relaxed_hil()
-    hil["loop"]["max_stall_s"] = 10.0  # let the resumed loop coast on and meet the drives' answer
-    cfg = write_config(tmp_path, "asr", hil=hil)
+    cfg = write_config(tmp_path, "asr", hil=relaxed_hil())
     drives = start_drives(port, "realtime", cfg)
     children.append(drives)
     sniffer = Sniffer(port)
@@ -80,11 +78,14 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
             os.kill(ctrl.pid, signal.SIGCONT)
             ctrl.kill()
     summary = last_json(out)
-    # on resume the controller saw the latched fault and stopped: it did not clear it, nor re-enable
+    # on resume the controller stops safely — by its own stall check, or on the drives' FAULT in the
+    # feedback if the freeze hit while that feedback was already being read — and records the drives'
+    # latched WATCHDOG fault from their answer to the stop; it neither cleared it nor re-enabled
     assert ctrl.returncode == 3, err.text()[-2000:]
-    assert summary["fault_detail"]["code"] == "drive_fault", summary["fault"]
-    assert "FAULT (flags 0x01)" in summary["fault"]
-    assert summary["fault_detail"]["drive_states_at_stop"] == ["FAULT", "FAULT"]
+    detail = summary["fault_detail"]
+    assert detail["code"] == "overrun" or summary["fault"].startswith("left drive reports FAULT (flags 0x01)"), summary["fault"]
+    assert detail["drive_states_at_stop"] == ["FAULT", "FAULT"] and detail["drive_flags_at_stop"] == [1, 1]
+    assert [n["state"] for n in summary["drive_health"]["nodes"]] == ["FAULT", "FAULT"]
     time.sleep(0.3)
     assert _faulted_both(sniffer, FaultFlags.WATCHDOG, resumed_ns)
     assert not any(hb.state is DriveState.ENABLED for _, hb in sniffer.heartbeats(resumed_ns))
