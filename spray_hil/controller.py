@@ -151,45 +151,48 @@ class TrackingController:
             dr = (counts[1] - self._counts[1]) * per_count * k_wheel
             self.pose = odometry_step(self.pose, dl, dr, self._r, self._b)
         elif self._started:
-            est = (self.observers[0].update(counts[0], self._u_last[0]), self.observers[1].update(counts[1], self._u_last[1]))
-            dl = (counts[0] - self._counts[0]) * self._motor_rad_per_count * k_wheel
-            dr = (counts[1] - self._counts[1]) * self._motor_rad_per_count * k_wheel
-            self.pose = odometry_step(self.pose, dl, dr, self._r, self._b)
+            # written out per wheel with locals from here on: this runs every control period
+            u_l, u_r = self._u_last
+            c_l, c_r = counts
+            est = (self.observers[0].update(c_l, u_l), self.observers[1].update(c_r, u_r))
+            last_l, last_r = self._counts
+            per_count = self._motor_rad_per_count
+            self.pose = odometry_step(self.pose, (c_l - last_l) * per_count * k_wheel, (c_r - last_r) * per_count * k_wheel, self._r, self._b)
         else:
             for obs, c in zip(self.observers, counts):
                 obs.reset(c)
             est = (self.observers[0].estimate(), self.observers[1].estimate())
             self._started = True
         self._counts = counts
-        pred = (self.observers[0].predict(self._u_active[0]), self.observers[1].predict(self._u_active[1]))
+        est_l, est_r = est
+        a_l, a_r = self._u_active
+        pred_l, pred_r = self.observers[0].predict(a_l), self.observers[1].predict(a_r)
         pose_next = odometry_step(
-            self.pose, (pred[0].angle_rad - est[0].angle_rad) * k_wheel, (pred[1].angle_rad - est[1].angle_rad) * k_wheel, self._r, self._b
+            self.pose, (pred_l.angle_rad - est_l.angle_rad) * k_wheel, (pred_r.angle_rad - est_r.angle_rad) * k_wheel, self._r, self._b
         )
         ref = self.trajectory.sample(t_ns * 1e-9 + self._t)
         e_left, e_right, xe, ye, the = self.guidance.navigation(ref, pose_next)
-        ff_left, ff_right = self.guidance.motor_feedforward(ref)
-        refs = (
-            WheelReference(pred[0].angle_rad + e_left, *ff_left),
-            WheelReference(pred[1].angle_rad + e_right, *ff_right),
-        )
-        outs = (self.laws[0].voltage(refs[0], pred[0]), self.laws[1].voltage(refs[1], pred[1]))
+        (rate_l, accel_l, jerk_l), (rate_r, accel_r, jerk_r) = self.guidance.motor_feedforward(ref)
+        ref_l = WheelReference(pred_l.angle_rad + e_left, rate_l, accel_l, jerk_l)
+        ref_r = WheelReference(pred_r.angle_rad + e_right, rate_r, accel_r, jerk_r)
+        law_l, law_r = self.laws
+        out_l, out_r = law_l.voltage(ref_l, pred_l), law_r.voltage(ref_r, pred_r)
         fault = ""
-        raw = [outs[0].voltage_v, outs[1].voltage_v]
-        for i in (0, 1):
-            if not math.isfinite(raw[i]):
-                raw[i] = 0.0
-                fault = "non-finite control output"
-        ul, ur, saturated = saturate_pair(raw[0], raw[1], self._limit)
-        self.laws[0].applied(ul)
-        self.laws[1].applied(ur)
+        raw_l, raw_r = out_l.voltage_v, out_r.voltage_v
+        if not math.isfinite(raw_l):
+            raw_l, fault = 0.0, "non-finite control output"
+        if not math.isfinite(raw_r):
+            raw_r, fault = 0.0, "non-finite control output"
+        ul, ur, saturated = saturate_pair(raw_l, raw_r, self._limit)
+        law_l.applied(ul)
+        law_r.applied(ur)
         self._u_last, self._u_active = self._u_active, (ul, ur)
-        internals = []
-        for i, u in ((0, ul), (1, ur)):
-            r, p = refs[i], pred[i]
-            internals.append(
-                WheelInternals(
-                    est[i], r.angle_rad, r.angle_rad - p.angle_rad, r.rate_rad_s - p.speed_rad_s,
-                    r.accel_rad_s2 - p.accel_rad_s2, outs[i].sliding_s, u, raw[i],
-                )
-            )
-        return ControlOutput((ul, ur), self.pose, (xe, ye, the), ref, internals[0], internals[1], saturated, fault)
+        left = WheelInternals(
+            est_l, ref_l.angle_rad, ref_l.angle_rad - pred_l.angle_rad, rate_l - pred_l.speed_rad_s,
+            accel_l - pred_l.accel_rad_s2, out_l.sliding_s, ul, raw_l,
+        )
+        right = WheelInternals(
+            est_r, ref_r.angle_rad, ref_r.angle_rad - pred_r.angle_rad, rate_r - pred_r.speed_rad_s,
+            accel_r - pred_r.accel_rad_s2, out_r.sliding_s, ur, raw_r,
+        )
+        return ControlOutput((ul, ur), self.pose, (xe, ye, the), ref, left, right, saturated, fault)

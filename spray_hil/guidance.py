@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 from spray_hil.config import Config
-from spray_hil.kinematics import Pose, arc_wheel_displacements, sinc, tracking_error
+from spray_hil.kinematics import Pose, arc_wheel_displacements, sinc, tracking_error_of
 from spray_hil.trajectories import ReferenceSample
 
 
@@ -39,7 +39,7 @@ class Guidance:
 
     def navigation(self, ref: ReferenceSample, pose: Pose) -> tuple[float, float, float, float, float]:
         """(e_left, e_right) motor angles to go, and the pose error (x_e, y_e, θ_e)."""
-        xe, ye, the = tracking_error(ref.pose, pose)
+        xe, ye, the = tracking_error_of(ref.x_m, ref.y_m, ref.theta_rad, pose.x_m, pose.y_m, pose.theta_rad)
         nav = the + math.atan(ye / self._lookahead)
         nav = min(max(nav, -self._max_nav), self._max_nav)
         arc = xe / sinc(0.5 * nav)

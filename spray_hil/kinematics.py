@@ -27,13 +27,23 @@ from dataclasses import dataclass
 TWO_PI = 2.0 * math.pi
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class Pose:
     """Planar pose in the world frame: metres, metres, radians (CCW)."""
 
     x_m: float
     y_m: float
     theta_rad: float
+
+    def __init__(self, x_m: float, y_m: float, theta_rad: float) -> None:
+        # built several times per control cycle: set the slots directly, the generated
+        # frozen __init__ goes through object.__setattr__ per field at twice the cost
+        _set_x(self, x_m)
+        _set_y(self, y_m)
+        _set_theta(self, theta_rad)
+
+
+_set_x, _set_y, _set_theta = (Pose.__dict__[name].__set__ for name in ("x_m", "y_m", "theta_rad"))
 
 
 def wrap_angle(angle_rad: float) -> float:
@@ -56,10 +66,17 @@ def unicycle_rates(theta_rad: float, v_m_s: float, omega_rad_s: float) -> tuple[
 
 def tracking_error(reference: Pose, actual: Pose) -> tuple[float, float, float]:
     """Eq. 2: the reference pose expressed in the robot frame (x_e, y_e, θ_e), θ_e wrapped."""
-    dx = reference.x_m - actual.x_m
-    dy = reference.y_m - actual.y_m
-    c, s = math.cos(actual.theta_rad), math.sin(actual.theta_rad)
-    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(reference.theta_rad - actual.theta_rad)
+    return tracking_error_of(reference.x_m, reference.y_m, reference.theta_rad, actual.x_m, actual.y_m, actual.theta_rad)
+
+
+def tracking_error_of(
+    ref_x_m: float, ref_y_m: float, ref_theta_rad: float, x_m: float, y_m: float, theta_rad: float
+) -> tuple[float, float, float]:
+    """:func:`tracking_error` on plain floats (the controller calls it every period)."""
+    dx = ref_x_m - x_m
+    dy = ref_y_m - y_m
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(ref_theta_rad - theta_rad)
 
 
 def to_local(reference: Pose, frame: Pose) -> tuple[float, float, float]:
@@ -112,16 +129,27 @@ def body_to_wheel_rates(
     ) / wheel_radius_m
 
 
+def odometry_increment(
+    x_m: float, y_m: float, theta_rad: float, d_left_wheel_rad: float, d_right_wheel_rad: float,
+    wheel_radius_m: float, half_track_m: float,
+) -> tuple[float, float, float]:
+    """:func:`odometry_step` on plain floats: the new (x, y, θ) (the plant's inner loop uses it)."""
+    ds = 0.5 * wheel_radius_m * (d_left_wheel_rad + d_right_wheel_rad)
+    dth = 0.5 * wheel_radius_m * (d_right_wheel_rad - d_left_wheel_rad) / half_track_m
+    chord = ds * sinc(0.5 * dth)
+    mid = theta_rad + 0.5 * dth
+    return x_m + chord * math.cos(mid), y_m + chord * math.sin(mid), theta_rad + dth
+
+
 def odometry_step(
     pose: Pose, d_left_wheel_rad: float, d_right_wheel_rad: float, wheel_radius_m: float, half_track_m: float
 ) -> Pose:
     """Integrate eq. 1 exactly over wheel increments, assuming a constant-curvature arc.
 
-    This is forward kinematics of the displacement: the arc of length Δs with
-    heading change Δθ has chord Δs·sinc(Δθ/2) along θ + Δθ/2 — the exact inverse
-    of :func:`inverse_kinematics`.
+    This is forward kinematics of the displacement (eq. 10): the arc of length Δs
+    with heading change Δθ has chord Δs·sinc(Δθ/2) along θ + Δθ/2 — the exact
+    inverse of :func:`inverse_kinematics`.
     """
-    ds, dth = forward_kinematics(d_left_wheel_rad, d_right_wheel_rad, wheel_radius_m, half_track_m)
-    chord = ds * sinc(0.5 * dth)
-    mid = pose.theta_rad + 0.5 * dth
-    return Pose(pose.x_m + chord * math.cos(mid), pose.y_m + chord * math.sin(mid), pose.theta_rad + dth)
+    return Pose(*odometry_increment(
+        pose.x_m, pose.y_m, pose.theta_rad, d_left_wheel_rad, d_right_wheel_rad, wheel_radius_m, half_track_m
+    ))

@@ -56,7 +56,7 @@ def make_wheel_model(coeffs: MotorCoefficients, period_s: float, counts_per_rev:
     return WheelModel(coeffs, period_s, phi, gamma, counts_per_rev / (2.0 * math.pi), voltage_limit_v)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class WheelEstimate:
     """Estimated motor state at one instant; ``disturbance_v`` is input-referred."""
 
@@ -64,6 +64,19 @@ class WheelEstimate:
     speed_rad_s: float
     accel_rad_s2: float
     disturbance_v: float
+
+    def __init__(self, angle_rad: float, speed_rad_s: float, accel_rad_s2: float, disturbance_v: float) -> None:
+        # four are built every control cycle: set the slots directly, the generated frozen
+        # __init__ goes through object.__setattr__ per field at twice the cost
+        _set_angle(self, angle_rad)
+        _set_speed(self, speed_rad_s)
+        _set_accel(self, accel_rad_s2)
+        _set_disturbance(self, disturbance_v)
+
+
+_set_angle, _set_speed, _set_accel, _set_disturbance = (
+    WheelEstimate.__dict__[name].__set__ for name in ("angle_rad", "speed_rad_s", "accel_rad_s2", "disturbance_v")
+)
 
 
 def kalman_gain(model: WheelModel, cfg: ObserverConfig) -> NDArray[np.float64]:
@@ -90,42 +103,53 @@ def augmented(model: WheelModel) -> tuple[NDArray[np.float64], NDArray[np.float6
 
 
 class WheelObserver:
-    """Steady-state Kalman observer for one wheel (all arithmetic on plain floats)."""
+    """Steady-state Kalman observer for one wheel (all arithmetic on plain floats).
+
+    The propagation is F·z + G·u written out: the disturbance row of F is
+    [0, 0, 0, 1] and that of G is 0, so d carries over unchanged.
+    """
 
     def __init__(self, model: WheelModel, cfg: ObserverConfig) -> None:
         f, g = augmented(model)
-        self._f = [[float(v) for v in row] for row in f]
-        self._g = [float(v) for v in g]
-        self._k = [float(v) for v in kalman_gain(model, cfg)]
-        self._z = [0.0, 0.0, 0.0, 0.0]
+        # rows 0..2 of [F | G], flat: (f00, f01, f02, f03, g0, f10, ...)
+        self._fg = tuple(float(v) for i in range(3) for v in (*f[i], g[i]))
+        self._k = tuple(float(v) for v in kalman_gain(model, cfg))
+        self._z = (0.0, 0.0, 0.0, 0.0)
         self._rad_per_count = 1.0 / model.counts_per_rad
 
     def reset(self, counts: int) -> None:
-        self._z = [(counts + 0.5) * self._rad_per_count, 0.0, 0.0, 0.0]
+        self._z = ((counts + 0.5) * self._rad_per_count, 0.0, 0.0, 0.0)
 
-    def _propagate(self, z: list[float], u: float) -> list[float]:
-        f, g = self._f, self._g
-        return [f[i][0] * z[0] + f[i][1] * z[1] + f[i][2] * z[2] + f[i][3] * z[3] + g[i] * u for i in range(4)]
+    def _propagate(self, u: float) -> tuple[float, float, float, float]:
+        f00, f01, f02, f03, g0, f10, f11, f12, f13, g1, f20, f21, f22, f23, g2 = self._fg
+        z0, z1, z2, z3 = self._z
+        return (
+            f00 * z0 + f01 * z1 + f02 * z2 + f03 * z3 + g0 * u,
+            f10 * z0 + f11 * z1 + f12 * z2 + f13 * z3 + g1 * u,
+            f20 * z0 + f21 * z1 + f22 * z2 + f23 * z3 + g2 * u,
+            z3,
+        )
 
     def update(self, counts: int, applied_v: float) -> WheelEstimate:
         """Predict with the voltage applied over the last period, correct with the new count."""
-        z = self._propagate(self._z, applied_v)
+        z0, z1, z2, z3 = self._propagate(applied_v)
         # bin centre: the encoder floors the angle
-        innovation = (counts + 0.5) * self._rad_per_count - z[0]
-        k = self._k
-        self._z = [z[0] + k[0] * innovation, z[1] + k[1] * innovation, z[2] + k[2] * innovation, z[3] + k[3] * innovation]
-        return self.estimate()
+        innovation = (counts + 0.5) * self._rad_per_count - z0
+        k0, k1, k2, k3 = self._k
+        z = self._z = (z0 + k0 * innovation, z1 + k1 * innovation, z2 + k2 * innovation, z3 + k3 * innovation)
+        return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def coast(self, applied_v: float) -> WheelEstimate:
         """Predict without a measurement (its feedback frame was lost)."""
-        self._z = self._propagate(self._z, applied_v)
-        return self.estimate()
+        z = self._z = self._propagate(applied_v)
+        return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def get_state(self) -> tuple[float, ...]:
-        return tuple(self._z)
+        return self._z
 
     def set_state(self, state: tuple[float, ...]) -> None:
-        self._z = [float(v) for v in state]
+        z0, z1, z2, z3 = (float(v) for v in state)
+        self._z = (z0, z1, z2, z3)
 
     def estimate(self) -> WheelEstimate:
         z = self._z
@@ -133,5 +157,5 @@ class WheelObserver:
 
     def predict(self, applied_v: float) -> WheelEstimate:
         """z(k+1|k) for the voltage that acts over the coming period."""
-        z = self._propagate(self._z, applied_v)
+        z = self._propagate(applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])

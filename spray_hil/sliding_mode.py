@@ -89,19 +89,19 @@ class _DiscreteSurfaceLaw(WheelLaw):
 
     def discrete_equivalent(self, ref: WheelReference, est: WheelEstimate) -> tuple[float, float]:
         """(u_eq, s): the voltage that keeps s(k+1) = s(k) on the nominal model, and s(k)."""
-        e, de, dde = errors(ref, est)
-        s = sliding_surface(e, de, dde, self.c1, self.c2)
-        t = self._t
-        j = ref.jerk_rad_s3
+        c1, c2, t = self.c1, self.c2, self._t
+        th, w, acc, j = ref.angle_rad, ref.rate_rad_s, ref.accel_rad_s2, ref.jerk_rad_s3
+        x0, x1, x2 = est.angle_rad, est.speed_rad_s, est.accel_rad_s2
+        # eq. 14 on e = θd − θ (errors() and sliding_surface(), written out: this runs every period)
+        s = (acc - x2) + c1 * (w - x1) + c2 * (th - x0)
         # desired state one period ahead, from the reference's Taylor expansion
-        xd1 = (
-            ref.angle_rad + t * ref.rate_rad_s + 0.5 * t * t * ref.accel_rad_s2 + t * t * t * j / 6.0,
-            ref.rate_rad_s + t * ref.accel_rad_s2 + 0.5 * t * t * j,
-            ref.accel_rad_s2 + t * j,
-        )
-        s_xd1 = self.c2 * xd1[0] + self.c1 * xd1[1] + xd1[2]
-        sp = self._sphi
-        s_phi_x = sp[0] * est.angle_rad + sp[1] * est.speed_rad_s + sp[2] * est.accel_rad_s2
+        h2 = 0.5 * t * t
+        xd0 = th + t * w + h2 * acc + t * t * t * j / 6.0
+        xd1 = w + t * acc + h2 * j
+        xd2 = acc + t * j
+        s_xd1 = c2 * xd0 + c1 * xd1 + xd2
+        sp0, sp1, sp2 = self._sphi
+        s_phi_x = sp0 * x0 + sp1 * x1 + sp2 * x2
         u_eq = (s_xd1 - s_phi_x - s) / self._sgamma
         if self.compensate:
             u_eq -= est.disturbance_v

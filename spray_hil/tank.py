@@ -7,6 +7,11 @@ displacement z obeys  m_s·(z̈ + a) = −k·z − c·ż,  and the tank pushes t
 with F = k·z + c·ż. The longitudinal force loads both wheels; the lateral force,
 acting at the tank's offset from the axle, is a yaw moment. The rest of the
 liquid moves with the body (its mass is in :func:`spray_hil.motor.body_inertia_matrix`).
+
+The physics lives in two float-only functions, :func:`slosh_loads` and
+:func:`tank_step`, so that the plant's inner loop (plain floats, optionally
+compiled, see :mod:`spray_hil.plant`) and the :class:`TankState` API below run
+the same arithmetic.
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import math
 from dataclasses import dataclass
 
 from spray_hil.config import TankConfig
+
+TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,20 +33,68 @@ class TankState:
     lat_rate_m_s: float = 0.0
 
 
+@dataclass(frozen=True, slots=True)
+class SloshCoefficients:
+    """Constants of the slosh model, precomputed once (the float order matches the formulas)."""
+
+    omega_rad_s: float  # 2π·f of the first slosh mode
+    two_zeta: float  # 2ζ, for the damper c = 2ζ·m_s·ω
+    neg_omega2: float  # −ω², spring term of the relative motion
+    two_zeta_omega: float  # 2ζω, damper term of the relative motion
+
+    @classmethod
+    def of(cls, params: TankConfig) -> "SloshCoefficients":
+        w = TWO_PI * params.slosh_frequency_hz
+        z = params.slosh_damping_ratio
+        return cls(w, 2.0 * z, -w * w, 2.0 * z * w)
+
+
 def slosh_mass_kg(state: TankState, params: TankConfig, slosh: bool) -> float:
     return state.liquid_l * params.liquid_density_kg_per_l * params.slosh_mass_fraction if slosh else 0.0
 
 
+def slosh_loads(
+    mass_kg: float, omega_rad_s: float, two_zeta: float,
+    long_m: float, long_rate_m_s: float, lat_m: float, lat_rate_m_s: float, offset_m: float,
+) -> tuple[float, float]:
+    """(longitudinal force on the body [N], yaw moment on the body [N·m]) of a sloshing mass."""
+    if mass_kg == 0.0:
+        return 0.0, 0.0
+    k, c = mass_kg * omega_rad_s * omega_rad_s, two_zeta * mass_kg * omega_rad_s
+    return k * long_m + c * long_rate_m_s, (k * lat_m + c * lat_rate_m_s) * offset_m
+
+
+def tank_step(
+    liquid_l: float, long_m: float, long_rate_m_s: float, lat_m: float, lat_rate_m_s: float,
+    accel_long_m_s2: float, accel_lat_m_s2: float, spraying: bool, slosh: bool, drain: bool,
+    drained_l: float, neg_omega2: float, two_zeta_omega: float, dt_s: float,
+) -> tuple[float, float, float, float, float]:
+    """Advance the tank by dt: semi-implicit Euler of both slosh modes, then drain.
+
+    ``drained_l`` is the volume one step of spraying removes. Returns
+    (liquid, long, long rate, lat, lat rate); an empty or non-sloshing tank is at rest.
+    """
+    liquid = liquid_l
+    if drain and spraying:
+        liquid = max(0.0, liquid - drained_l)
+    if not slosh or liquid == 0.0:
+        return liquid, 0.0, 0.0, 0.0, 0.0
+    lr = long_rate_m_s + dt_s * (neg_omega2 * long_m - two_zeta_omega * long_rate_m_s - accel_long_m_s2)
+    ar = lat_rate_m_s + dt_s * (neg_omega2 * lat_m - two_zeta_omega * lat_rate_m_s - accel_lat_m_s2)
+    return liquid, long_m + dt_s * lr, lr, lat_m + dt_s * ar, ar
+
+
+def drained_per_step_l(params: TankConfig, dt_s: float) -> float:
+    return params.drain_l_per_min / 60.0 * dt_s
+
+
 def tank_loads(state: TankState, params: TankConfig, slosh: bool) -> tuple[float, float]:
     """(longitudinal force on the body [N], yaw moment on the body [N·m])."""
-    ms = slosh_mass_kg(state, params, slosh)
-    if ms == 0.0:
-        return 0.0, 0.0
-    w = 2.0 * math.pi * params.slosh_frequency_hz
-    k, c = ms * w * w, 2.0 * params.slosh_damping_ratio * ms * w
-    f_long = k * state.long_m + c * state.long_rate_m_s
-    f_lat = k * state.lat_m + c * state.lat_rate_m_s
-    return f_long, f_lat * params.tank_offset_m
+    k = SloshCoefficients.of(params)
+    return slosh_loads(
+        slosh_mass_kg(state, params, slosh), k.omega_rad_s, k.two_zeta,
+        state.long_m, state.long_rate_m_s, state.lat_m, state.lat_rate_m_s, params.tank_offset_m,
+    )
 
 
 def tank_update(
@@ -47,13 +102,9 @@ def tank_update(
     params: TankConfig, slosh: bool, drain: bool, dt_s: float,
 ) -> TankState:
     """Advance the tank by dt: semi-implicit Euler of both slosh modes, then drain."""
-    liquid = state.liquid_l
-    if drain and spraying:
-        liquid = max(0.0, liquid - params.drain_l_per_min / 60.0 * dt_s)
-    if not slosh or liquid == 0.0:
-        return TankState(liquid)
-    w = 2.0 * math.pi * params.slosh_frequency_hz
-    z = params.slosh_damping_ratio
-    lr = state.long_rate_m_s + dt_s * (-w * w * state.long_m - 2.0 * z * w * state.long_rate_m_s - accel_long_m_s2)
-    ar = state.lat_rate_m_s + dt_s * (-w * w * state.lat_m - 2.0 * z * w * state.lat_rate_m_s - accel_lat_m_s2)
-    return TankState(liquid, state.long_m + dt_s * lr, lr, state.lat_m + dt_s * ar, ar)
+    k = SloshCoefficients.of(params)
+    return TankState(*tank_step(
+        state.liquid_l, state.long_m, state.long_rate_m_s, state.lat_m, state.lat_rate_m_s,
+        accel_long_m_s2, accel_lat_m_s2, spraying, slosh, drain,
+        drained_per_step_l(params, dt_s), k.neg_omega2, k.two_zeta_omega, dt_s,
+    ))
