@@ -353,9 +353,6 @@ class RobotPlant:
         self._white: Any = self._store([0.0] * 2)
         self._soil: Any = self._store(list(self._dist.soil_modes))
         self._rediscretize()
-        # the previous code zeroed rolling resistance after the first discretization; kept here bit for bit
-        self._par[_ROLLING] = 0.0
-        self._par_k = self._store(self._par)
 
     # ------------------------------------------------------------ model parts
 
