@@ -99,7 +99,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     try:
         if args.reconnect:
             # a drive outlives its bus: short connect attempts so SIGTERM is honoured promptly
-            retry = hil.transport.model_copy(update={"connect_timeout_ns": 200_000_000})
+            retry = hil.transport.model_copy(update={"connect_timeout_ns": 50_000_000})
             drives.serve_reconnecting(lambda: open_bus(retry), args.duration)
         else:
             drives.serve(args.duration)

@@ -177,8 +177,10 @@ class Supervisor:
             self._event("drives", view)
 
     # --------------------------------------------------------------------- run
-    def _segment(self, drives: DrivePair, start_cycle: int, pose: Pose | None) -> tuple[bool, int, Pose]:
+    def _segment(self, drives: DrivePair, start_cycle: int, pose: Pose | None) -> tuple[bool, int, Pose | None]:
         """One ControlLoop from ``start_cycle``; returns (done, where it stopped, pose there)."""
+        if self._stop.is_set():  # stopped before it began: do not enable the drives just to stop them
+            return True, start_cycle, pose
         loop = ControlLoop(
             self.cfg, self.hil, self.scenario, drives, duration_s=self.duration_s, telemetry=self.telemetry,
             recorder=self.recorder, install_signal_handlers=False, start_cycle=start_cycle, start_pose=pose,
