@@ -58,6 +58,8 @@ BENCH_SCENARIO: ScenarioName = "straight"
 BENCH_DURATION_S = 20.0
 BENCH_RATE_HZ = 1000
 REPEATS = 3
+# LSODA switches to BDF for the electrical pole; these tolerances put its error far below the ZOH plant's
+REF_METHOD, REF_RTOL, REF_ATOL = "LSODA", 1e-9, 1e-11
 
 
 def comparison_config(cfg: Config, scenario: ScenarioName = BENCH_SCENARIO, rate_hz: int = BENCH_RATE_HZ) -> Config:
@@ -132,7 +134,7 @@ class ReferenceRun:
 
 
 def reference_simulate(
-    cfg: Config, scenario: ScenarioName, duration_s: float, method: str = "LSODA", rtol: float = 1e-9, atol: float = 1e-11,
+    cfg: Config, scenario: ScenarioName, duration_s: float, method: str = REF_METHOD, rtol: float = REF_RTOL, atol: float = REF_ATOL,
 ) -> ReferenceRun:
     """Closed loop of the controller and :class:`ContinuousPlant`, in the order of :func:`simulate`."""
     start = time.perf_counter()
@@ -175,13 +177,14 @@ def trajectory_difference(trace: RunTrace, ref: ReferenceRun) -> dict[str, float
 
 
 def _time_simulate(cfg: Config, duration_s: float) -> tuple[list[float], RunTrace]:
-    walls, trace = [], None
-    for _ in range(REPEATS):
+    """Wall-clock seconds of REPEATS runs, and the trace of the last."""
+    walls: list[float] = []
+    while True:
         t0 = time.perf_counter()
         trace = simulate(cfg, BENCH_SCENARIO, duration_s).trace
         walls.append(time.perf_counter() - t0)
-    assert trace is not None
-    return walls, trace
+        if len(walls) == REPEATS:
+            return walls, trace
 
 
 def run_bench(cfg: Config, duration_s: float = BENCH_DURATION_S) -> dict[str, Any]:
@@ -206,7 +209,7 @@ def run_bench(cfg: Config, duration_s: float = BENCH_DURATION_S) -> dict[str, An
                             "median_x_realtime": duration_s / statistics.median(quiet_walls)},
             "us_per_cycle_median": statistics.median(full_walls) / n * 1e6,
         },
-        "reference": {"method": "LSODA", "rtol": 1e-9, "atol": 1e-11, "wall_s": ref.wall_s,
+        "reference": {"method": REF_METHOD, "rtol": REF_RTOL, "atol": REF_ATOL, "wall_s": ref.wall_s,
                       "x_realtime": duration_s / ref.wall_s, "rhs_calls": ref.rhs_calls},
         "speed_ratio": ref.wall_s / statistics.median(quiet_walls),
         "difference": trajectory_difference(trace, ref),
@@ -225,7 +228,7 @@ def bench_sim(cfg: Config, as_json: bool) -> int:
     sim, ref, diff = r["simulator"], r["reference"], r["difference"]
     n = int(round(r["duration_s"] * r["rate_hz"]))
     table = Table(title=f"{r['duration_s']:g} s {r['scenario']}, ssmc at {r['rate_hz']} Hz, {r['substeps']} physics substeps")
-    for col in ("run", "wall [s]", "× real time", "µs / cycle"):
+    for col in ("run", "wall (s)", "× real time", "µs / cycle"):
         table.add_column(col, justify="right")
     for name, key in (("simulate, disturbed", "disturbed"), ("simulate, undisturbed", "undisturbed")):
         walls = sim[key]["wall_s"]
