@@ -33,37 +33,25 @@ class SimResult:
 
 
 class TraceRecorder:
-    """Preallocated arrays that a loop fills one control cycle at a time."""
+    """Rows that a loop appends one control cycle at a time (lists: cheaper than numpy row writes)."""
 
-    def __init__(self, n: int) -> None:
-        self.n = 0
-        self.t = np.zeros(n)
-        self.pose = np.zeros((n, 3))
-        self.ref = np.zeros((n, 3))
-        self.path = np.zeros(n)
-        self.u = np.zeros((n, 2))
-        self.i = np.zeros((n, 2))
-        self.s = np.zeros((n, 2))
-        self.w = np.zeros((n, 2))
+    def __init__(self, n: int = 0) -> None:
+        del n  # kept for callers that know the length; lists grow as needed
+        self.rows: list[tuple[float, ...]] = []
+
+    @property
+    def n(self) -> int:
+        return len(self.rows)
 
     def add(
         self, t_s: float, pose: tuple[float, float, float], ref: tuple[float, float, float], path_m: float,
         u: tuple[float, float], i: tuple[float, float], s: tuple[float, float], w: tuple[float, float],
     ) -> None:
-        k = self.n
-        self.t[k] = t_s
-        self.pose[k] = pose
-        self.ref[k] = ref
-        self.path[k] = path_m
-        self.u[k] = u
-        self.i[k] = i
-        self.s[k] = s
-        self.w[k] = w
-        self.n = k + 1
+        self.rows.append((t_s, *pose, *ref, path_m, *u, *i, *s, *w))
 
     def trace(self) -> RunTrace:
-        n = self.n
-        return RunTrace(self.t[:n], self.pose[:n], self.ref[:n], self.path[:n], self.u[:n], self.i[:n], self.s[:n], self.w[:n])
+        a = np.array(self.rows, dtype=float).reshape(len(self.rows), 16)
+        return RunTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], a[:, 8:10], a[:, 10:12], a[:, 12:14], a[:, 14:16])
 
 
 def cycles_for(cfg: Config, duration_s: float | None = None) -> int:
