@@ -39,6 +39,7 @@ from __future__ import annotations
 import copy
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -65,6 +66,7 @@ from virtual_bus.faults import FaultScript
 
 _RECV_SLICE_S = 0.005
 _RECONNECT_INTERVAL_S = 0.1
+_EVENTS_KEPT = 1000
 
 
 @dataclass
@@ -87,7 +89,7 @@ class NodeRecord:
     watchdog_fed_ns: int | None = None  # last valid command while ENABLED, or the ENABLE
     fault_ns: int | None = None  # when the current fault latched
     fault_after_feed_ns: int | None = None  # fault_ns − watchdog_fed_ns
-    events: list[dict[str, object]] = field(default_factory=list)
+    events: deque[dict[str, object]] = field(default_factory=lambda: deque(maxlen=_EVENTS_KEPT))  # newest kept
 
 
 class VirtualDrives:
@@ -335,7 +337,7 @@ class VirtualDrives:
                 "watchdog_fed_ns": rec.watchdog_fed_ns,
                 "fault_ns": rec.fault_ns,
                 "fault_after_feed_ns": rec.fault_after_feed_ns,
-                "events": rec.events,
+                "events": list(rec.events),
                 "silent_ns": [
                     [self._start_ns + e.start_ns, self._start_ns + e.stop_ns]
                     for e in (self._faults.drive_silent_for(node.node_id) if self._faults else ())

@@ -127,7 +127,9 @@ class ControlLoop:
         """Zero voltage with enable cleared, then disable; every step tolerates a dead bus."""
         self.controller.hold_zero()
         answer: WheelFeedback | None = None
-        for action in (lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, self.period_ns), self.drives.disable):
+        # the zero command leaves at once; waiting up to 50 ms for the answer costs nothing here
+        wait_ns = max(self.period_ns, 50_000_000)
+        for action in (lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, wait_ns), self.drives.disable):
             try:
                 answer = action() or answer
             except (BusError, TimeoutError_, DriveFaultError, ValueError):

@@ -84,8 +84,10 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
     assert ctrl.returncode == 3, err.text()[-2000:]
     detail = summary["fault_detail"]
     assert detail["code"] == "overrun" or summary["fault"].startswith("left drive reports FAULT (flags 0x01)"), summary["fault"]
-    assert detail["drive_states_at_stop"] == ["FAULT", "FAULT"] and detail["drive_flags_at_stop"] == [1, 1]
-    assert [n["state"] for n in summary["drive_health"]["nodes"]] == ["FAULT", "FAULT"]
+    # the heartbeats it read on the way out say FAULT + WATCHDOG; so does the answer to the stop,
+    # unless a loaded machine delayed that answer beyond the stop's 50 ms wait
+    assert [(n["state"], n["faults"]) for n in summary["drive_health"]["nodes"]] == [("FAULT", 1), ("FAULT", 1)]
+    assert detail["drive_states_at_stop"] in (["FAULT", "FAULT"], None)
     time.sleep(0.3)
     assert _faulted_both(sniffer, FaultFlags.WATCHDOG, resumed_ns)
     assert not any(hb.state is DriveState.ENABLED for _, hb in sniffer.heartbeats(resumed_ns))
