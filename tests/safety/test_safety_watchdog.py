@@ -127,8 +127,13 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
 
 
 def _last_commands(frames: list[CanFrame], node: int) -> list[CanFrame]:
-    """The controller's last 13 command frames for ``node``: alive counters 0..12 steps behind the last one."""
-    return [f for f in frames if f.arbitration_id == PROTO.command_id(node)][-13:]
+    """The controller's last 10 command frames for ``node``: alive counters 0..9 steps behind the last.
+
+    Old counters, not just any: the 4-bit counter accepts 1..3 steps ahead, so a frame from 13..15
+    commands ago *is* fresh to the drive — indistinguishable, at the protocol level, from a new
+    command. 10 leaves a margin should the last in-flight frames not have reached the sniffer.
+    """
+    return [f for f in frames if f.arbitration_id == PROTO.command_id(node)][-10:]
 
 
 def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp_path: Path) -> None:
@@ -150,7 +155,7 @@ def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp
     finally:
         if ctrl.poll() is None:
             ctrl.kill()
-    time.sleep(0.01)  # the last in-flight frames of the dead controller reach the sniffer
+    time.sleep(0.1)  # the last in-flight frames of the dead controller reach the sniffer
     controller_frames = sniffer.frames()
     sent_by_controller = {n: sum(1 for f in controller_frames if f.arbitration_id == PROTO.command_id(n)) for n in PROTO.node_ids}
     replays = {n: _last_commands(controller_frames, n) for n in PROTO.node_ids}
@@ -182,7 +187,7 @@ def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp
         sniffer.send(frame)
         sent[kind] += 1
         time.sleep(0.001)
-    assert _faulted_both(sniffer, FaultFlags.WATCHDOG, killed_ns)
+    wait_until(lambda: _faulted_both(sniffer, FaultFlags.WATCHDOG, killed_ns), 10, "WATCHDOG faults in the heartbeats")
     _, drive_out, _ = drives.stop()
     sniffer.close()
     summary = last_json(drive_out)
