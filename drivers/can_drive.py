@@ -52,6 +52,9 @@ _NMT_FOR_ACTION = {
 }
 
 
+_LATE_READS = 32  # frames read after the deadline before a feedback counts as missing
+
+
 class CanDrivePair(DrivePair):
     """Left and right drive on one CAN bus, spoken to with :mod:`spray_hil.protocol`.
 
@@ -139,11 +142,19 @@ class CanDrivePair(DrivePair):
 
         got: dict[int, Feedback] = {}
         received_ns = sync_sent_ns
+        late_reads = 0
         while len(got) < len(self._nodes):
             remaining_ns = deadline_ns - self._clock()
             if remaining_ns <= 0:
-                break
-            frame = self._recv(remaining_ns)
+                # a stall of this process may have let the deadline pass with the answer already
+                # waiting in the socket: take what is buffered (boundedly: a flood must not hold
+                # the cycle) before declaring it missing
+                late_reads += 1
+                frame = self._recv(1) if late_reads <= _LATE_READS else None
+                if frame is None:
+                    break
+            else:
+                frame = self._recv(remaining_ns)
             if frame is not None and self._absorb(frame, echo, got):
                 received_ns = frame.timestamp_ns
 

@@ -28,13 +28,13 @@ def on_state(sample: zenoh.Sample) -> None:
           + (f"  FAULT {s['fault']}" if s["fault"] else ""), flush=True)
 
 
-with zenoh.open(config) as session:
-    session.declare_subscriber("spray_hil/*/state", on_state)
-    for reply in session.get("spray_hil/*/status", timeout=2.0):  # who is there?
-        if reply.ok is not None:
-            print("status:", reply.ok.payload.to_string())
-    try:
+try:
+    with zenoh.open(config) as session:
+        session.declare_subscriber("spray_hil/*/state", on_state)
+        for reply in session.get("spray_hil/*/status", timeout=2.0):  # who is there?
+            if reply.ok is not None:
+                print("status:", reply.ok.payload.to_string())
         while True:
             time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
+except KeyboardInterrupt:  # Ctrl-C at any point ends cleanly
+    pass

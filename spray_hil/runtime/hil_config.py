@@ -63,6 +63,18 @@ def hil_config(cfg: Config, source: str = "config") -> HilConfig:
             f"{source}: hil.protocol.voltage_limit_v={protocol.voltage_limit_v} is below what the controller may "
             f"command ({cfg.controller.voltage_margin} × {cfg.drive.supply_voltage_v} V)"
         )
+    # the controller unwraps the counter from one SYNC to the next: a period's travel at
+    # top speed must stay well inside half the counter's range
+    from spray_hil.motor import coefficients
+
+    top_rad_s = cfg.drive.supply_voltage_v * coefficients(cfg.motor).no_load_speed_per_volt
+    per_period = top_rad_s * cfg.drive.encoder_counts_per_rev / (2 * 3.141592653589793) * cfg.controller.period_ns * 1e-9
+    if 2 * per_period >= 2 ** (protocol.counts_width_bits - 1):
+        raise ConfigError(
+            f"{source}: hil.protocol.counts_width_bits={protocol.counts_width_bits} is too narrow: at top speed the "
+            f"encoder moves {per_period:.0f} counts per control period, which needs at least "
+            f"{int(2 * per_period).bit_length() + 1} bits to unwrap"
+        )
     logic = hil.drive_logic.model_copy(update={"supply_voltage_v": supply})
     return hil.model_copy(update={"protocol": protocol, "drive_logic": logic})
 
