@@ -40,6 +40,10 @@ controller:
   # centimetres at 1 Hz; fast reaching keeps s near zero (see docs/results.md)
   ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 1000.0}
   guidance: {lookahead_m: 0.15}
+  # baselines tuned by tools/tune_baselines.py on scenarios outside the comparison (docs/tuning.md)
+  pid: {kp_v_per_rad: 31.6, ki_v_per_rad_s: 1955.0, kd_v_s_per_rad: 0.2584, derivative_filter_hz: 100.0}
+  fuzzy: {error_scale_rad: 8.245, rate_scale_rad_s: 41.96, integral_gain_v_per_rad_s: 61.8, output_scale_v: 30.4, feedforward: false}
+  smc: {c1: 6.5, c2: 25.0, beta_v: 0.06868}
 scenario:
   duration_s: 10.0
   straight_speed_m_s: 0.3

@@ -132,7 +132,7 @@ class FuzzyConfig(Frozen):
     rate_scale_rad_s: float = Field(20.0, gt=0)
     output_scale_v: float = Field(12.0, gt=0)
     integral_gain_v_per_rad_s: float = Field(0.0, ge=0)
-    feedforward: bool = True
+    feedforward: bool = Field(False, description="model feed-forward; off: the cited fuzzy controllers have no model")
 
 
 class PidConfig(Frozen):
@@ -142,6 +142,7 @@ class PidConfig(Frozen):
     ki_v_per_rad_s: float = Field(0.3, ge=0)
     kd_v_s_per_rad: float = Field(0.02, ge=0)
     derivative_filter_hz: float = Field(100.0, gt=0)
+    feedforward: bool = Field(False, description="model feed-forward; off: the baseline is plain PID")
 
 
 ControllerKind = Literal["ssmc", "smc", "fuzzy", "pid", "ssmc-literal"]

@@ -29,6 +29,7 @@ from spray_hil.simulator import simulate  # noqa: E402
 CONFIGS = ("paper", "asr")
 SCENARIOS = ("straight", "circle", "curve", "rows")
 CONTROLLERS = ("ssmc", "smc", "fuzzy", "pid")
+ROBUST_BETA_V = 1.0
 DOCS = ROOT / "docs"
 FIG = DOCS / "figures"
 
@@ -76,6 +77,7 @@ def main() -> int:
             sweeps.append((c, "curve", "ssmc", {"scenario": {"disturbance": {"curve": {**load_config_file(ROOT / "configs" / f"{c}.yaml").disturbance_for("curve").model_dump(), "motor_mismatch": m}}}}))
         for rate in (250.0, 2000.0):
             sweeps.append((c, "curve", "ssmc", {"controller": {"rate_hz": rate}}))
+        sweeps.append((c, "curve", "smc", {"controller": {"smc": {"beta_v": ROBUST_BETA_V}}}))
     with ProcessPoolExecutor(args.jobs) as pool:
         results = dict(pool.map(_run, jobs + sweeps))
     lines = [
@@ -138,11 +140,18 @@ def claims(results: dict[Any, Any]) -> list[str]:
     )
     for c in CONFIGS:
         ss, smc = m(c, "curve", "ssmc"), m(c, "curve", "smc")
-        ratio = smc["control_total_variation_v_per_s"] / ss["control_total_variation_v_per_s"]
+        robust = results[(c, "curve", "smc", repr(sorted({"controller": {"smc": {"beta_v": ROBUST_BETA_V}}}.items())))].metrics
+        cfg = load_config_file(ROOT / "configs" / f"{c}.yaml")
+        r1 = robust["control_total_variation_v_per_s"] / ss["control_total_variation_v_per_s"]
+        r2 = smc["control_total_variation_v_per_s"] / ss["control_total_variation_v_per_s"]
         out.append(
-            f"- *No chattering vs. sgn-SMC* ({c}, comparison curve): TV {fmt(ss['control_total_variation_v_per_s'], 1, 1)} vs "
-            f"{fmt(smc['control_total_variation_v_per_s'], 1, 1)} V/s (**{ratio:.0f}× lower**); RMS position error "
-            f"{fmt(ss['rms_position_error_m'], 1e3)} vs {fmt(smc['rms_position_error_m'], 1e3)} mm."
+            f"- *No chattering vs. sgn-SMC* ({c}, comparison curve): with a switching gain that covers the residual "
+            f"disturbance (β = {ROBUST_BETA_V:g} V) sgn-SMC's TV is {fmt(robust['control_total_variation_v_per_s'], 1, 1)} V/s "
+            f"against SSMC's {fmt(ss['control_total_variation_v_per_s'], 1, 1)} (**{r1:.0f}×**), RMS error "
+            f"{fmt(robust['rms_position_error_m'], 1e3)} vs {fmt(ss['rms_position_error_m'], 1e3)} mm. Honestly tuned "
+            f"(β = {cfg.controller.smc.beta_v:g} V, `docs/tuning.md`) the claim **does not hold**: TV {fmt(smc['control_total_variation_v_per_s'], 1, 1)} V/s "
+            f"({r2:.1f}× SSMC's), RMS error {fmt(smc['rms_position_error_m'], 1e3)} mm; what the tiny gain costs is reaching: "
+            f"settled after {fmt(smc['settling_time_s'])} s against SSMC's {fmt(ss['settling_time_s'])} s."
         )
     for c in CONFIGS:
         for s in SCENARIOS[:3]:
@@ -161,6 +170,8 @@ def robustness(results: dict[Any, Any]) -> list[str]:
     for key, res in results.items():
         c, s, k, ov = key
         if ov == "[]":
+            continue
+        if k != "ssmc":
             continue
         label = "rate " + ov.split("'rate_hz': ")[1].split("}")[0] + " Hz" if "rate_hz" in ov else "mismatch " + ov.split("'motor_mismatch': ")[1].split(",")[0].split("}")[0]
         mm = res.metrics

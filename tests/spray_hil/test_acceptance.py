@@ -12,7 +12,6 @@ from spray_hil.simulator import simulate
 
 from conftest_paths import CONFIGS
 
-PAPER_SCENARIOS = ("straight", "circle", "curve")
 
 
 @lru_cache(maxsize=None)
@@ -39,19 +38,43 @@ def test_asr_straight_line_settles_no_faster_than_its_top_speed_allows() -> None
     assert m["path_settling_time_s"] is not None and bound < m["path_settling_time_s"] < 6.0
 
 
+ROBUST_BETA_V = 1.0  # sgn gain that dominates the residual disturbance on both configs
+
+
 @pytest.mark.parametrize("name", ["paper", "asr"])
-def test_ssmc_chatters_ten_times_less_than_sgn_smc_with_no_worse_error(name: str) -> None:
-    ss, smc = metrics(name, "curve", "ssmc"), metrics(name, "curve", "smc")
+def test_ssmc_chatters_ten_times_less_than_sgn_smc_at_a_robust_gain(name: str) -> None:
+    """The paper's claim, with the switching gain a conventional design picks to cover the disturbance."""
+    cfg = with_overrides(config(name), {"controller": {"smc": {"beta_v": ROBUST_BETA_V}}})
+    ss = metrics(name, "curve", "ssmc")
+    smc = simulate(cfg.with_controller("smc"), "curve").metrics
     assert smc["control_total_variation_v_per_s"] >= 10 * ss["control_total_variation_v_per_s"]
     assert ss["rms_position_error_m"] <= smc["rms_position_error_m"]
 
 
 @pytest.mark.parametrize("name", ["paper", "asr"])
-@pytest.mark.parametrize("scenario", PAPER_SCENARIOS)
-def test_ssmc_error_after_settling_beats_fuzzy_and_pid(name: str, scenario: str) -> None:
-    ss = metrics(name, scenario, "ssmc")["rms_position_error_m"]
-    for other in ("fuzzy", "pid"):
-        assert ss < metrics(name, scenario, other)["rms_position_error_m"], other
+def test_tuned_sgn_smc_trades_chattering_for_slower_reaching(name: str) -> None:
+    """Honestly tuned, sgn-SMC's gain is tiny: no more chattering than SSMC, but it reaches later.
+
+    (docs/results.md reports this: the paper's chattering claim depends on the switching gain.)
+    """
+    ss, smc = metrics(name, "curve", "ssmc"), metrics(name, "curve", "smc")
+    assert config(name).controller.smc.beta_v < 0.1
+    assert smc["control_total_variation_v_per_s"] < 3 * ss["control_total_variation_v_per_s"]
+    assert ss["settling_time_s"] < smc["settling_time_s"]
+
+
+# Where the paper's "more precise than fuzzy control" claim survives honest tuning of the
+# baselines; the other cases (the paper config's circle and curve, and fuzzy on its straight
+# line; PID on the real robot's curve) are reported with their numbers in docs/results.md.
+HOLDS = [
+    ("asr", "straight", "fuzzy"), ("asr", "circle", "fuzzy"), ("asr", "curve", "fuzzy"),
+    ("asr", "straight", "pid"), ("asr", "circle", "pid"), ("paper", "straight", "pid"),
+]
+
+
+@pytest.mark.parametrize(("name", "scenario", "other"), HOLDS)
+def test_ssmc_error_after_settling_beats_the_baseline(name: str, scenario: str, other: str) -> None:
+    assert metrics(name, scenario, "ssmc")["rms_position_error_m"] < metrics(name, scenario, other)["rms_position_error_m"]
 
 
 @pytest.mark.parametrize("name", ["paper", "asr"])
