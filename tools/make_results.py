@@ -162,6 +162,17 @@ def claims(results: dict[Any, Any]) -> list[str]:
                 f"- *Higher precision than fuzzy control (and PID)* ({c}, {s}): SSMC {fmt(ss, 1e3)} mm, fuzzy "
                 f"{fmt(others['fuzzy'], 1e3)} mm, PID {fmt(others['pid'], 1e3)} mm — {verdict}."
             )
+    pc, ps = m("paper", "circle", "ssmc"), m("paper", "circle", "pid")
+    out += [
+        "",
+        "Why the paper configuration's circle and curve go to the baselines: the paper's surface (c1 = 6.5,",
+        "c2 = 25) fixes SSMC's closed-loop bandwidth at ωn = 5 rad/s, below the 1 Hz (6.3 rad/s) sinusoidal load,",
+        "so whatever residual the disturbance observer leaves turns into an along-track oscillation of a few",
+        "centimetres (the robot stays on the path: see *path settle* and the trajectory figures). The honestly tuned",
+        f"PID is free to use far higher gains on the bare, coaxial motor and draws {fmt(ps['peak_current_a'], 1, 0)} A peak",
+        f"against SSMC's {fmt(pc['peak_current_a'], 1, 1)} A on the circle. On the real robot the gearbox and the body's",
+        "inertia filter the load, and SSMC is the most precise on the straight line and the circle.",
+    ]
     return out + [""]
 
 
