@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -152,7 +153,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
     ``supervise``: outlive safety stops and lost links (:mod:`spray_hil.runtime.supervisor`).
     """
     _quiet_socketcand_logger()
-    recorder = telemetry = None
+    recorder = telemetry = watch = None
     summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}
     try:
         if log_path is not None and hil.recorder.enabled:
@@ -166,6 +167,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
 
             telemetry = TelemetryPublisher(hil.telemetry, cfg.robot.name, cfg.controller.rate_hz)
             telemetry.set_config(_config_json(cfg, hil, scenario))
+        watch = _watch_recorder(recorder, telemetry)
         tap = recorder.log_frame if recorder is not None else None
         trace = None
         if supervise:
@@ -183,6 +185,8 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
 
             summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir)]
     finally:
+        if watch is not None:
+            watch.set()
         if telemetry is not None:
             stats = telemetry.stats()
             summary["telemetry"] = dataclasses.asdict(stats) if dataclasses.is_dataclass(stats) else dict(stats)
@@ -192,6 +196,23 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             summary["log"] = str(log_path)
             summary["recorder_failed"] = recorder.failed_reason
     return summary
+
+
+def _watch_recorder(recorder: Any, telemetry: Any) -> threading.Event | None:
+    """Publish a recorder failure (disk full, I/O error) live as a telemetry fault; control goes on."""
+    if recorder is None or telemetry is None:
+        return None
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.wait(0.05):
+            if recorder.failed:
+                telemetry.offer_fault(time.monotonic_ns(), "recorder", "recorder_failed",
+                                      f"flight log stopped, control continues: {recorder.failed_reason}")
+                return
+
+    threading.Thread(target=watch, name="recorder-watch", daemon=True).start()
+    return done
 
 
 def _config_json(cfg: Config, hil: HilConfig, scenario: str) -> dict[str, Any]:
@@ -392,7 +413,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
     p.add_argument("--duration", type=positive_float, default=DEMO_DEFAULT_S, metavar="S")
-    p.add_argument("--time-mode", choices=("realtime", "lockstep"), default="realtime")
+    # lockstep by default: the same frames over the same processes, reproducible on any machine however
+    # loaded; --time-mode realtime runs the loop on the wall clock (see `spray-hil bench hil`)
+    p.add_argument("--time-mode", choices=("realtime", "lockstep"), default="lockstep")
     p.add_argument("--faults", metavar="FILE", help="run the demo under a fault script")
     p.add_argument("--telemetry-port", type=int, metavar="PORT")
     p.add_argument("--out", default="out/demo", metavar="DIR")
