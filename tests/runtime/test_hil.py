@@ -145,3 +145,30 @@ def test_stopped_drive_endpoint_stops_the_controller(hub: int, tmp_path: Path) -
     summary = last_json(out)
     assert "feedback missing" in summary["fault"] or "heartbeat lost" in summary["fault"]
     assert "safety stop" in err
+
+
+def test_sigterm_zeroes_and_disables_the_drives_before_exit(hub: int, tmp_path: Path) -> None:
+    cfg_path = _relaxed(tmp_path)
+    drives = start_drives(hub, "realtime", cfg_path)
+    ctrl = subprocess.Popen(
+        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
+         "--no-telemetry", "--no-log", *bus_args(hub, "realtime")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    try:
+        time.sleep(2.5)
+        assert ctrl.poll() is None, ctrl.communicate()
+        ctrl.send_signal(signal.SIGTERM)
+        out, err = ctrl.communicate(timeout=30)
+        time.sleep(0.3)  # let a heartbeat or two pass
+    finally:
+        if ctrl.poll() is None:
+            ctrl.kill()
+        code, drive_out, _ = drives.stop()
+    assert ctrl.returncode == 0, err[-2000:]
+    summary = last_json(out)
+    assert summary["stopped_by"] == "SIGTERM" and summary["fault"] == ""
+    drive = last_json(drive_out)
+    # disabled on purpose, not by the watchdog: no fault latched, and nothing driven
+    assert drive["states"] == ["DISABLED", "DISABLED"] and drive["output_voltage_v"] == [0.0, 0.0]
+    assert not any("WATCHDOG" in f for f in drive["faults"])
