@@ -17,8 +17,34 @@ from spray_hil.runtime.sim_cli import positive_float
 ROOT = Path(__file__).resolve().parents[2]
 
 
+BENCH_HIL = {
+    # the benchmark measures the loop: it must not end at the first stall the way the robot's safety
+    # limits (25 ms stall, 10 missed feedbacks, 50 ms watchdog) end a run; overruns are counted instead
+    "drive_logic": {"watchdog_timeout_ns": 1_000_000_000},
+    "loop": {"max_stall_s": 1.0, "max_missed_feedback": 1000},
+}
+
+
+def _bench_config(config: str | None) -> str:
+    import tempfile
+
+    import yaml
+
+    from spray_hil.config import builtin_config_path
+
+    src = Path(config) if config and Path(config).exists() else builtin_config_path(config or "asr")
+    data = yaml.safe_load(src.read_text()) or {}
+    hil = data.setdefault("hil", {})
+    for section, values in BENCH_HIL.items():
+        hil.setdefault(section, {}).update(values)
+    out = Path(tempfile.mkdtemp(prefix="spray-hil-bench-")) / src.name
+    out.write_text(yaml.safe_dump(data))
+    return str(out)
+
+
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool) -> int:
     """Hub, virtual drives (real time) and the controller as three processes, per control rate."""
+    config = _bench_config(config)
     from spray_hil.runtime.hil_cli import _last_json, _Proc
     from virtual_bus.hub import parse_ready_line
 

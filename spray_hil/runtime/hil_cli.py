@@ -142,6 +142,9 @@ def _run_once(cfg: Config, hil: HilConfig, scenario: str, duration: float | None
         except DriveFaultError as exc:
             summary["fault"] = str(exc)
             summary["fault_detail"] = loop.fault_detail
+            if loop.last_result is not None:  # the cycles before the stop
+                summary.update(loop.last_result.metrics)
+                summary["timing"] = loop.last_result.timing
         summary["drive_health"] = _health_json(drives.health())
     return trace
 

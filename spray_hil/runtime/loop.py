@@ -100,6 +100,7 @@ class ControlLoop:
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
         self._last_feedback_ns: int | None = None
         self.fault_detail: dict[str, Any] | None = None
+        self.last_result: LoopResult | None = None
 
     @property
     def cycle_reached(self) -> int:
@@ -315,6 +316,7 @@ class ControlLoop:
             "cpu_us_per_cycle": cpu / max(cycles, 1) / 1e3,
         }
         result = LoopResult(cycles, metrics, timing, fault, self._stop_reason, trace, history_u, history_c)
+        self.last_result = result  # also after a safety stop: what ran until then is still worth reporting
         if fault:
             raise DriveFaultError(fault)
         return result
