@@ -77,6 +77,15 @@ def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
     assert last_json(out)["syncs"] == timing["cycles"] + 1
 
 
+def _controller(cfg_path: Path, port: int) -> subprocess.Popen[str]:
+    """A long real-time `spray-hil run` in its own process."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
+         "--no-telemetry", "--no-log", *bus_args(port, "realtime")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+
+
 def _heartbeats(port: int, seconds: float) -> list[tuple[float, Heartbeat]]:
     proto = ProtocolConfig(voltage_limit_v=24.0)
     bus = open_bus(TransportConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0"))
@@ -104,11 +113,7 @@ def test_killed_controller_leaves_drives_at_zero_with_a_latched_fault(hub: int, 
         "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
     })
     drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = subprocess.Popen(
-        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
-         "--no-telemetry", "--no-log", *bus_args(hub, "realtime")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-    )
+    ctrl = _controller(cfg_path, hub)
     try:
         time.sleep(3.0)
         assert ctrl.poll() is None, ctrl.communicate()
@@ -129,11 +134,7 @@ def test_killed_controller_leaves_drives_at_zero_with_a_latched_fault(hub: int, 
 def test_stopped_drive_endpoint_stops_the_controller(hub: int, tmp_path: Path) -> None:
     cfg_path = _relaxed(tmp_path)
     drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = subprocess.Popen(
-        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
-         "--no-telemetry", "--no-log", *bus_args(hub, "realtime")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-    )
+    ctrl = _controller(cfg_path, hub)
     try:
         time.sleep(2.0)
         drives.kill()
@@ -150,11 +151,7 @@ def test_stopped_drive_endpoint_stops_the_controller(hub: int, tmp_path: Path) -
 def test_sigterm_zeroes_and_disables_the_drives_before_exit(hub: int, tmp_path: Path) -> None:
     cfg_path = _relaxed(tmp_path)
     drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = subprocess.Popen(
-        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
-         "--no-telemetry", "--no-log", *bus_args(hub, "realtime")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-    )
+    ctrl = _controller(cfg_path, hub)
     try:
         time.sleep(2.5)
         assert ctrl.poll() is None, ctrl.communicate()
