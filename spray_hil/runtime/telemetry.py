@@ -17,7 +17,9 @@ key expression                      kind       payload
 ``<prefix>/<robot>/fault``          put        FaultEvent JSON (``spray_hil.FaultEvent`` v1);
                                                own priority lane INTERACTIVE_HIGH, express,
                                                reliable, DROP (never blocks)
-``<prefix>/<robot>/status``         queryable  JSON: latest state summary, counters, uptime
+``<prefix>/<robot>/status``         queryable  JSON: latest state summary, counters, uptime,
+                                               ``last_fault`` (the latest FaultEvent or null,
+                                               for a viewer that joined after it)
 ``<prefix>/<robot>/config``         queryable  the run's configuration JSON (``set_config``);
                                                an error reply until one is set
 ``<prefix>/<robot>/schema/<name>``  queryable  JSON Schema, ``<name>`` one of ``loop_state``,
@@ -27,7 +29,9 @@ key expression                      kind       payload
 
 Every Zenoh config built here disables multicast scouting and uses the given
 (default loopback ``tcp/127.0.0.1``) endpoints. A user's own Zenoh config file
-(``zenoh_config_file``) is used as it is.
+(``zenoh_config_file``) is used as it is, except for the keys listed in
+``zenoh_overrides`` (e.g. this robot's certificate paths or listen port on top
+of ``configs/zenoh/secure/controller.json5``, the TLS + access-control config).
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
 ROBOT_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _PREFIX_RE: Final = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 _ENDPOINT_RE: Final = re.compile(r"^[a-z0-9]+/\S+$")
+_CONFIG_KEY_RE: Final = re.compile(r"^[A-Za-z0-9_]+(/[A-Za-z0-9_]+)*$")
 STATUS_SCHEMA: Final = "spray_hil.TelemetryStatus"
 FAULT_QUEUE_SIZE: Final = 1024
 
@@ -71,6 +76,10 @@ class TelemetryConfig(BaseModel):
     zenoh_config_file: Path | None = Field(
         None, description="a user's Zenoh json5 config, used as is (our defaults then do not apply)"
     )
+    zenoh_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Zenoh config keys ('/'-separated, e.g. 'listen/endpoints', "
+                    "'transport/link/tls/root_ca_certificate') set on top of the file or our defaults")
     queue_size: int = Field(64, ge=1, le=1_000_000)
 
     @field_validator("key_prefix")
@@ -89,6 +98,18 @@ class TelemetryConfig(BaseModel):
             if not _ENDPOINT_RE.match(endpoint):
                 raise ValueError(f"endpoint {endpoint!r} is not of the form proto/address, "
                                  "e.g. tcp/127.0.0.1:7447")
+        return value
+
+    @field_validator("zenoh_overrides")
+    @classmethod
+    def _overrides(cls, value: dict[str, Any]) -> dict[str, Any]:
+        for key, item in value.items():
+            if not _CONFIG_KEY_RE.match(key):
+                raise ValueError(f"zenoh_overrides key {key!r} is not a '/'-separated Zenoh config path")
+            try:
+                json.dumps(item, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"zenoh_overrides[{key!r}] is not a JSON value: {exc}") from exc
         return value
 
     @model_validator(mode="after")
@@ -114,20 +135,22 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     config_file: Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
     """A Zenoh config: the user's file as is, or ours (no multicast scouting, given endpoints).
 
     An empty ``listen`` is written explicitly: Zenoh's peer default would listen
-    on every interface.
+    on every interface. ``overrides`` (config path -> JSON value) are set last.
     """
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
             raise ConfigError(f"telemetry: Zenoh config file {path} does not exist")
         try:
-            return zenoh.Config.from_file(str(path))
+            config = zenoh.Config.from_file(str(path))
         except zenoh.ZError as exc:
             raise ConfigError(f"telemetry: Zenoh config file {path}: {exc}") from exc
+        return _override(config, overrides, f" (on top of {path})")
     config = zenoh.Config()
     try:
         config.insert_json5("mode", json.dumps(mode))
@@ -137,6 +160,15 @@ def zenoh_config(
     except zenoh.ZError as exc:
         raise ConfigError(f"telemetry: invalid Zenoh setting ({mode=}, {listen=}, {connect=}): "
                           f"{exc}") from exc
+    return _override(config, overrides, "")
+
+
+def _override(config: zenoh.Config, overrides: Mapping[str, Any] | None, where: str) -> zenoh.Config:
+    for key, value in (overrides or {}).items():
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except (zenoh.ZError, TypeError, ValueError) as exc:
+            raise ConfigError(f"telemetry: zenoh_overrides[{key!r}] = {value!r}{where}: {exc}") from exc
     return config
 
 
@@ -213,6 +245,7 @@ class TelemetryPublisher:
         self._faults: deque[FaultEvent] = deque(maxlen=FAULT_QUEUE_SIZE)
         self._wake = threading.Event()
         self._latest: LoopState | None = None
+        self._last_fault: FaultEvent | None = None
         self._config_json: bytes | None = None
         self._offered = self._taken = self._published = self._errors = 0
         self._faults_offered = self._faults_taken = self._faults_published = 0
@@ -225,7 +258,7 @@ class TelemetryPublisher:
             self._closing = True
             return
         zconf = zenoh_config(mode=cfg.mode, listen=cfg.listen, connect=cfg.connect,
-                             config_file=cfg.zenoh_config_file)
+                             config_file=cfg.zenoh_config_file, overrides=cfg.zenoh_overrides)
         self._session = open_session(zconf, f"telemetry for robot {robot!r}")
         try:
             self._declare(self._session)
@@ -278,10 +311,12 @@ class TelemetryPublisher:
 
     def offer_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
         """Queue a fault event for publication (not decimated, never blocks)."""
+        event = FaultEvent(t_ns, source, code, reason)
+        self._last_fault = event
         if self._closing:
             return
         self._faults_offered += 1
-        self._faults.append(FaultEvent(t_ns, source, code, reason))
+        self._faults.append(event)
         self._wake.set()
 
     def set_config(self, config: Mapping[str, Any]) -> None:
@@ -307,7 +342,7 @@ class TelemetryPublisher:
 
     def status(self) -> dict[str, Any]:
         """What the status queryable answers."""
-        latest = self._latest
+        latest, last_fault = self._latest, self._last_fault
         summary = None
         if latest is not None:
             summary = {k: getattr(latest, k) for k in (
@@ -322,6 +357,7 @@ class TelemetryPublisher:
             "rate_hz": self._cfg.rate_hz,
             "stats": asdict(self.stats()),
             "latest": summary,
+            "last_fault": None if last_fault is None else fault_to_json_dict(last_fault),
         }
 
     # ------------------------------------------------------- background side
