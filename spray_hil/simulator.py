@@ -33,24 +33,26 @@ class SimResult:
 
 
 class TraceRecorder:
-    """Rows that a loop appends one control cycle at a time (lists: cheaper than numpy row writes)."""
+    """One row per control cycle in a buffer allocated up front (no growth during a run)."""
 
-    def __init__(self, n: int = 0) -> None:
-        del n  # kept for callers that know the length; lists grow as needed
-        self.rows: list[tuple[float, ...]] = []
+    _COLUMNS = 16
 
-    @property
-    def n(self) -> int:
-        return len(self.rows)
+    def __init__(self, n: int) -> None:
+        self._buf = np.empty((max(n, 1), self._COLUMNS))
+        self.n = 0
 
     def add(
         self, t_s: float, pose: tuple[float, float, float], ref: tuple[float, float, float], path_m: float,
         u: tuple[float, float], i: tuple[float, float], s: tuple[float, float], w: tuple[float, float],
     ) -> None:
-        self.rows.append((t_s, *pose, *ref, path_m, *u, *i, *s, *w))
+        k = self.n
+        if k == self._buf.shape[0]:  # a caller that undercounted: grow once by doubling
+            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
+        self._buf[k] = (t_s, *pose, *ref, path_m, *u, *i, *s, *w)
+        self.n = k + 1
 
     def trace(self) -> RunTrace:
-        a = np.array(self.rows, dtype=float).reshape(len(self.rows), 16)
+        a = self._buf[: self.n]
         return RunTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], a[:, 8:10], a[:, 10:12], a[:, 12:14], a[:, 14:16])
 
 

@@ -1,12 +1,11 @@
 # A healthy socketcand link and CAN bus at a realistic level of imperfection:
-# ~0.1 % lost frames, tens of microseconds of jitter, very rare duplicates
-# (a retransmission after an error only the sender saw) and an occasional
-# protocol error frame. Times are seconds since the hub started.
-description: realistic socketcand link, ~0.1% drops, small jitter, rare duplicates
+# ~0.1 % lost frames, very rare duplicates (a retransmission after an error only
+# the sender saw) and an occasional protocol error frame. Times are seconds since
+# the hub started. No extra latency: the TCP hop through the hub already adds
+# 0.2-1 ms, and the hub's asyncio timers wait in whole milliseconds, so a
+# sub-millisecond delay would be emulated as ~1 ms (harsh.yaml has real delays).
+description: realistic socketcand link, ~0.1% drops, rare duplicates, rare error frames
 seed: 20240601
-latency:
-  - constant_s: 0.0001            # gateway / TCP hop
-    jitter: {kind: exponential, mean_s: 0.00005}
 drop:
   - probability: 0.001
 duplicate:
