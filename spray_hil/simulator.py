@@ -38,7 +38,8 @@ class TraceRecorder:
     _COLUMNS = 16
 
     def __init__(self, n: int) -> None:
-        self._buf = np.empty((max(n, 1), self._COLUMNS))
+        # filled now, not lazily mapped: memory is taken at the start of a run and stays flat
+        self._buf = np.full((max(n, 1), self._COLUMNS), np.nan)
         self.n = 0
 
     def add(

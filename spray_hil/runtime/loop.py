@@ -179,9 +179,11 @@ class ControlLoop:
                 old_handlers[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
         k0 = self._k0
         rec = TraceRecorder(max(n - k0, 0) + 1)
-        jitter = np.zeros(max(n - k0, 0) + 1, dtype=np.int64)
-        latency = np.zeros_like(jitter)
-        compute = np.zeros_like(jitter)
+        # np.full writes every page now: the buffers are resident from the start, so the
+        # process's memory stays flat for the whole run (zeros would be mapped lazily)
+        jitter = np.full(max(n - k0, 0) + 1, 0, dtype=np.int64)
+        latency = np.full_like(jitter, 0)
+        compute = np.full_like(jitter, 0)
         history_u: list[tuple[float, float]] = []
         history_c: list[tuple[int, int]] = []
         fault, overruns, missed, total_missed, miss_start = "", 0, 0, 0, 0
