@@ -25,9 +25,8 @@ samples the controller's VmRSS while it runs. Afterwards it checks:
      delivery count must match its list (``queue_drops == 0``).
    - the timestamps of the logged frames never decrease.
 3. **memory**: the least-squares slope of VmRSS after warm-up must stay within
-   ``--max-rss-slope-kib-min``. The report also shows how much of the slope the loop's
-   per-cycle history explains (its trace rows and timing arrays, measured in a fresh process).
-   ``--allow-trace-growth`` judges only the rest.
+   ``--max-rss-slope-kib-min``, net of the MCAP writer's chunk index (one entry per chunk,
+   kept for the file's summary; measured from the log itself).
 4. It records the loop statistics (timing, drive health, telemetry, recorder, hub fault
    counts) in ``OUT/soak-report.json``.
 
@@ -199,45 +198,33 @@ def rss_kib(pid: int) -> int | None:
     return None
 
 
+def mcap_index_kib_per_min(log_path: Path, duration_s: float) -> float:
+    """Growth the MCAP writer's in-memory chunk index explains: chunks × bytes per index entry."""
+    import pickle
+    import tracemalloc
+
+    from mcap.reader import make_reader
+
+    with open(log_path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    chunks = summary.chunk_indexes if summary is not None else []
+    if not chunks:
+        return 0.0
+    sample = chunks[:500]
+    tracemalloc.start()
+    copies = [pickle.loads(pickle.dumps(c)) for c in sample]
+    size, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    del copies
+    return len(chunks) * size / len(sample) / 1024.0 / (duration_s / 60.0)
+
+
 def slope_kib_per_min(samples: Sequence[tuple[float, int]]) -> float:
     """Least-squares slope of (seconds, KiB) samples, in KiB per minute (nan if < 3 samples)."""
     if len(samples) < 3:
         return math.nan
     t, kib = np.array(samples, dtype=float).T
     return float(np.polyfit(t, kib, 1)[0]) * 60.0
-
-
-_HISTORY_PROBE = r"""
-import sys
-from spray_hil.simulator import TraceRecorder
-
-def rss_kib():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-
-rows = int(sys.argv[1])
-before = rss_kib()
-rec = TraceRecorder(rows)
-for i in range(rows):
-    x = i * 1.000001  # fresh float objects, as the loop's are
-    rec.add(x, (x + 1, x + 2, x + 3), (x + 4, x + 5, x + 6), x + 7, (x + 8, x + 9), (x + 10, x + 11),
-            (x + 12, x + 13), (x + 14, x + 15))
-print((rss_kib() - before) * 1024 / rows)
-"""
-
-
-def history_bytes_per_cycle(rows: int = 200_000) -> float:
-    """Resident memory the loop's per-cycle history costs, measured in a fresh process.
-
-    One :class:`~spray_hil.simulator.TraceRecorder` row (a tuple of 16 fresh floats, in a
-    list) plus the loop's three int64 timing arrays, whose pages are touched as they fill.
-    """
-    probe = subprocess.run([sys.executable, "-c", _HISTORY_PROBE, str(rows)], capture_output=True, text=True,
-                           cwd=ROOT, timeout=300)
-    if probe.returncode != 0:
-        raise RuntimeError(f"history probe failed: {probe.stderr[-500:]}")
-    return float(probe.stdout.strip()) + 3 * 8
 
 
 class RssSampler:
@@ -413,15 +400,16 @@ def run_soak(args: argparse.Namespace) -> tuple[list[Check], dict[str, Any]]:
     # after warm-up, and only while the loop runs (at the end the trace becomes arrays, metrics, a summary)
     samples = [s for s in rig["rss"] if warmup_s <= s[0] <= duration_s]
     slope = slope_kib_per_min(samples)
-    achieved = timing.get("achieved_rate_hz")  # rows accrue per controlled cycle, not per period
-    history = history_bytes_per_cycle() * (achieved if achieved and math.isfinite(achieved) else rate) * 60.0 / 1024.0
-    judged = slope - history if args.allow_trace_growth else slope
+    # The MCAP writer must keep one chunk index per chunk until it writes the file's summary at
+    # close: that growth is the format's, measured here from the log itself; everything else
+    # (the loop's buffers are allocated and touched up front) must be flat.
+    index = mcap_index_kib_per_min(Path(rig["log"]), duration_s)
+    judged = slope - index
     checks.append(Check("memory", math.isfinite(judged) and judged <= args.max_rss_slope_kib_min,
                         f"VmRSS slope {slope:+.0f} KiB/min after {warmup_s:.0f} s warm-up ({len(samples)} samples, "
                         f"{samples[0][1] / 1024 if samples else math.nan:.1f} -> "
-                        f"{samples[-1][1] / 1024 if samples else math.nan:.1f} MiB); the loop's in-memory history "
-                        f"explains {history:+.0f} KiB/min; judged {judged:+.0f} <= {args.max_rss_slope_kib_min:g}"
-                        + (" (history allowed)" if args.allow_trace_growth else "")))
+                        f"{samples[-1][1] / 1024 if samples else math.nan:.1f} MiB); the MCAP writer's chunk index "
+                        f"accounts for {index:+.0f} KiB/min; the rest {judged:+.0f} <= {args.max_rss_slope_kib_min:g}"))
     channel = (rig["hub"].get("channels") or {}).get("can0", {})
     report = {
         "minutes": args.minutes, "rate_hz": rate, "scenario": args.scenario, "faults": str(args.faults),
@@ -432,7 +420,7 @@ def run_soak(args: argparse.Namespace) -> tuple[list[Check], dict[str, Any]]:
         "metrics": {k: v for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
         "frames": asdict(acc), "hub_faults": channel.get("faults"), "bus_load": channel.get("bus_load"),
         "drives": {k: rig["drives"].get(k) for k in ("frames_rx", "frames_tx", "syncs", "states", "faults")},
-        "rss": {"slope_kib_per_min": slope, "history_kib_per_min": history, "warmup_s": warmup_s,
+        "rss": {"slope_kib_per_min": slope, "mcap_index_kib_per_min": index, "warmup_s": warmup_s,
                 "samples": rig["rss"]},
     }
     (out / "soak-report.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
@@ -507,8 +495,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="default out/soak/<time>")
     p.add_argument("--sample-s", type=float, default=2.0, help="VmRSS sampling period")
     p.add_argument("--max-rss-slope-kib-min", type=float, default=256.0)
-    p.add_argument("--allow-trace-growth", action="store_true",
-                   help="judge memory growth net of the loop's in-memory per-cycle history")
     p.add_argument("--strip-latency", action="store_true",
                    help="drop the script's latency rules (the hub cannot emulate sub-millisecond latency: "
                         "asyncio's epoll waits round up to 1 ms, so 100 µs becomes ~1.3 ms per hop)")
