@@ -35,7 +35,9 @@ def seqs(msgs: list[can.Message], can_id: int = 0x100) -> list[int]:
 @pytest.mark.parametrize("name", ["realistic.yaml", "harsh.yaml"])
 def test_shipped_fault_scripts_load(name: str) -> None:
     s = load_fault_script(REPO / "configs/faults" / name)
-    assert s.has_bus_faults and s.drop and s.duplicate and s.latency
+    assert s.has_bus_faults and s.drop and s.duplicate
+    # the hub's timers wait in whole milliseconds: only the harsh script delays frames
+    assert bool(s.latency) == (name == "harsh.yaml")
 
 
 def test_realistic_script_is_at_the_realistic_level() -> None:
