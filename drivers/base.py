@@ -17,7 +17,7 @@ from enum import Enum
 from types import MappingProxyType, TracebackType
 from typing import TYPE_CHECKING, Any, Self
 
-from spray_hil.errors import BusError
+from spray_hil.errors import BusError, ConfigError
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, sign_extend, unwrap_counts
 
 if TYPE_CHECKING:
@@ -138,8 +138,15 @@ class DrivePair(ABC):
 
     @classmethod
     def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> Self:
-        """Construct a driver from configuration (the registry's common factory)."""
-        raise NotImplementedError(f"{cls.__name__} does not support open()")
+        """Construct a driver from configuration (the registry's common factory).
+
+        A drive family that can only be built in code (a test fake, say) keeps this default,
+        which tells a user who named it in a config file why it cannot be used there.
+        """
+        raise ConfigError(
+            f"hil.loop.driver: {cls.__name__} cannot be opened from a configuration "
+            f"(it defines no open(transport=, protocol=) factory)"
+        )
 
     # ---------------------------------------------------------- lifecycle
     @property

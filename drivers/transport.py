@@ -2,7 +2,7 @@
 
 Only three interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
 CAN support), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub
-or a real daemon) and ``virtual`` (in-process). ``udp_multicast`` cannot be
+or a real daemon) and ``virtual`` (in-process). UDP multicast cannot be
 configured: it would send traffic off the machine.
 """
 
