@@ -2,7 +2,7 @@
 # a 24 V battery, a 5.5 A current limit, a 2048 count/rev motor-shaft encoder,
 # a 40 kg robot carrying a 20 L pesticide tank. Default config of spray-hil.
 #
-# Values the paper does not give (design notes §2), and why:
+# Values the paper does not give (docs/design.md §2), and why:
 # - supply 24 V: the usual battery bus of 70 W servo drives; top speed then
 #   24 V × 14.89 rad/s/V / 33 × 0.05 m ≈ 0.54 m/s.
 # - current limit 5.5 A: 70 W / 24 V ≈ 2.9 A continuous, ~2× peak for acceleration

@@ -1,10 +1,10 @@
-"""Drive adapters: the :class:`~drivers.base.DrivePair` interface and its CAN implementation.
+"""Drive adapters: the :class:`~spray_hil.drivers.base.DrivePair` interface and its CAN implementation.
 
-python-can is imported only by :mod:`drivers.can_drive` and :mod:`drivers.transport`;
-importing this package (or :mod:`drivers.base`) does not pull it in.
+python-can is imported only by :mod:`spray_hil.drivers.can_drive` and :mod:`spray_hil.drivers.transport`;
+importing this package (or :mod:`spray_hil.drivers.base`) does not pull it in.
 """
 
-from drivers.base import (
+from spray_hil.drivers.base import (
     DriveAction,
     DriveHealth,
     DrivePair,

@@ -21,7 +21,7 @@ from spray_hil.errors import BusError, ConfigError
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, sign_extend, unwrap_counts
 
 if TYPE_CHECKING:
-    from drivers.transport import TransportConfig
+    from spray_hil.drivers.transport import TransportConfig
     from spray_hil.protocol import ProtocolConfig
 
 

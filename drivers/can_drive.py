@@ -11,7 +11,7 @@ from typing import Any
 
 import can
 
-from drivers.base import (
+from spray_hil.drivers.base import (
     DriveAction,
     DriveHealth,
     DrivePair,
@@ -19,7 +19,7 @@ from drivers.base import (
     RawWheelFeedback,
     WheelCommand,
 )
-from drivers.transport import TransportConfig, frame_to_message, link_dead_reason, message_to_frame, open_bus
+from spray_hil.drivers.transport import TransportConfig, frame_to_message, link_dead_reason, message_to_frame, open_bus
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (

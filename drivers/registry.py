@@ -12,12 +12,12 @@ import importlib
 from collections.abc import Iterable, Mapping
 from importlib.metadata import EntryPoint, entry_points
 
-from drivers.base import DrivePair
+from spray_hil.drivers.base import DrivePair
 from spray_hil.errors import ConfigError
 
 ENTRY_POINT_GROUP = "spray_hil.drivers"
 #: Built-ins as "module:attribute", imported only when asked for.
-BUILTIN_DRIVERS: Mapping[str, str] = {"can": "drivers.can_drive:CanDrivePair"}
+BUILTIN_DRIVERS: Mapping[str, str] = {"can": "spray_hil.drivers.can_drive:CanDrivePair"}
 
 
 def _load(name: str, target: str, source: str) -> type[DrivePair]:

@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # commands with their own argparse: everything after the name is theirs
-_PASSTHROUGH = {"telemetry": "spray_hil.runtime.telemetry_cli", "bus": "virtual_bus.hub"}
+_PASSTHROUGH = {"telemetry": "spray_hil.runtime.telemetry_cli", "bus": "spray_hil.virtual_bus.hub"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

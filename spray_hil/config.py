@@ -50,7 +50,7 @@ class TankConfig(Frozen):
 
 
 class RobotConfig(Frozen):
-    """Geometry and body of the differential-drive robot (paper §2, design notes §2)."""
+    """Geometry and body of the differential-drive robot (paper §2, docs/design.md §2)."""
 
     name: str = Field("asr-01", pattern=r"^[A-Za-z0-9_\-]{1,64}$")
     wheel_radius_m: float = Field(0.05, gt=0, le=1)
@@ -168,7 +168,7 @@ class ControllerConfig(Frozen):
 
 
 class DisturbanceConfig(Frozen):
-    """Greenhouse disturbances (design notes §3.7), seeded and reproducible.
+    """Greenhouse disturbances (docs/design.md §3.7), seeded and reproducible.
 
     The paper's unit-less amplitudes ("dt = 100·randn", "dt = 1000·sin(2πt)") are
     read as wheel-axle load torques: ``paper_unit_n_m`` N·m at the wheel per paper unit.
@@ -193,7 +193,7 @@ ScenarioName = Literal["straight", "circle", "curve", "rows"]
 
 
 class ScenarioConfig(Frozen):
-    """Reference trajectories and initial poses (design notes §4)."""
+    """Reference trajectories and initial poses (docs/design.md §4)."""
 
     duration_s: float = Field(10.0, gt=0, le=3600)
     straight_speed_m_s: float = Field(0.3, gt=0, le=10)
@@ -278,26 +278,23 @@ def load_config_file(path: str | Path, model: type[BaseModel] = Config) -> Any:
     return parse_config(text, str(p), model)
 
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+def load_builtin_config(name: str) -> Config:
+    """A shipped config by name (``asr``, ``paper``), read as package data."""
+    from spray_hil.resources import builtin_config
 
-
-def builtin_config_path(name: str) -> Path:
-    """Path of a shipped config (``asr`` or ``paper``), in the repo or installed package."""
-    for base in (CONFIG_DIR, Path(__file__).resolve().parent / "configs"):
-        candidate = base / f"{name}.yaml"
-        if candidate.exists():
-            return candidate
-    raise ConfigError(f"no built-in config named {name!r} (looked in {CONFIG_DIR})")
+    entry = builtin_config(name)
+    cfg: Config = parse_config(entry.read_text(encoding="utf-8"), f"{name} (built-in config)")
+    return cfg
 
 
 def resolve_config(arg: str | None) -> Config:
     """A CLI ``--config`` value: a path, a built-in name (``asr``/``paper``), or None → asr."""
     if arg is None:
-        return load_config_file(builtin_config_path("asr"))
+        return load_builtin_config("asr")
     p = Path(arg)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return load_config_file(p)
-    return load_config_file(builtin_config_path(arg))
+    return load_builtin_config(arg)
 
 
 def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:

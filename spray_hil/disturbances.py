@@ -1,4 +1,4 @@
-"""Greenhouse disturbances as physical load torques at the wheel axles (design notes §3.7).
+"""Greenhouse disturbances as physical load torques at the wheel axles (docs/design.md §3.7).
 
 The paper adds "dt = 100·randn" (straight line) and "dt = 1000·sin(2πt)" (circle)
 without units or an injection point. spray-hil reads them as load torques at the

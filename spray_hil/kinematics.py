@@ -1,6 +1,6 @@
 """Kinematics of the differential-drive robot (paper §2, §3.1, §3.2).
 
-Sign convention (design notes §3.5), used everywhere in spray-hil: ROS REP 103 —
+Sign convention (docs/design.md §3.5), used everywhere in spray-hil: ROS REP 103 —
 x forward, y left, z up, angles counter-clockwise positive. Wheel index 0 is the
 LEFT wheel, 1 the RIGHT wheel. With that convention a positive turn (θ' > 0,
 CCW, a left turn) makes the right wheel travel further than the left one:
@@ -14,7 +14,7 @@ right wheel; both are the same physics under this convention.
 
 Eq. 5, ρ = (d/2)/sin(θ'/2), divides by zero on a straight line (θ' → 0). The arc
 length ρ·θ' = d/sinc(θ'/2) is smooth through θ' = 0, so we never form ρ itself
-(design notes §3.6): the straight-line limit is the value of the same expression.
+(docs/design.md §3.6): the straight-line limit is the value of the same expression.
 
 Everything here works on plain floats: these functions run every control period.
 """
@@ -106,7 +106,7 @@ def inverse_kinematics(
 def wheel_to_motor_angles(
     left_m: float, right_m: float, wheel_radius_m: float, gear_ratio: float
 ) -> tuple[float, float]:
-    """Eq. 8 with the gearbox (design notes §3.4): θ_motor = N·L/r."""
+    """Eq. 8 with the gearbox (docs/design.md §3.4): θ_motor = N·L/r."""
     k = gear_ratio / wheel_radius_m
     return k * left_m, k * right_m
 

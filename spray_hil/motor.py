@@ -94,7 +94,7 @@ def body_inertia_matrix(
 def motor_inertia_matrix(
     cfg: Config, liquid_l: float | None = None, sloshing: bool = False
 ) -> NDArray[np.float64]:
-    """Total inertia at the two MOTOR shafts: rotor + (wheel + body)/N² (design notes §3.4)."""
+    """Total inertia at the two MOTOR shafts: rotor + (wheel + body)/N² (docs/design.md §3.4)."""
     n = cfg.drive.gear_ratio
     wheel = cfg.robot.wheel_inertia_kg_m2 * np.eye(2)
     body = body_inertia_matrix(cfg, liquid_l, sloshing)

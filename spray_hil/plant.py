@@ -1,7 +1,7 @@
 """The physical robot: two drives, gearboxes, body, tank and soil — one implementation.
 
 Both the offline simulator and the virtual drive endpoint step this class, so the
-physics exists once (design notes §1). State of the drive train (motor side)::
+physics exists once (docs/design.md §1). State of the drive train (motor side)::
 
     x = [θL, θR, ωL, ωR, iL, iR]         motor angles, speeds, armature currents
     La·i̇  = u − Ra·i − Ke·ω               (armature, per motor)

@@ -1,6 +1,6 @@
 """Offline closed-loop simulator: the controller and the plant, no bus.
 
-It runs exactly what the HIL loop runs, in the same order (design notes §1):
+It runs exactly what the HIL loop runs, in the same order (docs/design.md §1):
 at cycle k the plant's encoder counts at t_k go to
 :meth:`~spray_hil.controller.TrackingController.step`; the plant then advances
 over [t_k, t_{k+1}) with the voltage committed in cycle k−1 (the synchronous

@@ -4,7 +4,7 @@ Sliding surface (eq. 14), with e = θd − θ:
 
     s = ë + c1·ė + c2·e,      c1 = 6.5, c2 = 25  →  ωn = 5 rad/s, ζ = 0.65
 
-Continuous-time equivalent control (eq. 19, corrected — design notes §3.1).
+Continuous-time equivalent control (eq. 19, corrected — docs/design.md §3.1).
 From A1·θ‴ + A2·θ″ + A3·θ′ = C·u (eq. 17) and ṡ = θd‴ − θ‴ + c1·ë + c2·ė = 0:
 
     u_eq = (A1/C)·θd‴ + (A2/C)·θd″ + (A3/C)·θd′ + ((A1·c1 − A2)/C)·ë + ((A1·c2 − A3)/C)·ė
@@ -64,7 +64,7 @@ def sliding_surface(e: float, de: float, dde: float, c1: float, c2: float) -> fl
 def equivalent_control(
     ref: WheelReference, de: float, dde: float, a1: float, a2: float, a3: float, c: float, c1: float, c2: float
 ) -> float:
-    """Eq. 19 (corrected derivative orders, design notes §3.1), continuous time."""
+    """Eq. 19 (corrected derivative orders, docs/design.md §3.1), continuous time."""
     return (
         a1 * ref.jerk_rad_s3 + a2 * ref.accel_rad_s2 + a3 * ref.rate_rad_s
         + (a1 * c1 - a2) * dde + (a1 * c2 - a3) * de
@@ -143,7 +143,7 @@ class ConventionalSlidingMode(_DiscreteSurfaceLaw):
 class LiteralSmoothSlidingMode(WheelLaw):
     """The paper's eq. 20 (with eq. 19 corrected) evaluated at the sampling instants, as printed.
 
-    Kept to demonstrate design notes §3.2: it is unstable at every realistic rate.
+    Kept to demonstrate docs/design.md §3.2: it is unstable at every realistic rate.
     """
 
     kind = "ssmc-literal"

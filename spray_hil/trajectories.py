@@ -1,8 +1,8 @@
-"""Reference trajectories with analytic derivatives (design notes §4).
+"""Reference trajectories with analytic derivatives (docs/design.md §4).
 
 A reference gives, at time t, the pose and the body twist with its first two
 derivatives: the smooth sliding surface needs θd′, θd″ and θd‴ of the motor
-angles (design notes §3.1), which are linear in (v, ω), (v̇, ω̇), (v̈, ω̈).
+angles (docs/design.md §3.1), which are linear in (v, ω), (v̇, ω̇), (v̈, ω̈).
 
 Scenarios
 ---------

@@ -57,11 +57,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers.transport import TransportConfig, message_to_frame, open_bus  # noqa: E402
+from spray_hil.drivers.transport import TransportConfig, message_to_frame, open_bus  # noqa: E402
 from spray_hil.errors import SprayHilError  # noqa: E402
 from spray_hil.frames import CanFrame  # noqa: E402
 from spray_hil.protocol import ProtocolConfig  # noqa: E402
-from virtual_bus.hub import parse_ready_line, query_stats  # noqa: E402
+from spray_hil.virtual_bus.hub import parse_ready_line, query_stats  # noqa: E402
 
 MAX_TAIL = 50
 FrameKey = tuple[int, bool, bool, bool, bytes]
@@ -310,7 +310,7 @@ def _run_rig(args: argparse.Namespace, out: Path, duration_s: float) -> dict[str
     py = sys.executable
     common = ["--config", str(args.config)] if args.config else []
     common += ["--rate", str(args.rate)] if args.rate else []
-    hub = Service("hub", [py, "-m", "virtual_bus.hub", "--port", "0", "--stats-json", "--faults", str(args.faults)],
+    hub = Service("hub", [py, "-m", "spray_hil.virtual_bus.hub", "--port", "0", "--stats-json", "--faults", str(args.faults)],
                   out, "socketcand-hub ready")
     parsed = parse_ready_line(hub.ready_line)
     assert parsed is not None
@@ -473,7 +473,7 @@ def _without_latency(script: Path, out: Path) -> Path:
     """A copy of the fault script without its ``latency`` rules (validated as the hub will)."""
     import yaml
 
-    from virtual_bus.faults import load_fault_script
+    from spray_hil.virtual_bus.faults import load_fault_script
 
     data = yaml.safe_load(script.read_text())
     data.pop("latency", None)

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from spray_hil.config import Config, ScenarioName, builtin_config_path, load_config_file, with_overrides
+from spray_hil.config import Config, ScenarioName, load_builtin_config, load_config_file, with_overrides
 from spray_hil.controller import nominal_wheel_model
 from spray_hil.errors import ConfigError, SprayHilError
 from spray_hil.fuzzy import surface
@@ -435,7 +435,7 @@ def load_named(name: str) -> Config:
     p = Path(name)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return load_config_file(p)
-    return load_config_file(builtin_config_path(name))
+    return load_builtin_config(name)
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:

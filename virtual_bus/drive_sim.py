@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from drivers.transport import frame_to_message, link_dead_reason, message_to_frame
+from spray_hil.drivers.transport import frame_to_message, link_dead_reason, message_to_frame
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.errors import BusError, FrameError
@@ -62,7 +62,7 @@ from spray_hil.protocol import (
     encode_heartbeat,
 )
 from spray_hil.trajectories import make_trajectory
-from virtual_bus.faults import FaultScript
+from spray_hil.virtual_bus.faults import FaultScript
 
 _RECV_SLICE_S = 0.005
 _RECONNECT_INTERVAL_S = 0.1

@@ -273,9 +273,12 @@ class FaultScript(Frozen):
 
 
 def load_fault_script(path: str | Path) -> FaultScript:
-    """Read and validate a fault script; every failure is a ConfigError naming the file."""
-    script: FaultScript = load_config_file(path, FaultScript)
-    return script
+    """Read and validate a fault script (a YAML file or a built-in name such as
+    ``realistic``); every failure is a ConfigError naming the file."""
+    from spray_hil.resources import fault_script_source
+
+    text, source = fault_script_source(path)
+    return FaultScript.from_yaml_text(text, source)
 
 
 @dataclass(frozen=True, slots=True)

@@ -40,12 +40,12 @@ Bus model: each frame costs the worst-case stuffed length of :func:`frame_bits`;
 is bits / (bitrate x uptime).  With ``emulate_bitrate`` each bus transmits one frame at a time
 for its bit time; pending senders' head frames arbitrate by id, and a sender with
 ``tx_queue_frames`` pending is not read (TCP back-pressure throttles it, like a full tx queue).
-Faults (:mod:`virtual_bus.faults`, times = seconds since the hub started) apply as a frame
+Faults (:mod:`spray_hil.virtual_bus.faults`, times = seconds since the hub started) apply as a frame
 leaves the wire: bus-off suppresses it (no bus bits), a drop loses it (its bits still count),
 latency delays it (delivery stays FIFO), duplicates follow the original, reordering holds a
 frame back behind later ones; injected error frames go to every raw-mode client.
 
-Readiness and stats contract (``python -m virtual_bus.hub`` / :func:`main`): once listening,
+Readiness and stats contract (``python -m spray_hil.virtual_bus.hub`` / :func:`main`): once listening,
 stdout gets one line ``socketcand-hub ready host=H port=P pid=N`` (:func:`parse_ready_line`).
 SIGINT/SIGTERM stop it cleanly (exit 0; 2 = bad arguments or fault script, 1 = cannot bind).
 ``--stats-file F`` rewrites F atomically every ``--stats-interval`` s and on exit;
@@ -81,8 +81,8 @@ from pathlib import Path
 from typing import Any, Self
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
-from virtual_bus.faults import FaultScript, load_fault_script
-from virtual_bus.hub_core import (
+from spray_hil.virtual_bus.faults import FaultScript, load_fault_script
+from spray_hil.virtual_bus.hub_core import (
     CHANNEL_RE, CLIENT_KEYS, NS_PER_S, CanFrame, HubChannel, HubClient, frame_bits, parse_frame_command,
 )
 
@@ -425,14 +425,14 @@ def parse_ready_line(line: str) -> tuple[str, int] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m virtual_bus.hub",
+    p = argparse.ArgumentParser(prog="python -m spray_hil.virtual_bus.hub",
                                 description="socketcand-protocol CAN hub on loopback")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="0 picks a free port")
     p.add_argument("--channel", action="append", help="allowed bus name (repeatable; default any)")
     p.add_argument("--bitrate", type=int, default=1_000_000, help="bit/s for bus load and emulation")
     p.add_argument("--emulate-bitrate", action="store_true", help="serialise frames at the bit rate")
-    p.add_argument("--faults", type=Path, help="fault script YAML")
+    p.add_argument("--faults", metavar="FILE|NAME", help="fault script: a YAML file or a built-in name (realistic, harsh)")
     p.add_argument("--stats-file", type=Path, help="stats JSON, rewritten every interval and on exit")
     p.add_argument("--stats-interval", type=float, help="seconds between stats writes")
     p.add_argument("--stats-json", action="store_true", help="print final stats JSON on stdout")

@@ -1,4 +1,4 @@
-"""Internals of the socketcand hub (:mod:`virtual_bus.hub`): the classical-CAN frame codec of the
+"""Internals of the socketcand hub (:mod:`spray_hil.virtual_bus.hub`): the classical-CAN frame codec of the
 socketcand ASCII protocol, ``<...>`` message framing, one connection per client and one
 :class:`HubChannel` per bus (routing, optional wire emulation, the fault pipeline).  Pure
 helpers (:func:`frame_bits`, :func:`parse_frame_command`, :func:`format_frame`,
@@ -17,10 +17,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from virtual_bus.faults import ERROR_CLASSES, FaultInjector
+from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector
 
 if TYPE_CHECKING:
-    from virtual_bus.hub import SocketcandHub
+    from spray_hil.virtual_bus.hub import SocketcandHub
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,6 @@ from rich.table import Table
 
 from spray_hil.runtime.sim_cli import positive_float
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 BENCH_HIL = {
@@ -30,14 +29,17 @@ def _bench_config(config: str | None) -> str:
 
     import yaml
 
-    from spray_hil.config import builtin_config_path
+    from spray_hil.resources import builtin_config
 
-    src = Path(config) if config and Path(config).exists() else builtin_config_path(config or "asr")
-    data = yaml.safe_load(src.read_text()) or {}
+    if config and Path(config).exists():
+        text, name = Path(config).read_text(), Path(config).name
+    else:
+        text, name = builtin_config(config or "asr").read_text(), f"{config or 'asr'}.yaml"
+    data = yaml.safe_load(text) or {}
     hil = data.setdefault("hil", {})
     for section, values in BENCH_HIL.items():
         hil.setdefault(section, {}).update(values)
-    out = Path(tempfile.mkdtemp(prefix="spray-hil-bench-")) / src.name
+    out = Path(tempfile.mkdtemp(prefix="spray-hil-bench-")) / name
     out.write_text(yaml.safe_dump(data))
     return str(out)
 
@@ -46,12 +48,12 @@ def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json
     """Hub, virtual drives (real time) and the controller as three processes, per control rate."""
     config = _bench_config(config)
     from spray_hil.runtime.hil_cli import _last_json, _Proc
-    from virtual_bus.hub import parse_ready_line
+    from spray_hil.virtual_bus.hub import parse_ready_line
 
     rows: list[dict[str, Any]] = []
     console = Console(stderr=True)
     for rate in rates:
-        hub = _Proc([sys.executable, "-m", "virtual_bus.hub", "--port", "0", "--stats-json"], "socketcand-hub ready")
+        hub = _Proc([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", "0", "--stats-json"], "socketcand-hub ready")
         parsed = parse_ready_line(hub.ready_line)
         assert parsed is not None
         bus = ["--interface", "socketcand", "--host", "127.0.0.1", "--port", str(parsed[1]), "--channel", "can0", "--time-mode", "realtime"]
@@ -111,8 +113,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_sim(resolve_config(args.config), args.json)
     if args.what == "hil":
         return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json)
-    script = ROOT / "tools" / "bench_telemetry.py"
-    return subprocess.call([sys.executable, str(script), *(["--json"] if args.json else [])])
+    return subprocess.call([sys.executable, "-m", "spray_hil.runtime.bench_telemetry", *(["--json"] if args.json else [])])
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -77,8 +77,8 @@ def _quiet_socketcand_logger() -> None:
 
 
 def cmd_drive_sim(args: argparse.Namespace) -> int:
-    from drivers.transport import open_bus
-    from virtual_bus.drive_sim import VirtualDrives
+    from spray_hil.drivers.transport import open_bus
+    from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
     _quiet_socketcand_logger()
     cfg, hil = load_run_config(args.config)
@@ -88,7 +88,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     hil = _transport_overrides(hil, args)
     faults = None
     if args.faults:
-        from virtual_bus.faults import load_fault_script
+        from spray_hil.virtual_bus.faults import load_fault_script
 
         faults = load_fault_script(args.faults)
     bus = open_bus(hil.transport)
@@ -118,7 +118,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
 
 
 def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
-    from drivers.registry import get_driver_class
+    from spray_hil.drivers.registry import get_driver_class
 
     cls = get_driver_class(hil.loop.driver)
     return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame)
@@ -163,7 +163,9 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             from spray_hil.runtime.recorder import FlightRecorder
 
             log_path.parent.mkdir(parents=True, exist_ok=True)
-            dbc = (Path(__file__).resolve().parent.parent / "spray_drive.dbc").read_text()
+            from spray_hil.resources import dbc_text
+
+            dbc = dbc_text()
             recorder = FlightRecorder(log_path, config_json=_config_json(cfg, hil, scenario), dbc_text=dbc, queue_size=hil.recorder.queue_size)
         if hil.telemetry.enabled:
             from spray_hil.runtime.telemetry import TelemetryPublisher
@@ -311,14 +313,14 @@ class _Proc:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Hub, virtual drives and controller as three processes on loopback, then the summary."""
-    from virtual_bus.hub import parse_ready_line
+    from spray_hil.virtual_bus.hub import parse_ready_line
 
     cfg, hil = load_run_config(args.config)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     py = sys.executable
     common = ["--config", args.config] if args.config else []
-    hub_argv = [py, "-m", "virtual_bus.hub", "--port", "0", "--stats-json"]
+    hub_argv = [py, "-m", "spray_hil.virtual_bus.hub", "--port", "0", "--stats-json"]
     if args.faults:
         hub_argv += ["--faults", args.faults]
     hub = _Proc(hub_argv, "socketcand-hub ready")
@@ -379,7 +381,7 @@ def _last_json(text: str) -> dict[str, Any]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    # `spray-hil bus ARGS` is handed to virtual_bus.hub.main before parsing (spray_hil.cli)
+    # `spray-hil bus ARGS` is handed to spray_hil.virtual_bus.hub.main before parsing (spray_hil.cli)
     sub.add_parser("bus", help="the socketcand-protocol CAN hub on 127.0.0.1 (spray-hil bus --help)", add_help=False)
 
     p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
@@ -387,7 +389,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--scenario", choices=SCENARIOS, default="straight", help="sets the robot's initial pose and disturbances")
     p.add_argument("--seed", type=seed_int)
     p.add_argument("--duration", type=positive_float, metavar="S", help="serve this long (default: until SIGTERM)")
-    p.add_argument("--faults", metavar="FILE", help="fault script (drive-level faults: silence, encoder glitches)")
+    p.add_argument("--faults", metavar="FILE|NAME", help="fault script, a file or a built-in name (drive-level faults: silence, encoder glitches)")
     p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     _add_bus_args(p)
@@ -419,7 +421,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     # lockstep by default: the same frames over the same processes, reproducible on any machine however
     # loaded; --time-mode realtime runs the loop on the wall clock (see `spray-hil bench hil`)
     p.add_argument("--time-mode", choices=("realtime", "lockstep"), default="lockstep")
-    p.add_argument("--faults", metavar="FILE", help="run the demo under a fault script")
+    p.add_argument("--faults", metavar="FILE|NAME", help="run the demo under a fault script: a file or a built-in name (realistic, harsh)")
     p.add_argument("--telemetry-port", type=int, metavar="PORT")
     p.add_argument("--out", default="out/demo", metavar="DIR")
     p.add_argument("--json", action="store_true")

@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import Field, ValidationError
 
-from drivers.transport import TransportConfig
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.config import Config, Frozen, _format_validation_error, resolve_config
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.errors import ConfigError

@@ -7,7 +7,7 @@ the drives answer in lockstep)::
     out = controller.step(k·T, fb.counts)                    # pure computation
     telemetry.offer(state); recorder.log_state(state)         # hand-offs, never blocking
 
-Safety (design notes, issue "faults"): feedback missing for ``max_missed_feedback``
+Safety (docs/design.md §5; safety section of the README): feedback missing for ``max_missed_feedback``
 cycles or (real time) for more than 1.5 drive heartbeat periods, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
 non-finite control output, or SIGINT/SIGTERM end the loop in the safe state —
 zero voltage commanded, drives disabled, the reason recorded — and, for faults,
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import DrivePair, WheelCommand, WheelFeedback
+from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import ControlOutput, TrackingController
 from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
@@ -67,7 +67,7 @@ def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict[str, float]:
 
 
 class ControlLoop:
-    """Runs one scenario against a :class:`~drivers.base.DrivePair` and returns what happened."""
+    """Runs one scenario against a :class:`~spray_hil.drivers.base.DrivePair` and returns what happened."""
 
     def __init__(
         self, cfg: Config, hil: HilConfig, scenario: ScenarioName, drives: DrivePair, *,
@@ -96,7 +96,7 @@ class ControlLoop:
         self._k0, self._start_pose = start_cycle, start_pose
         self._k = start_cycle
         # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
-        # missed cycles the loop tolerates otherwise (issue "faults")
+        # missed cycles the loop tolerates otherwise
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
         self._last_feedback_ns: int | None = None
         self.fault_detail: dict[str, Any] | None = None

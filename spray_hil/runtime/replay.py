@@ -91,7 +91,9 @@ def write_sim_log(path: Path, res: Any, cfg: Config) -> None:
     tr = res.trace
     wheel_per_motor = 1.0 / cfg.drive.gear_ratio
     nan = math.nan
-    dbc = (Path(__file__).resolve().parent.parent / "spray_drive.dbc").read_text()
+    from spray_hil.resources import dbc_text
+
+    dbc = dbc_text()
     # the whole run is logged at once: wait for the writer rather than drop
     with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc, on_full="wait") as rec:
         for k in range(tr.t_s.size):

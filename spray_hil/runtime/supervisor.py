@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.base import DrivePair
+from spray_hil.drivers.base import DrivePair
 from spray_hil.config import Config, ScenarioName
 from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
 from spray_hil.kinematics import Pose

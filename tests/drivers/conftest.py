@@ -8,7 +8,7 @@ import can
 import pytest
 from drive_fakes import FakeDrives, Rig, unique_channel
 
-from drivers.can_drive import CanDrivePair
+from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import ProtocolConfig

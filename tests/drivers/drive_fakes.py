@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import can
 
-from drivers.can_drive import CanDrivePair
-from drivers.transport import frame_to_message, message_to_frame
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import frame_to_message, message_to_frame
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import ProtocolConfig, Sync, encode_feedback, encode_heartbeat

@@ -6,9 +6,9 @@ import can
 import pytest
 from drive_fakes import Rig, unique_channel, wait_for
 
-from drivers.base import WheelCommand
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig
+from spray_hil.drivers.base import WheelCommand
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame

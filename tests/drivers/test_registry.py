@@ -6,9 +6,9 @@ from importlib.metadata import EntryPoint, entry_points
 
 import pytest
 
-from drivers.base import DrivePair
-from drivers.can_drive import CanDrivePair
-from drivers.registry import ENTRY_POINT_GROUP, DriverRegistry, get_driver_class
+from spray_hil.drivers.base import DrivePair
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.registry import ENTRY_POINT_GROUP, DriverRegistry, get_driver_class
 from spray_hil.errors import ConfigError
 
 

@@ -13,9 +13,9 @@ import threading
 
 import pytest
 
-from drivers.base import WheelCommand
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig, open_bus
+from spray_hil.drivers.base import WheelCommand
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig, open_bus
 from spray_hil.errors import BusError
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import DriveState, Feedback, ProtocolConfig, Sync, VoltageCommand, decode, encode_feedback

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from drivers.transport import (
+from spray_hil.drivers.transport import (
     TransportConfig,
     frame_to_message,
     link_dead_reason,

@@ -46,7 +46,7 @@ class Child:
 
 
 def start_hub() -> tuple[Child, int]:
-    hub = Child([sys.executable, "-m", "virtual_bus.hub", "--port", "0", "--stats-json"], "socketcand-hub ready")
+    hub = Child([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", "0", "--stats-json"], "socketcand-hub ready")
     port = int(hub.ready_line.split("port=")[1].split()[0])
     return hub, port
 

@@ -12,8 +12,8 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig, open_bus, message_to_frame
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig, open_bus, message_to_frame
 from spray_hil.config import load_config_file
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig, decode
 from spray_hil.runtime.hil_config import hil_config

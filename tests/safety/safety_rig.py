@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
 
 from hil_procs import ROOT, Child, bus_args, last_json, start_drives, start_hub, write_config  # noqa: E402
 
-from drivers.transport import TransportConfig, frame_to_message, message_to_frame, open_bus  # noqa: E402
+from spray_hil.drivers.transport import TransportConfig, frame_to_message, message_to_frame, open_bus  # noqa: E402
 from spray_hil.errors import FrameError  # noqa: E402
 from spray_hil.frames import CanFrame  # noqa: E402
 from spray_hil.protocol import (  # noqa: E402

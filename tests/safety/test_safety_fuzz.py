@@ -22,8 +22,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.can_drive import CanDrivePair
-from drivers.transport import frame_to_message
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import frame_to_message
 from spray_hil.config import Config, load_config_file, resolve_config
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
@@ -47,7 +47,7 @@ from spray_hil.protocol import (
     frame_crc,
 )
 from spray_hil.runtime.hil_config import hil_config
-from virtual_bus.drive_sim import VirtualDrives
+from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from safety_rig import write_config
 

@@ -25,15 +25,15 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.base import WheelCommand
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig, frame_to_message, open_bus
+from spray_hil.drivers.base import WheelCommand
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig, frame_to_message, open_bus
 from spray_hil.config import load_config_file
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import DriveState, FaultFlags, ProtocolConfig, RejectReason, VoltageCommand, encode_command, frame_crc
 from spray_hil.runtime.hil_config import hil_config
-from virtual_bus.drive_sim import VirtualDrives
+from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from safety_rig import Child, last_json, start_drives, start_hub, write_config
 

@@ -19,13 +19,13 @@ from typing import Any
 import can
 import pytest
 
-from drivers.can_drive import CanDrivePair
+from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.config import load_config_file
 from spray_hil.errors import BusError
 from spray_hil.protocol import DriveState
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.supervisor import Backoff, Supervisor
-from virtual_bus.drive_sim import VirtualDrives
+from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from safety_rig import (
     PROTO,

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.base import WheelCommand
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig
+from spray_hil.drivers.base import WheelCommand
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import DriveState, FaultFlags, Sync, encode_sync, frame_crc
 

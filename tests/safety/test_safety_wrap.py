@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.can_drive import CanDrivePair
-from drivers.transport import TransportConfig
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.config import load_config_file
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import Feedback, FrameRejected, decode
@@ -79,7 +79,7 @@ def test_counter_wrap_gives_no_jump_in_the_estimate(width: int, below_wrap: int,
     assert np.abs(np.diff(counts, axis=0)).max() < modulus // 8  # unwrapped: no register-sized steps
     pose = res.trace.pose
     step_m = np.hypot(np.diff(pose[:, 0]), np.diff(pose[:, 1]))
-    top_speed_m_s = 0.6  # ≈ 0.54 m/s at 24 V, 33:1 (design notes §2)
+    top_speed_m_s = 0.6  # ≈ 0.54 m/s at 24 V, 33:1 (docs/design.md §2)
     assert step_m.max() <= top_speed_m_s * cfg.controller.period_ns * 1e-9
     assert np.abs(np.diff(pose[:, 2])).max() < 0.05
     print(f"width {width}, start {below_wrap} below the wrap: wraps {wraps}, "

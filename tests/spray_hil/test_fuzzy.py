@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from spray_hil import fuzzy
-from spray_hil.config import CONFIG_DIR, Config, ControllerConfig, FuzzyConfig, load_config_file
+from spray_hil.config import load_builtin_config, Config, ControllerConfig, FuzzyConfig, load_config_file
 from spray_hil.controller import nominal_wheel_model
 from spray_hil.fuzzy import CENTRES, GRID_POINTS, LABELS, FuzzyController, infer, lookup, memberships, rule_output, surface
 from spray_hil.observer import WheelEstimate, WheelModel
@@ -120,7 +120,7 @@ def test_integral_anti_windup_and_state_round_trip(model: WheelModel) -> None:
 
 
 def test_closed_loop_straight_line_paper() -> None:
-    cfg = load_config_file(CONFIG_DIR / "paper.yaml").with_controller("fuzzy")
+    cfg = load_builtin_config("paper").with_controller("fuzzy")
     res = simulate(cfg, "straight", duration_s=3.0)
     path = res.trace.path_error_m
     assert path[0] == pytest.approx(1.0, abs=1e-6)

@@ -1,4 +1,4 @@
-"""Drive model against the numbers of design notes §2, and the plant against eq. 11."""
+"""Drive model against the numbers of docs/design.md §2, and the plant against eq. 11."""
 
 from __future__ import annotations
 

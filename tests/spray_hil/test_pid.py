@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from spray_hil.analysis import closed_loop_eigenvalues
-from spray_hil.config import CONFIG_DIR, Config, ControllerConfig, PidConfig, load_config_file, with_overrides
+from spray_hil.config import load_builtin_config, Config, ControllerConfig, PidConfig, load_config_file, with_overrides
 from spray_hil.controller import nominal_wheel_model
 from spray_hil.errors import ConfigError
 from spray_hil.observer import WheelEstimate, WheelModel
@@ -136,7 +136,7 @@ def test_pole_placement_on_reduced_model(model: WheelModel, omega_n: float, zeta
 
 def test_reduced_model_constants(model: WheelModel) -> None:
     gain, tau = reduced_model(model)
-    assert gain == pytest.approx(14.89, rel=1e-3)  # C/A3, design notes §2
+    assert gain == pytest.approx(14.89, rel=1e-3)  # C/A3, docs/design.md §2
     k = model.coeffs
     assert tau == pytest.approx(k.a2 / k.a3)
     assert min(np.abs(k.poles()[1:])) == pytest.approx(1.0 / tau, rel=0.01)  # the mechanical pole
@@ -153,7 +153,7 @@ def test_pole_placement_rejects_bad_input(model: WheelModel) -> None:
 @pytest.mark.parametrize("name", ["paper", "asr"])
 def test_matched_gains_appear_in_the_sampled_loop(name: str) -> None:
     """The code's own linearized loop (observer, delay, D-filter) has the SSMC surface's dominant poles."""
-    cfg = load_config_file(CONFIG_DIR / f"{name}.yaml")
+    cfg = load_builtin_config(name)
     kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller)
     tuned = with_overrides(cfg, {"controller": {"kind": "pid", "pid": {"kp_v_per_rad": kp, "ki_v_per_rad_s": ki, "kd_v_s_per_rad": kd}}})
     eig = closed_loop_eigenvalues(tuned, "pid", cfg.controller.rate_hz)
@@ -166,7 +166,7 @@ def test_matched_gains_appear_in_the_sampled_loop(name: str) -> None:
 
 
 def test_closed_loop_straight_line_paper() -> None:
-    cfg = load_config_file(CONFIG_DIR / "paper.yaml").with_controller("pid")
+    cfg = load_builtin_config("paper").with_controller("pid")
     res = simulate(cfg, "straight", duration_s=3.0)
     path = res.trace.path_error_m
     assert path[0] == pytest.approx(1.0, abs=1e-6)  # starts 1 m off the line y = 1

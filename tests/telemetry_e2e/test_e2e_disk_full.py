@@ -1,4 +1,4 @@
-"""Issue 5: a full disk stops the flight log with a fault while control continues.
+"""Fault handling: a full disk stops the flight log with a fault while control continues.
 
 ``--log /dev/full``: every write fails with ENOSPC, as on a full file system.
 """

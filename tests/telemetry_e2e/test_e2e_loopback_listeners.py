@@ -1,4 +1,4 @@
-"""Issue 5 security: every listener (hub, Zenoh) binds to 127.0.0.1 unless configured otherwise.
+"""Security: every listener (hub, Zenoh) binds to 127.0.0.1 unless configured otherwise.
 
 Checked on the processes' real sockets (``/proc/<pid>/net``), not on their configs: the hub, the
 controller with telemetry on, the drive endpoint and a telemetry viewer. Multicast scouting off
@@ -11,7 +11,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from drivers.transport import TransportConfig
+from spray_hil.drivers.transport import TransportConfig
 from e2e_rig import CLI, ROOT, Child, LongRun, free_port, listening_sockets, lockstep_drives, run_argv
 from spray_hil.runtime.hil_config import HilConfig
 from spray_hil.runtime.telemetry import TelemetryConfig

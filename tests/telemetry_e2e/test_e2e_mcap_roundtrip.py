@@ -1,4 +1,4 @@
-"""Issue 4 §5: MCAP round trip of a real HIL run (hub, drive-sim and controller processes).
+"""Flight record and telemetry: MCAP round trip of a real HIL run (hub, drive-sim and controller processes).
 
 Every frame the controller sent and received is in its flight log, in order. The reference is
 the hub itself: its per-connection counts, and a sniffer (a third raw client connected before
@@ -22,7 +22,7 @@ from spray_hil.config import load_config_file
 from spray_hil.protocol import SYNC_MODULUS, Feedback, Sync, decode
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.logread import read_log
-from virtual_bus.hub import query_stats
+from spray_hil.virtual_bus.hub import query_stats
 
 DURATION_S = 2.0
 

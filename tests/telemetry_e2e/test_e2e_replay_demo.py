@@ -1,4 +1,4 @@
-"""Issue 4 §5: ``spray-hil replay`` of a demo's log prints exactly the metrics the demo printed."""
+"""Flight record and telemetry: ``spray-hil replay`` of a demo's log prints exactly the metrics the demo printed."""
 
 from __future__ import annotations
 

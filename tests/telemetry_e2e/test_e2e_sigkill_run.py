@@ -1,4 +1,4 @@
-"""Issue 4 §5 / issue 5: a SIGKILLed ``spray-hil run`` leaves an MCAP file readable up to its last chunk."""
+"""Crash safety of the flight record: a SIGKILLed ``spray-hil run`` leaves an MCAP file readable up to its last chunk."""
 
 from __future__ import annotations
 

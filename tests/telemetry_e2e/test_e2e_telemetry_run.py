@@ -1,4 +1,4 @@
-"""Issue 4 §5: during a real HIL run a subscriber in another process gets the state, and it
+"""Flight record and telemetry: during a real HIL run a subscriber in another process gets the state, and it
 validates against the schema the controller publishes; what it gets is what the log recorded."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 5 security: the shipped TLS + access-control Zenoh configs, on loopback.
+"""Security: the shipped TLS + access-control Zenoh configs, on loopback.
 
 ``configs/zenoh/secure/controller.json5`` (the controller) and ``telemetry.json5`` (a viewer) are
 used as shipped; only the port (and, for the misbehaving peers built here, the certificate or

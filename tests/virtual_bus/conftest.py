@@ -10,7 +10,7 @@ from typing import Any
 import can
 import pytest
 
-from virtual_bus.hub import SocketcandHub
+from spray_hil.virtual_bus.hub import SocketcandHub
 
 HubFactory = Callable[..., SocketcandHub]
 BusFactory = Callable[..., can.BusABC]

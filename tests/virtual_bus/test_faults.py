@@ -9,7 +9,7 @@ import can
 import pytest
 
 from spray_hil.errors import ConfigError
-from virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript, load_fault_script
+from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript, load_fault_script
 
 REPO = Path(__file__).resolve().parents[2]
 MARKER = 0x7FF

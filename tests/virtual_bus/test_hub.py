@@ -22,7 +22,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from spray_hil.errors import ConfigError
-from virtual_bus.hub import (
+from spray_hil.virtual_bus.hub import (
     READY_PREFIX,
     STATS_SCHEMA,
     CanFrame,
@@ -31,7 +31,7 @@ from virtual_bus.hub import (
     parse_ready_line,
     query_stats,
 )
-from virtual_bus.hub_core import extract_messages, format_frame, parse_frame_command
+from spray_hil.virtual_bus.hub_core import extract_messages, format_frame, parse_frame_command
 
 REPO = Path(__file__).resolve().parents[2]
 MARKER = 0x7FF
@@ -393,7 +393,7 @@ def test_close_is_idempotent_and_stats_survive_it(hub_factory, bus_factory, recv
 
 
 def _start_hub_process(*args: str) -> tuple[subprocess.Popen[str], int]:
-    proc = subprocess.Popen([sys.executable, "-m", "virtual_bus.hub", "--port", "0", *args], cwd=REPO,
+    proc = subprocess.Popen([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", "0", *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -436,7 +436,7 @@ def test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm(tmp_path
 def test_hub_process_rejects_a_bad_fault_script(tmp_path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("drop:\n  - probability: 1.5\n")
-    proc = subprocess.run([sys.executable, "-m", "virtual_bus.hub", "--faults", str(bad)], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--faults", str(bad)], cwd=REPO,
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2 and READY_PREFIX not in proc.stdout
     assert str(bad) in proc.stderr and "drop.0.probability" in proc.stderr
@@ -447,7 +447,7 @@ def test_hub_process_reports_a_busy_port() -> None:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        proc = subprocess.run([sys.executable, "-m", "virtual_bus.hub", "--port", str(port)], cwd=REPO,
+        proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", str(port)], cwd=REPO,
                               capture_output=True, text=True, timeout=30, env={**os.environ})
     assert proc.returncode == 1 and f"127.0.0.1:{port}" in proc.stderr
 

@@ -9,7 +9,7 @@ Measures, in one run on this machine:
     tcp/127.0.0.1 (p50 / p99, µs; both sides read CLOCK_MONOTONIC);
   * MCAP bytes per minute at 1 kHz with 5 CAN frames per cycle.
 
-Usage: python tools/bench_telemetry.py [--seconds S] [--json]
+Usage: python -m spray_hil.runtime.bench_telemetry [--seconds S] [--json]
 ``run_benchmark(seconds)`` returns the figures as a dict (for ``spray-hil bench telemetry``).
 """
 
