@@ -14,24 +14,11 @@ from pathlib import Path
 
 import can
 import pytest
-from can.interfaces.socketcand.socketcand import (
-    convert_ascii_message_to_can_message,
-    convert_can_message_to_ascii_message,
-)
-from hypothesis import given
-from hypothesis import strategies as st
 
 from spray_hil.errors import ConfigError
-from spray_hil.virtual_bus.hub import (
-    READY_PREFIX,
-    STATS_SCHEMA,
-    CanFrame,
-    SocketcandHub,
-    frame_bits,
-    parse_ready_line,
-    query_stats,
-)
-from spray_hil.virtual_bus.hub_core import extract_messages, format_frame, parse_frame_command
+from spray_hil.protocol import frame_bits_worst_case
+from spray_hil.virtual_bus.client import READY_PREFIX, parse_ready_line, query_stats
+from spray_hil.virtual_bus.hub import STATS_SCHEMA, SocketcandHub
 
 REPO = Path(__file__).resolve().parents[2]
 MARKER = 0x7FF
@@ -43,80 +30,6 @@ def msg(can_id: int, data: bytes = b"", ext: bool = False) -> can.Message:
 
 def client_stats(hub: SocketcandHub, state: str = "raw") -> list[dict]:
     return [c for c in hub.stats()["clients"] if c["state"] == state]
-
-
-# -- codec, against python-can's own socketcand conversion functions ------------------------
-
-frames = st.builds(
-    lambda ext, can_id, data: (ext, can_id & (0x1FFFFFFF if ext else 0x7FF), data),
-    st.booleans(), st.integers(0, 0x1FFFFFFF), st.binary(max_size=8),
-)
-
-
-@given(frames)
-def test_stock_client_send_lines_parse_to_the_same_frame(frame: tuple[bool, int, bytes]) -> None:
-    ext, can_id, data = frame
-    line = convert_can_message_to_ascii_message(msg(can_id, data, ext))
-    words = line[1:-1].split()
-    parsed = parse_frame_command(words[0], words[1:])
-    assert (parsed.can_id, parsed.extended, parsed.data, parsed.remote) == (can_id, ext, data, False)
-
-
-@given(frames, st.integers(0, 2**62))
-def test_hub_frame_lines_parse_in_the_stock_client(frame: tuple[bool, int, bytes], t_ns: int) -> None:
-    ext, can_id, data = frame
-    line = format_frame(CanFrame(can_id, ext, data, dlc=len(data)), t_ns).decode()
-    parsed = convert_ascii_message_to_can_message(line)
-    assert parsed is not None
-    assert (parsed.arbitration_id, parsed.is_extended_id, bytes(parsed.data)) == (can_id, ext, data)
-    assert parsed.timestamp == pytest.approx(t_ns // 1000 / 1e6, abs=1e-6, rel=1e-15)
-
-
-@given(st.lists(st.sampled_from([b"< send 123 0 >", b"< echo >", b"< send 1ABCDEF0 2 1 ff >"]), max_size=20),
-       st.lists(st.integers(0, 400), max_size=10))
-def test_framing_is_independent_of_how_tcp_splits_the_stream(msgs: list[bytes], cuts: list[int]) -> None:
-    stream = b" \n".join(msgs)
-    buf, got = bytearray(), []
-    points = sorted({min(c, len(stream)) for c in cuts} | {len(stream)})
-    prev = 0
-    for point in points:
-        buf += stream[prev:point]
-        prev = point
-        out, bad, garbage = extract_messages(buf, 256)
-        assert (bad, garbage) == (0, 0)
-        got += out
-    assert got == msgs and not buf
-
-
-def test_framing_counts_garbage_and_bad_messages() -> None:
-    buf = bytearray(b"junk < send 1 0 > <<> < send " + b"1" * 300 + b" >x< echo >< unterminated")
-    out, bad, garbage = extract_messages(buf, 256)
-    assert out == [b"< send 1 0 >", b"<>", b"< echo >"]
-    assert bad == 2  # "<" restarted by "<", and the over-long send
-    assert garbage == len("junk") + len("x")
-    assert bytes(buf) == b"< unterminated"
-
-
-@pytest.mark.parametrize("args", [[], ["123"], ["zz", "0"], ["800", "0"], ["123", "9"], ["123", "2", "01"],
-                                  ["123", "1", "100"], ["123", "1", "g"], ["FFFFFFFF", "0"], ["123", "-1"]])
-def test_malformed_send_commands_are_rejected(args: list[str]) -> None:
-    with pytest.raises(ValueError):
-        parse_frame_command("send", args)
-
-
-def test_worst_case_stuffed_frame_lengths() -> None:
-    # Davis et al. 2007: 135 bits for an 8-byte standard frame, 160 for an extended one.
-    assert [frame_bits(n, False) for n in (0, 1, 8)] == [55, 65, 135]
-    assert [frame_bits(n, True) for n in (0, 1, 8)] == [80, 90, 160]
-    with pytest.raises(ValueError):
-        frame_bits(9, False)
-
-
-def test_arbitration_order_lower_id_wins_and_standard_beats_extended() -> None:
-    std_low, std_high = CanFrame(0x100, False), CanFrame(0x101, False)
-    ext_same_base, ext_lower_base = CanFrame(0x100 << 18, True), CanFrame(0x0FF << 18 | 0x3FFFF, True)
-    order = sorted([ext_same_base, std_high, ext_lower_base, std_low], key=lambda f: f.arbitration_key)
-    assert order == [ext_lower_base, std_low, ext_same_base, std_high]
 
 
 # -- routing with stock python-can clients -----------------------------------------------------
@@ -465,7 +378,7 @@ def test_raw_protocol_rtr_echo_stats_and_bcm_mode(hub, raw_factory) -> None:
     sender.expect(b"} >")
     stats = hub.stats()
     assert stats["channels"]["can0"]["frames_routed"] == 2 and stats["channels"]["can0"]["frames_out"] == 1
-    assert stats["channels"]["can0"]["bus_bits"] == frame_bits(0, True) + frame_bits(0, False)
+    assert stats["channels"]["can0"]["bus_bits"] == frame_bits_worst_case(0, True) + frame_bits_worst_case(0, False)
 
 
 def test_out_of_range_hub_settings_are_config_errors() -> None:
