@@ -305,8 +305,8 @@ def test_close_is_idempotent_and_stats_survive_it(hub_factory, bus_factory, recv
         socket.create_connection((hub.host, hub.port), timeout=5.0).close()
 
 
-def _start_hub_process(*args: str) -> tuple[subprocess.Popen[str], int]:
-    proc = subprocess.Popen([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", "0", *args], cwd=REPO,
+def _start_hub_process(*args: str, module: str = "spray_hil.virtual_bus") -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen([sys.executable, "-m", module, "--port", "0", *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -346,10 +346,11 @@ def test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm(tmp_path
     assert json.loads(stats_file.read_text())["totals"]["frames_routed"] == len(got)
 
 
-def test_hub_process_rejects_a_bad_fault_script(tmp_path) -> None:
+@pytest.mark.parametrize("module", ["spray_hil.virtual_bus", "spray_hil.virtual_bus.hub"])
+def test_hub_process_rejects_a_bad_fault_script(tmp_path, module: str) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("drop:\n  - probability: 1.5\n")
-    proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--faults", str(bad)], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", module, "--faults", str(bad)], cwd=REPO,
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2 and READY_PREFIX not in proc.stdout
     assert str(bad) in proc.stderr and "drop.0.probability" in proc.stderr
@@ -386,3 +387,41 @@ def test_out_of_range_hub_settings_are_config_errors() -> None:
         SocketcandHub(bitrate_bps=0, client_queue_frames=0)
     with pytest.raises(ConfigError, match="invalid channel name"):
         SocketcandHub(channels=["can 0"])
+
+
+def test_emulated_wire_lets_control_ids_past_a_high_id_flood(hub_factory, bus_factory, raw_factory,
+                                                             recv_until, wait_until) -> None:
+    # 2 kbit/s: an 8-byte frame holds the wire for 67.5 ms, so a 64-frame backlog is seconds long
+    # and arrival-order routing would put every control frame behind it.
+    hub = hub_factory(bitrate_bps=2_000, emulate_bitrate=True)
+    control, rx = bus_factory(hub), bus_factory(hub)
+    flooder = raw_factory(hub).handshake()
+    flooder.sock.sendall(b"< send 7F0 8 ee ee ee ee ee ee ee ee >" * 400)  # the rest waits in TCP buffers
+
+    def backlog() -> int:
+        return int(hub.stats()["channels"]["can0"]["wire_backlog"])
+
+    wait_until(lambda: backlog() >= 32, "the flood to queue on the wire")
+    flood_seen = 0
+    for cycle in range(3):
+        flood_routed = hub.frames_routed() - 3 * cycle  # flood frames on the bus before this cycle
+        assert backlog() >= 16
+        for can_id in (0x080, 0x201, 0x202):  # SYNC and the two commands
+            control.send(msg(can_id, bytes([cycle])))
+        got = recv_until(rx, 0x202, timeout_s=30.0)
+        assert [(m.arbitration_id, m.data[0]) for m in got if m.arbitration_id != 0x7F0] == [
+            (0x080, cycle), (0x201, cycle), (0x202, cycle)]
+        flood_seen += sum(m.arbitration_id == 0x7F0 for m in got)
+        # Only the frame on the wire (and any that ended while the sends were in flight) went first.
+        assert flood_seen <= flood_routed + 3, (cycle, flood_seen, flood_routed)
+
+
+def test_old_module_path_still_starts_the_hub_with_the_same_ready_line_and_stats_json() -> None:
+    proc, port = _start_hub_process("--stats-json", module="spray_hil.virtual_bus.hub")
+    try:
+        assert query_stats("127.0.0.1", port)["schema"] == STATS_SCHEMA
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["port"] == port
