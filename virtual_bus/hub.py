@@ -43,8 +43,8 @@ from typing import Any, Self
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
-from spray_hil.virtual_bus.client import parse_ready_line, query_stats  # noqa: F401
 # re-export for callers outside virtual_bus until they import virtual_bus.client
+from spray_hil.virtual_bus.client import parse_ready_line, query_stats  # noqa: F401
 from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.session import CLIENT_KEYS, ClientSession, SessionLimits
