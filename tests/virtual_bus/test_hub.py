@@ -14,24 +14,11 @@ from pathlib import Path
 
 import can
 import pytest
-from can.interfaces.socketcand.socketcand import (
-    convert_ascii_message_to_can_message,
-    convert_can_message_to_ascii_message,
-)
-from hypothesis import given
-from hypothesis import strategies as st
 
 from spray_hil.errors import ConfigError
-from spray_hil.virtual_bus.hub import (
-    READY_PREFIX,
-    STATS_SCHEMA,
-    CanFrame,
-    SocketcandHub,
-    frame_bits,
-    parse_ready_line,
-    query_stats,
-)
-from spray_hil.virtual_bus.hub_core import extract_messages, format_frame, parse_frame_command
+from spray_hil.protocol import frame_bits_worst_case
+from spray_hil.virtual_bus.client import READY_PREFIX, parse_ready_line, query_stats
+from spray_hil.virtual_bus.hub import STATS_SCHEMA, SocketcandHub
 
 REPO = Path(__file__).resolve().parents[2]
 MARKER = 0x7FF
@@ -43,80 +30,6 @@ def msg(can_id: int, data: bytes = b"", ext: bool = False) -> can.Message:
 
 def client_stats(hub: SocketcandHub, state: str = "raw") -> list[dict]:
     return [c for c in hub.stats()["clients"] if c["state"] == state]
-
-
-# -- codec, against python-can's own socketcand conversion functions ------------------------
-
-frames = st.builds(
-    lambda ext, can_id, data: (ext, can_id & (0x1FFFFFFF if ext else 0x7FF), data),
-    st.booleans(), st.integers(0, 0x1FFFFFFF), st.binary(max_size=8),
-)
-
-
-@given(frames)
-def test_stock_client_send_lines_parse_to_the_same_frame(frame: tuple[bool, int, bytes]) -> None:
-    ext, can_id, data = frame
-    line = convert_can_message_to_ascii_message(msg(can_id, data, ext))
-    words = line[1:-1].split()
-    parsed = parse_frame_command(words[0], words[1:])
-    assert (parsed.can_id, parsed.extended, parsed.data, parsed.remote) == (can_id, ext, data, False)
-
-
-@given(frames, st.integers(0, 2**62))
-def test_hub_frame_lines_parse_in_the_stock_client(frame: tuple[bool, int, bytes], t_ns: int) -> None:
-    ext, can_id, data = frame
-    line = format_frame(CanFrame(can_id, ext, data, dlc=len(data)), t_ns).decode()
-    parsed = convert_ascii_message_to_can_message(line)
-    assert parsed is not None
-    assert (parsed.arbitration_id, parsed.is_extended_id, bytes(parsed.data)) == (can_id, ext, data)
-    assert parsed.timestamp == pytest.approx(t_ns // 1000 / 1e6, abs=1e-6, rel=1e-15)
-
-
-@given(st.lists(st.sampled_from([b"< send 123 0 >", b"< echo >", b"< send 1ABCDEF0 2 1 ff >"]), max_size=20),
-       st.lists(st.integers(0, 400), max_size=10))
-def test_framing_is_independent_of_how_tcp_splits_the_stream(msgs: list[bytes], cuts: list[int]) -> None:
-    stream = b" \n".join(msgs)
-    buf, got = bytearray(), []
-    points = sorted({min(c, len(stream)) for c in cuts} | {len(stream)})
-    prev = 0
-    for point in points:
-        buf += stream[prev:point]
-        prev = point
-        out, bad, garbage = extract_messages(buf, 256)
-        assert (bad, garbage) == (0, 0)
-        got += out
-    assert got == msgs and not buf
-
-
-def test_framing_counts_garbage_and_bad_messages() -> None:
-    buf = bytearray(b"junk < send 1 0 > <<> < send " + b"1" * 300 + b" >x< echo >< unterminated")
-    out, bad, garbage = extract_messages(buf, 256)
-    assert out == [b"< send 1 0 >", b"<>", b"< echo >"]
-    assert bad == 2  # "<" restarted by "<", and the over-long send
-    assert garbage == len("junk") + len("x")
-    assert bytes(buf) == b"< unterminated"
-
-
-@pytest.mark.parametrize("args", [[], ["123"], ["zz", "0"], ["800", "0"], ["123", "9"], ["123", "2", "01"],
-                                  ["123", "1", "100"], ["123", "1", "g"], ["FFFFFFFF", "0"], ["123", "-1"]])
-def test_malformed_send_commands_are_rejected(args: list[str]) -> None:
-    with pytest.raises(ValueError):
-        parse_frame_command("send", args)
-
-
-def test_worst_case_stuffed_frame_lengths() -> None:
-    # Davis et al. 2007: 135 bits for an 8-byte standard frame, 160 for an extended one.
-    assert [frame_bits(n, False) for n in (0, 1, 8)] == [55, 65, 135]
-    assert [frame_bits(n, True) for n in (0, 1, 8)] == [80, 90, 160]
-    with pytest.raises(ValueError):
-        frame_bits(9, False)
-
-
-def test_arbitration_order_lower_id_wins_and_standard_beats_extended() -> None:
-    std_low, std_high = CanFrame(0x100, False), CanFrame(0x101, False)
-    ext_same_base, ext_lower_base = CanFrame(0x100 << 18, True), CanFrame(0x0FF << 18 | 0x3FFFF, True)
-    order = sorted([ext_same_base, std_high, ext_lower_base, std_low], key=lambda f: f.arbitration_key)
-    assert order == [ext_lower_base, std_low, ext_same_base, std_high]
 
 
 # -- routing with stock python-can clients -----------------------------------------------------
@@ -392,8 +305,8 @@ def test_close_is_idempotent_and_stats_survive_it(hub_factory, bus_factory, recv
         socket.create_connection((hub.host, hub.port), timeout=5.0).close()
 
 
-def _start_hub_process(*args: str) -> tuple[subprocess.Popen[str], int]:
-    proc = subprocess.Popen([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", "0", *args], cwd=REPO,
+def _start_hub_process(*args: str, module: str = "spray_hil.virtual_bus") -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen([sys.executable, "-m", module, "--port", "0", *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -433,10 +346,11 @@ def test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm(tmp_path
     assert json.loads(stats_file.read_text())["totals"]["frames_routed"] == len(got)
 
 
-def test_hub_process_rejects_a_bad_fault_script(tmp_path) -> None:
+@pytest.mark.parametrize("module", ["spray_hil.virtual_bus", "spray_hil.virtual_bus.hub"])
+def test_hub_process_rejects_a_bad_fault_script(tmp_path, module: str) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("drop:\n  - probability: 1.5\n")
-    proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--faults", str(bad)], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", module, "--faults", str(bad)], cwd=REPO,
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2 and READY_PREFIX not in proc.stdout
     assert str(bad) in proc.stderr and "drop.0.probability" in proc.stderr
@@ -465,7 +379,7 @@ def test_raw_protocol_rtr_echo_stats_and_bcm_mode(hub, raw_factory) -> None:
     sender.expect(b"} >")
     stats = hub.stats()
     assert stats["channels"]["can0"]["frames_routed"] == 2 and stats["channels"]["can0"]["frames_out"] == 1
-    assert stats["channels"]["can0"]["bus_bits"] == frame_bits(0, True) + frame_bits(0, False)
+    assert stats["channels"]["can0"]["bus_bits"] == frame_bits_worst_case(0, True) + frame_bits_worst_case(0, False)
 
 
 def test_out_of_range_hub_settings_are_config_errors() -> None:
@@ -473,3 +387,41 @@ def test_out_of_range_hub_settings_are_config_errors() -> None:
         SocketcandHub(bitrate_bps=0, client_queue_frames=0)
     with pytest.raises(ConfigError, match="invalid channel name"):
         SocketcandHub(channels=["can 0"])
+
+
+def test_emulated_wire_lets_control_ids_past_a_high_id_flood(hub_factory, bus_factory, raw_factory,
+                                                             recv_until, wait_until) -> None:
+    # 2 kbit/s: an 8-byte frame holds the wire for 67.5 ms, so a 64-frame backlog is seconds long
+    # and arrival-order routing would put every control frame behind it.
+    hub = hub_factory(bitrate_bps=2_000, emulate_bitrate=True)
+    control, rx = bus_factory(hub), bus_factory(hub)
+    flooder = raw_factory(hub).handshake()
+    flooder.sock.sendall(b"< send 7F0 8 ee ee ee ee ee ee ee ee >" * 400)  # the rest waits in TCP buffers
+
+    def backlog() -> int:
+        return int(hub.stats()["channels"]["can0"]["wire_backlog"])
+
+    wait_until(lambda: backlog() >= 32, "the flood to queue on the wire")
+    flood_seen = 0
+    for cycle in range(3):
+        flood_routed = hub.frames_routed() - 3 * cycle  # flood frames on the bus before this cycle
+        assert backlog() >= 16
+        for can_id in (0x080, 0x201, 0x202):  # SYNC and the two commands
+            control.send(msg(can_id, bytes([cycle])))
+        got = recv_until(rx, 0x202, timeout_s=30.0)
+        assert [(m.arbitration_id, m.data[0]) for m in got if m.arbitration_id != 0x7F0] == [
+            (0x080, cycle), (0x201, cycle), (0x202, cycle)]
+        flood_seen += sum(m.arbitration_id == 0x7F0 for m in got)
+        # Only the frame on the wire (and any that ended while the sends were in flight) went first.
+        assert flood_seen <= flood_routed + 3, (cycle, flood_seen, flood_routed)
+
+
+def test_old_module_path_still_starts_the_hub_with_the_same_ready_line_and_stats_json() -> None:
+    proc, port = _start_hub_process("--stats-json", module="spray_hil.virtual_bus.hub")
+    try:
+        assert query_stats("127.0.0.1", port)["schema"] == STATS_SCHEMA
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["port"] == port
