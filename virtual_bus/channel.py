@@ -39,6 +39,7 @@ from pydantic import Field
 from spray_hil.config import Frozen
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import frame_bits_worst_case
+from spray_hil.virtual_bus import fastlink
 from spray_hil.virtual_bus.codec import NS_PER_S, format_error, format_frame
 from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript
 
@@ -69,7 +70,13 @@ class Clock(Protocol):
 
 
 class Receiver(Protocol):
-    """A client on a bus.  ``enqueue`` returns False when the frame was dropped (queue full)."""
+    """A client on a bus.  ``enqueue`` returns False when the frame was dropped (queue full).
+
+    ``binary`` receivers get :mod:`~spray_hil.virtual_bus.fastlink` records, the others
+    socketcand lines; each encoding is made at most once per routed frame.
+    """
+
+    binary: bool
 
     def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool: ...
 
@@ -243,15 +250,29 @@ class Channel:
 
     def _emit(self, tx: _Tx) -> None:
         self.c["frames_routed"] += 1
-        line, n = format_frame(tx.frame, self.clock.wall_ns(), tx.dlc), len(tx.frame.data)
+        frame, n, t_ns = tx.frame, len(tx.frame.data), self.clock.wall_ns()
+        line = record = None
         for receiver in list(self.receivers):
-            if receiver is not tx.sender and receiver.enqueue(line, n):
+            if receiver is tx.sender:
+                continue
+            if receiver.binary:
+                if record is None:
+                    record = fastlink.pack_fields(frame.arbitration_id, frame.data, frame.is_extended_id,
+                                                  frame.is_remote_frame, False, t_ns, tx.dlc)
+                payload = record
+            else:
+                if line is None:
+                    line = format_frame(frame, t_ns, tx.dlc)
+                payload = line
+            if receiver.enqueue(payload, n):
                 self.c["frames_out"] += 1
 
     def broadcast_error(self, error_class: int) -> None:
-        line = format_error(error_class, self.clock.wall_ns())
+        t_ns = self.clock.wall_ns()
+        line = format_error(error_class, t_ns)
+        record = fastlink.pack_fields(error_class, bytes(8), False, False, True, t_ns)
         for receiver in list(self.receivers):
-            if receiver.enqueue(line, 0, error=True):
+            if receiver.enqueue(record if receiver.binary else line, 0, error=True):
                 self.c["error_frames_out"] += 1
 
     # -- fault timers -------------------------------------------------------------

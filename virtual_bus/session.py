@@ -7,7 +7,11 @@ otherwise, as socketcand does); ``send``/``sendrtr`` work in BCM and raw mode, m
 ones are counted in ``bad_lines`` and ignored (python-can's client raises on any
 ``< error ... >`` it cannot parse); BCM jobs are not implemented; ``< echo >`` is echoed,
 ``< stats >`` (any state) answers the hub's stats; anything else gets
-``< error unknown command >``.
+``< error unknown command >``.  ``< sprayhub-binary >`` (after ``open``) answers ``< ok >``
+and switches the connection, both ways, to fixed-size binary records
+(:mod:`~spray_hil.virtual_bus.fastlink`, the ``sprayhub`` python-can interface): the session
+then receives frames like a raw-mode one, with no handshake hold (that client reads the
+``< ok >`` exactly), and a record the bus cannot carry is counted in ``bad_lines``.
 
 Input framing is :func:`~spray_hil.virtual_bus.codec.extract_messages`: garbage and over-long
 input is counted and discarded.  Output to the client is a bounded queue (``queue_frames``)
@@ -30,7 +34,8 @@ from typing import Any, Protocol
 from pydantic import Field
 
 from spray_hil.config import Frozen
-from spray_hil.virtual_bus import codec
+from spray_hil.errors import FrameError
+from spray_hil.virtual_bus import codec, fastlink
 from spray_hil.virtual_bus.channel import Channel
 
 __all__ = ["CLIENT_KEYS", "ClientSession", "SessionHost", "SessionLimits"]
@@ -78,6 +83,7 @@ class ClientSession(asyncio.Protocol):
         self.inbuf = bytearray()
         self.out: deque[bytes] = deque()
         self.write_paused = self.held = self.flush_scheduled = self.reading_paused = False
+        self.binary = False
         self.c = dict.fromkeys(CLIENT_KEYS, 0)
 
     # -- asyncio.Protocol -----------------------------------------------------------
@@ -112,6 +118,9 @@ class ClientSession(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         self.c["tcp_bytes_in"] += len(data)
         self.inbuf += data
+        if self.binary:
+            self._records_received()
+            return
         msgs, bad, garbage = codec.extract_messages(self.inbuf, self.limits.max_message_chars)
         self.c["bad_lines"] += bad
         self.c["garbage_bytes"] += garbage
@@ -151,6 +160,8 @@ class ClientSession(asyncio.Protocol):
             self._send(cmd, args, msg)
         elif self.state != "nobus" and cmd in ("rawmode", "bcmmode") and not args:
             self._mode(cmd)
+        elif self.state != "nobus" and cmd == "sprayhub-binary" and not args:
+            self._binary()
         else:
             self.c["bad_lines"] += 1
             self.reply(codec.ERROR_UNKNOWN_COMMAND)
@@ -189,6 +200,36 @@ class ClientSession(asyncio.Protocol):
         elif cmd == "bcmmode":
             self.state = "bcm"
             self.channel.leave(self)
+
+    def _binary(self) -> None:
+        assert self.channel is not None
+        self.reply(codec.OK)
+        self.binary, self.held = True, False
+        if self.state != "raw":
+            self.state = "raw"
+            self.channel.join(self)
+        # bytes after the command in the same segment are already records
+        self._records_received()
+
+    def _records_received(self) -> None:
+        records, used = fastlink.split_records(self.inbuf)
+        if not used:
+            return
+        del self.inbuf[:used]
+        channel = self.channel
+        assert channel is not None
+        for raw_id, dlc, _ts, data in records:
+            if self.state == "closed":
+                break
+            try:
+                frame = fastlink.frame_of(raw_id, dlc, 0, data[:dlc])
+            except FrameError as exc:
+                self.c["bad_lines"] += 1
+                log.debug("client %d (%s): ignored a record: %s", self.id, self.peer, exc)
+                continue
+            self.c["frames_in"] += 1
+            self.c["data_bytes_in"] += len(frame.data)
+            channel.transmit(frame, dlc, self)
 
     def _handshake_deadline(self) -> None:
         if self.state == "nobus" and self.transport is not None:

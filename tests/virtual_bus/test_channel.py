@@ -50,6 +50,8 @@ class FakeClock:
 class Tap:
     """A receiver recording (time, frame, dlc) and the back-pressure calls it gets."""
 
+    binary = False  # socketcand lines
+
     def __init__(self, clock: FakeClock, name: str = "") -> None:
         self.clock, self.name = clock, name
         self.got: list[tuple[int, CanFrame, int]] = []

@@ -1,0 +1,128 @@
+"""The hub's binary link: the pure record codec (byte literals, round trips) and the
+``sprayhub`` python-can interface against a real hub, beside stock socketcand clients."""
+
+from __future__ import annotations
+
+import can
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from spray_hil.errors import FrameError
+from spray_hil.frames import CanFrame
+from spray_hil.virtual_bus.fastlink import RECORD_SIZE, decode_record, encode_record, split_records
+from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+from spray_hil.virtual_bus.hub import SocketcandHub
+
+from typing import Any as BusFactory  # the bus_factory fixture of conftest.py
+
+
+def test_record_byte_literals() -> None:
+    frame = CanFrame(0x201, bytes.fromhex("DEADBEEF"), timestamp_ns=0x0102030405060708)
+    assert encode_record(frame) == bytes.fromhex("01020000" "04000000" "0807060504030201" "DEADBEEF00000000")
+    ext = CanFrame(0x1ABCDEF, b"", is_extended_id=True)
+    assert encode_record(ext) == bytes.fromhex("EFCDAB81" "00000000" "0000000000000000" "0000000000000000")
+    rtr = CanFrame(0x300, b"", is_remote_frame=True)
+    assert encode_record(rtr, remote_dlc=4) == bytes.fromhex("00030040" "04000000" + "00" * 16)
+    assert decode_record(encode_record(rtr, remote_dlc=4)) == (rtr, 4)
+
+
+def test_records_refuse_what_classical_can_cannot_carry() -> None:
+    with pytest.raises(FrameError, match="dlc 9"):
+        decode_record(bytes.fromhex("80000000" "09000000") + bytes(16))
+    with pytest.raises(FrameError, match="more than 11 bits"):
+        decode_record(bytes.fromhex("00080000" "00000000") + bytes(16))
+
+
+def test_split_keeps_a_partial_record() -> None:
+    two = encode_record(CanFrame(1, b"\x01")) + encode_record(CanFrame(2, b"\x02"))
+    records, used = split_records(two + two[:5])
+    assert used == 2 * RECORD_SIZE and [r[0] for r in records] == [1, 2]
+    assert split_records(two[:RECORD_SIZE - 1]) == ([], 0)
+
+
+@given(
+    can_id=st.integers(0, 0x7FF),
+    ext_id=st.integers(0, 0x1FFF_FFFF),
+    extended=st.booleans(),
+    data=st.binary(max_size=8),
+    ts=st.integers(0, 2**63 - 1),
+)
+def test_record_round_trip(can_id: int, ext_id: int, extended: bool, data: bytes, ts: int) -> None:
+    frame = CanFrame(ext_id if extended else can_id, data, is_extended_id=extended, timestamp_ns=ts)
+    record = encode_record(frame)
+    assert len(record) == RECORD_SIZE
+    assert decode_record(record) == (frame, len(data))
+
+
+@pytest.fixture
+def fast_factory() -> object:
+    buses: list[SprayHubBus] = []
+
+    def make(hub: SocketcandHub) -> SprayHubBus:
+        bus = can.Bus(interface="sprayhub", channel="can0", host=hub.host, port=hub.port)
+        assert isinstance(bus, SprayHubBus)
+        buses.append(bus)
+        return bus
+
+    yield make
+    for bus in buses:
+        bus.shutdown()
+
+
+def _drain(bus: can.BusABC, n: int) -> list[can.Message]:
+    got = []
+    while len(got) < n:
+        msg = bus.recv(5.0)
+        assert msg is not None, f"only {len(got)} of {n} frames arrived"
+        got.append(msg)
+    return got
+
+
+def test_binary_and_ascii_clients_share_one_bus(hub: SocketcandHub, fast_factory: object,
+                                                bus_factory: BusFactory) -> None:
+    sender, fast_rx = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    ascii_rx = bus_factory(hub)
+    hub.wait_for_clients(3)
+    sent = [can.Message(arbitration_id=0x80, data=b"\x07", is_extended_id=False),
+            can.Message(arbitration_id=0x201, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x1234567, data=b"\xAA", is_extended_id=True)]
+    with sender.batch():
+        for msg in sent:
+            sender.send(msg)
+    for rx in (fast_rx, ascii_rx):
+        got = _drain(rx, len(sent))
+        assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got] == [
+            (m.arbitration_id, bytes(m.data), m.is_extended_id) for m in sent]
+    ascii_rx.send(can.Message(arbitration_id=0x181, data=b"\xAA\xBB", is_extended_id=False))
+    (back,) = _drain(fast_rx, 1)
+    assert (back.arbitration_id, bytes(back.data)) == (0x181, b"\xAA\xBB")
+    assert back.timestamp > 1.6e9  # the hub's wall-clock stamp
+
+
+def test_binary_clients_carry_remote_frames(hub: SocketcandHub, fast_factory: object) -> None:
+    a, b = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    a.send(can.Message(arbitration_id=0x300, is_remote_frame=True, dlc=4, is_extended_id=False))
+    (msg,) = _drain(b, 1)
+    assert msg.is_remote_frame and msg.dlc == 4 and msg.arbitration_id == 0x300
+
+
+def test_bad_records_are_counted_not_routed(hub: SocketcandHub, fast_factory: object) -> None:
+    a, b = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    a._write(bytes.fromhex("80000000" "09000000") + bytes(16))  # dlc 9
+    a.send(can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False))
+    (msg,) = _drain(b, 1)
+    assert msg.arbitration_id == 0x10
+    clients = hub.stats()["clients"]
+    assert sum(c["bad_lines"] for c in clients) == 1
+
+
+def test_close_is_safe_twice(hub: SocketcandHub) -> None:
+    bus = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    bus.shutdown()
+    bus.shutdown()
+
+
+def test_connect_refused_is_an_initialization_error() -> None:
+    with pytest.raises(can.CanInitializationError, match="cannot connect"):
+        SprayHubBus(channel="can0", host="127.0.0.1", port=1, connect_timeout=0.5)

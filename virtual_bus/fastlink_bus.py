@@ -1,0 +1,162 @@
+"""``sprayhub``: a python-can interface for the spray-hil hub's binary link.
+
+Registered through python-can's ``can.interface`` entry point, so any python-can program can
+use it: ``can.Bus(interface="sprayhub", channel="can0", host="127.0.0.1", port=29536)``.
+It speaks the hub's socketcand handshake, then switches to fixed-size binary records
+(:mod:`spray_hil.virtual_bus.fastlink`). Compared with python-can's ``socketcand`` client it
+saves the ASCII formatting and parsing on every frame, turns Nagle off, and can put several
+frames into one write (:meth:`SprayHubBus.batch`), which the hub then handles in one wake-up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import socket
+from collections import deque
+from collections.abc import Iterator
+from typing import Any
+
+import can
+
+from spray_hil.virtual_bus.fastlink import (
+    BINARY_COMMAND,
+    EFF_FLAG,
+    ERR_FLAG,
+    RECORD,
+    RECORD_SIZE,
+    RTR_FLAG,
+)
+
+_ID_MASK = 0x1FFF_FFFF
+_RECV_BYTES = 64 * RECORD_SIZE
+
+
+class SprayHubBus(can.BusABC):
+    """A CAN channel of the spray-hil hub over its binary link (TCP on loopback)."""
+
+    def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = 29536,
+                 connect_timeout: float = 5.0, **kwargs: Any) -> None:
+        self.channel = channel
+        self.channel_info = f"sprayhub on {channel}@{host}:{port}"
+        try:
+            sock = socket.create_connection((host, int(port)), timeout=connect_timeout)
+        except OSError as exc:
+            raise can.CanInitializationError(f"{self.channel_info}: cannot connect: {exc}") from exc
+        self._sock = sock
+        self._pending = bytearray()
+        self._queue: deque[can.Message] = deque()
+        self._batch: list[bytes] | None = None
+        self._closed = False
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._expect(b"< hi >")
+            sock.sendall(f"< open {channel} >".encode("ascii"))
+            self._expect(b"< ok >")
+            sock.sendall(BINARY_COMMAND)
+            self._expect(b"< ok >")
+        except (OSError, can.CanError) as exc:
+            sock.close()
+            raise can.CanInitializationError(f"{self.channel_info}: handshake failed: {exc}") from exc
+        sock.settimeout(None)
+        sock.setblocking(False)
+        super().__init__(channel=channel, **kwargs)
+
+    def _expect(self, reply: bytes) -> None:
+        # read exactly through the reply's closing '>': records may follow in the same segment
+        while b">" not in self._pending:
+            chunk = self._sock.recv(256)
+            if not chunk:
+                raise can.CanOperationError(f"hub closed the connection while we waited for {reply!r}")
+            self._pending += chunk
+        end = self._pending.index(b">") + 1
+        got = bytes(self._pending[:end]).strip()
+        del self._pending[:end]
+        if got != reply:
+            raise can.CanOperationError(f"expected {reply!r} from the hub, got {got[:80]!r}")
+
+    # -------------------------------------------------------------- python-can surface
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        flags = (EFF_FLAG if msg.is_extended_id else 0) | (RTR_FLAG if msg.is_remote_frame else 0) | (
+            ERR_FLAG if msg.is_error_frame else 0)
+        data = b"" if msg.is_remote_frame else bytes(msg.data)
+        record = RECORD.pack(msg.arbitration_id | flags, msg.dlc if msg.is_remote_frame else len(data), 0, data)
+        if self._batch is not None:
+            self._batch.append(record)
+            return
+        self._write(record)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Frames sent inside the block leave in one write when it ends (in order)."""
+        if self._batch is not None:
+            yield
+            return
+        self._batch = []
+        try:
+            yield
+        finally:
+            records, self._batch = self._batch, None
+            if records:
+                self._write(b"".join(records))
+
+    def _write(self, payload: bytes) -> None:
+        view = memoryview(payload)
+        try:
+            while view:
+                try:
+                    sent = self._sock.send(view)
+                except BlockingIOError:
+                    select.select([], [self._sock], [], 1.0)
+                    continue
+                view = view[sent:]
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._queue:
+            return self._queue.popleft(), False
+        if len(self._pending) < RECORD_SIZE:
+            try:
+                ready, _, _ = select.select([self._sock], [], [], timeout)
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            if not ready:
+                return None, False
+            try:
+                chunk = self._sock.recv(_RECV_BYTES)
+            except BlockingIOError:
+                return None, False
+            except OSError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            if not chunk:
+                raise can.CanOperationError(f"{self.channel_info}: the hub closed the connection")
+            self._pending += chunk
+        usable = len(self._pending) - len(self._pending) % RECORD_SIZE
+        if usable == 0:
+            return None, False
+        channel = self.channel
+        for raw_id, dlc, ts, data in RECORD.iter_unpack(memoryview(self._pending)[:usable]):
+            remote = bool(raw_id & RTR_FLAG)
+            self._queue.append(can.Message(
+                timestamp=ts / 1e9, arbitration_id=raw_id & _ID_MASK, is_extended_id=bool(raw_id & EFF_FLAG),
+                is_remote_frame=remote, is_error_frame=bool(raw_id & ERR_FLAG), dlc=min(dlc, 8),
+                data=None if remote else data[:dlc], channel=channel, check=False,
+            ))
+        del self._pending[:usable]
+        return self._queue.popleft(), False
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        with contextlib.suppress(OSError):
+            self._sock.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
