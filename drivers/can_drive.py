@@ -19,7 +19,14 @@ from spray_hil.drivers.base import (
     RawWheelFeedback,
     WheelCommand,
 )
-from spray_hil.drivers.transport import TransportConfig, frame_to_message, link_dead_reason, message_to_frame, open_bus
+from spray_hil.drivers.transport import (
+    TransportConfig,
+    batched,
+    frame_to_message,
+    link_dead_reason,
+    message_to_frame,
+    open_bus,
+)
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -126,19 +133,20 @@ class CanDrivePair(DrivePair):
         start_ns = self._clock()
         deadline_ns = start_ns + timeout_ns
         self._raise_if_link_down()
+        frames: list[CanFrame] = []
         if command is not None:
-            frames = []
             alive = dict(self._alive)
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
                 alive[node] = (alive[node] + 1) % ALIVE_MODULUS
                 msg = VoltageCommand(node, volts, command.enable, alive[node])
                 frames.append(encode_command(msg, self._protocol, self._clock()))
             self._alive = alive  # only after both encoded: a rejected voltage sends nothing
-            for frame in frames:
-                self._send(frame)
         echo = cycle_index % SYNC_MODULUS
         sync_sent_ns = self._clock()
-        self._send(encode_sync(Sync(echo), self._protocol, sync_sent_ns))
+        frames.append(encode_sync(Sync(echo), self._protocol, sync_sent_ns))
+        with batched(self._bus):  # commands, then SYNC: one write where the bus allows it
+            for frame in frames:
+                self._send(frame)
 
         got: dict[int, Feedback] = {}
         received_ns = sync_sent_ns

@@ -11,7 +11,8 @@ from __future__ import annotations
 import ipaddress
 import socket
 import time
-from typing import Any, Literal
+from contextlib import AbstractContextManager, nullcontext
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import can
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -161,3 +162,21 @@ def link_dead_reason(bus: can.BusABC) -> str | None:
     if getattr(bus, "_open", True) is False:  # VirtualBus after shutdown
         return "bus was shut down"
     return None
+
+
+@runtime_checkable
+class SupportsBatch(Protocol):
+    """A bus that can put several frames into one write (the hub's ``sprayhub`` interface).
+
+    A control cycle's commands and SYNC, or a drive pair's two feedbacks, then cost the
+    receiving process one wake-up instead of one per frame.
+    """
+
+    def batch(self) -> AbstractContextManager[None]: ...
+
+
+def batched(bus: can.BusABC | None) -> AbstractContextManager[None]:
+    """``bus.batch()`` where the bus supports it, else a no-op context."""
+    if isinstance(bus, SupportsBatch):
+        return bus.batch()
+    return nullcontext()

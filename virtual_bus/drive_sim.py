@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from spray_hil.drivers.transport import frame_to_message, link_dead_reason, message_to_frame
+from spray_hil.drivers.transport import batched, frame_to_message, link_dead_reason, message_to_frame
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.errors import BusError, FrameError
@@ -206,12 +206,13 @@ class VirtualDrives:
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
         self._apply_glitches(now_ns)
-        for i, node in enumerate(self.nodes):
-            node.on_sync(msg.counter, now_ns)
-            if self._silent(i, now_ns):
-                continue
-            fb = node.feedback(msg.counter, counts[i] + self._glitch_offset[i], currents[i])
-            self._send(encode_feedback(fb, self._protocol, now_ns))
+        with batched(self._bus):  # both feedbacks in one write where the bus allows it
+            for i, node in enumerate(self.nodes):
+                node.on_sync(msg.counter, now_ns)
+                if self._silent(i, now_ns):
+                    continue
+                fb = node.feedback(msg.counter, counts[i] + self._glitch_offset[i], currents[i])
+                self._send(encode_feedback(fb, self._protocol, now_ns))
 
     def step_frame(self, frame: CanFrame, now_ns: int) -> None:
         """Feed one received frame to both drives (SYNC: physics, feedback)."""
