@@ -13,12 +13,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import TrackingController
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
 from spray_hil.plant import RobotPlant
+from spray_hil.trace import TraceRecorder
 from spray_hil.trajectories import make_trajectory
 
 ProgressFn = Callable[[int, int], None]
@@ -30,31 +29,6 @@ class SimResult:
     controller: str
     trace: RunTrace
     metrics: dict[str, Any]
-
-
-class TraceRecorder:
-    """One row per control cycle in a buffer allocated up front (no growth during a run)."""
-
-    _COLUMNS = 16
-
-    def __init__(self, n: int) -> None:
-        # filled now, not lazily mapped: memory is taken at the start of a run and stays flat
-        self._buf = np.full((max(n, 1), self._COLUMNS), np.nan)
-        self.n = 0
-
-    def add(
-        self, t_s: float, pose: tuple[float, float, float], ref: tuple[float, float, float], path_m: float,
-        u: tuple[float, float], i: tuple[float, float], s: tuple[float, float], w: tuple[float, float],
-    ) -> None:
-        k = self.n
-        if k == self._buf.shape[0]:  # a caller that undercounted: grow once by doubling
-            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
-        self._buf[k] = (t_s, *pose, *ref, path_m, *u, *i, *s, *w)
-        self.n = k + 1
-
-    def trace(self) -> RunTrace:
-        a = self._buf[: self.n]
-        return RunTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], a[:, 8:10], a[:, 10:12], a[:, 12:14], a[:, 14:16])
 
 
 def cycles_for(cfg: Config, duration_s: float | None = None) -> int:
