@@ -185,6 +185,8 @@ class RecorderStats:
 class FlightRecorder:
     """Writes one MCAP flight log; see the module docstring for its layout.
 
+    A :class:`~spray_hil.sinks.LoopSink`: the ``log_*`` methods are the protocol's.
+
     ``path`` may also be a binary file object (it is flushed, not closed).
     Drop counts are exact with one producer thread per record kind.
     ``on_full="wait"`` makes ``log_*`` wait for room instead of dropping: for

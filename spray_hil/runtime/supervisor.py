@@ -22,7 +22,9 @@ noticed and the drives' states are known. Reconnection attempts back off
 exponentially (:class:`Backoff`); nothing spins on a dead socket.
 
 Every transition is an event: printed to stderr as ``spray-hil supervise:
-EVENT detail``, offered to ``on_event`` and logged by the flight recorder.
+EVENT detail``, offered to ``on_event`` and handed to the sinks
+(:class:`~spray_hil.sinks.LoopSink`: the flight recorder logs it; telemetry
+does not stream events).
 The run's summary lists the segments and events; ``fault`` is the safety stop
 the process ended in ("" if it ended running or completed the scenario).
 """
@@ -44,6 +46,7 @@ from spray_hil.kinematics import Pose
 from spray_hil.protocol import DriveState
 from spray_hil.runtime.hil_config import HilConfig
 from spray_hil.runtime.loop import ControlLoop
+from spray_hil.sinks import LoopSink, SinkFanout
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -77,8 +80,8 @@ class Supervisor:
 
     def __init__(
         self, cfg: Config, hil: HilConfig, scenario: ScenarioName, open_drives: Callable[[], DrivePair], *,
-        duration_s: float | None = None, telemetry: Any = None, recorder: Any = None,
-        backoff: Backoff = Backoff(), poll_period_s: float = 0.1, poll_timeout_s: float = 0.05,
+        duration_s: float | None = None, telemetry: LoopSink | None = None,
+        recorder: LoopSink | None = None, backoff: Backoff = Backoff(), poll_period_s: float = 0.1, poll_timeout_s: float = 0.05,
         install_signal_handlers: bool = True, on_event: EventSink | None = None, echo_events: bool = True,
     ) -> None:
         if poll_period_s <= 0 or poll_timeout_s <= 0:
@@ -87,6 +90,7 @@ class Supervisor:
         self._open = open_drives
         self.duration_s = cfg.scenario.duration_s if duration_s is None else duration_s
         self.telemetry, self.recorder = telemetry, recorder
+        self._sink = SinkFanout(telemetry, recorder)
         self.backoff = backoff
         self._poll_period_s, self._poll_timeout_ns = poll_period_s, int(poll_timeout_s * 1e9)
         self._signals = install_signal_handlers
@@ -121,8 +125,7 @@ class Supervisor:
         self.events.append(event)
         if self._echo:
             print(f"spray-hil supervise: {name} {detail}".rstrip(), file=sys.stderr, flush=True)
-        if self.recorder is not None and hasattr(self.recorder, "log_event"):
-            self.recorder.log_event(t_ns, f"supervisor.{name}", {"detail": detail})
+        self._sink.log_event(t_ns, f"supervisor.{name}", {"detail": detail})
         if self._on_event is not None:
             self._on_event(event)
 

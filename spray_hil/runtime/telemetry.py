@@ -50,6 +50,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from spray_hil.errors import ConfigError
+from spray_hil.frames import CanFrame
 from spray_hil.schemas import SCHEMA_FILES, schema_bytes
 from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, dumps_compact, to_json_bytes
 from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
@@ -218,6 +219,9 @@ class TelemetryStats:
 class TelemetryPublisher:
     """Publishes decimated LoopState samples and fault events of one robot over Zenoh.
 
+    A :class:`~spray_hil.sinks.LoopSink`: ``log_state``/``log_fault`` are
+    :meth:`offer`/:meth:`offer_fault`; frames and events are not published.
+
     Thread model: :meth:`offer` and :meth:`offer_fault` run in the control
     loop's thread and never block; one background thread encodes and puts;
     queryables answer on Zenoh's threads.
@@ -318,6 +322,18 @@ class TelemetryPublisher:
         self._faults_offered += 1
         self._faults.append(event)
         self._wake.set()
+
+    # ---- the LoopSink protocol (spray_hil/sinks.py): states and faults are what
+    # telemetry carries; frames (bus rate) and supervisor events belong to the flight
+    # log only, so a live viewer's link is never filled with them.
+    log_state = offer
+    log_fault = offer_fault
+
+    def log_frame(self, direction: str, frame: CanFrame) -> None:
+        """Not published: CAN frames are recorded by the flight log, not streamed."""
+
+    def log_event(self, t_ns: int, name: str, data: Mapping[str, Any]) -> None:
+        """Not published: events are recorded by the flight log, not streamed."""
 
     def set_config(self, config: Mapping[str, Any]) -> None:
         """The JSON answered at ``<prefix>/<robot>/config``."""

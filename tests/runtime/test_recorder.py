@@ -339,3 +339,22 @@ def test_bad_inputs_are_clear(tmp_path: Path) -> None:
     assert rec.stats().encode_errors == 2 and not rec.failed
     log = read_log(tmp_path / "b.mcap")
     assert [e.name for e in log.events] == ["good"]
+
+
+def test_recorder_is_a_loop_sink_behind_a_fanout(tmp_path: Path) -> None:
+    """What the loop and the supervisor hand the sink protocol lands in the MCAP file."""
+    from spray_hil.sinks import NullSink, SinkFanout
+
+    path = tmp_path / "sink.mcap"
+    frame = CanFrame(arbitration_id=0x181, data=b"\x01\x02", timestamp_ns=2_000_000)
+    with FlightRecorder(path, config_json=CONFIG, dbc_text=DBC) as rec:
+        sink = SinkFanout(NullSink(), rec)
+        sink.log_state(example_state(cycle=3, t_ns=3_000_000))
+        sink.log_frame("rx", frame)
+        sink.log_fault(4_000_000, "controller", "drive_fault", "left drive reports FAULT (flags 0x01)")
+        sink.log_event(5_000_000, "supervisor.safety_stop", {"detail": "left drive reports FAULT"})
+    log = read_log(path)
+    assert log.states == (example_state(cycle=3, t_ns=3_000_000),)
+    assert [(f.direction, f.frame) for f in log.frames] == [("rx", frame)]
+    assert [(f.t_ns, f.source, f.code) for f in log.faults] == [(4_000_000, "controller", "drive_fault")]
+    assert [e.name for e in log.events] == ["supervisor.safety_stop"]

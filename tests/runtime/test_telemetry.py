@@ -176,6 +176,29 @@ def test_decimation_and_fault_lane(endpoint: str, local_subscriber: Any) -> None
     assert pub.stats().faults_published == 1
 
 
+def test_publisher_is_a_loop_sink_states_and_faults_published(endpoint: str, local_subscriber: Any) -> None:
+    """Through the sink protocol: states and faults go out, frames and events are not streamed."""
+    from spray_hil.frames import CanFrame
+    from spray_hil.sinks import SinkFanout
+
+    _, states, faults = local_subscriber
+    cfg = TelemetryConfig(listen=(endpoint,), rate_hz=1000.0)
+    with TelemetryPublisher(cfg, "asr-01", loop_rate_hz=1000.0) as pub:
+        sink = SinkFanout(pub)
+        offer_until(pub, lambda: states, "the local subscriber to connect", first_cycle=10**6)
+        wait_for(lambda: pub.stats().published == pub.stats().offered, "probe drain")
+        before = pub.stats().offered
+        sink.log_frame("tx", CanFrame(arbitration_id=0x101, data=b"\x00"))
+        sink.log_event(1, "supervisor.running", {"detail": ""})
+        sink.log_state(example_state(cycle=42))
+        sink.log_fault(7, "controller", "feedback_timeout", "feedback missing for 10 cycles")
+        wait_for(lambda: any(from_json_dict(json.loads(b)).cycle == 42 for b in states) and faults,
+                 "the state and the fault sent through the sink")
+        assert pub.stats().offered == before + 1  # the frame and the event offered nothing
+    assert fault_from_json_dict(json.loads(faults[-1])).code == "feedback_timeout"
+    assert pub.stats().faults_offered == 1
+
+
 def test_offer_without_subscriber_never_blocks_and_counts_drops(endpoint: str) -> None:
     with publisher(endpoint, queue_size=4) as pub:
         n = 50_000
