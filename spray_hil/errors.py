@@ -29,3 +29,18 @@ class DriveFaultError(SprayHilError):
 
 class FrameError(SprayHilError):
     """A CAN frame could not be decoded or failed validation (DLC, CRC, alive counter, range)."""
+
+
+class SafetyStop(DriveFaultError):
+    """The control loop detected a condition that ends the run in the safe state.
+
+    Raised where the condition is detected and caught in one place, the loop's
+    safe stop (zero volts, drives disabled, the reason recorded); the loop then
+    raises it on to its caller. ``code`` names the check (``startup``,
+    ``feedback_timeout``, ``bus_lost``, ``drive_fault``, ``controller``,
+    ``overrun``), ``reason`` says what was seen, ``t_ns`` is when (monotonic ns).
+    """
+
+    def __init__(self, code: str, reason: str, t_ns: int) -> None:
+        super().__init__(reason)
+        self.code, self.reason, self.t_ns = code, reason, t_ns

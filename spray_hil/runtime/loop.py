@@ -1,18 +1,27 @@
 """The real-time controller loop: the same TrackingController as offline, talking to drives.
 
 One cycle k (deadline t0 + k·T on the monotonic clock in real time; as fast as
-the drives answer in lockstep)::
+the drives answer in lockstep) is a sequence of named steps::
 
-    fb = drives.cycle(command from cycle k−1, k, timeout)   # all bus I/O of the cycle
-    out = controller.step(k·T, fb.counts)                    # pure computation
-    telemetry.offer(state); recorder.log_state(state)         # hand-offs, never blocking
+    _catch_up        after a stall of this process: coast through the lost periods
+    _sleep_until     wait for the deadline (real time only)
+    _exchange        drives.cycle(command from cycle k−1, k, timeout): all bus I/O of the
+                     cycle; a missing feedback goes to _watch_feedback (coast or stop)
+    _check_drives    a drive in FAULT, a silent heartbeat
+    _control         out = controller.step(k·T, counts): pure computation
+    _record          timing accounts, trace row, LoopState to the sinks (never blocking)
+
+preceded once by ``_start`` (clear faults, first SYNC, reset, enable).
 
 Safety (docs/design.md §5; safety section of the README): feedback missing for ``max_missed_feedback``
 cycles or (real time) for more than 1.5 drive heartbeat periods, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
 non-finite control output, or SIGINT/SIGTERM end the loop in the safe state —
-zero voltage commanded, drives disabled, the reason recorded — and, for faults,
-:class:`~spray_hil.errors.DriveFaultError` (exit status 3); ``fault_detail`` then
-says what was detected when (monotonic ns) and when feedback was last complete.
+zero voltage commanded, drives disabled, the reason recorded. Each detection
+raises :class:`~spray_hil.errors.SafetyStop` (a
+:class:`~spray_hil.errors.DriveFaultError`: exit status 3), caught in one place,
+:meth:`ControlLoop.run`, which records it, stops safely and raises it on;
+``fault_detail`` then says what was detected when (monotonic ns) and when
+feedback was last complete.
 A supervisor resumes a stopped run with ``start_cycle``/``start_pose``: the
 reference continues from that cycle and odometry from that pose.
 """
@@ -23,7 +32,8 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,15 +41,16 @@ import numpy as np
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
-from spray_hil.controller import ControlOutput, TrackingController
-from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
+from spray_hil.controller import ControlOutput, TrackingController, WheelInternals
+from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
 from spray_hil.protocol import DriveState
 from spray_hil.runtime.hil_config import HilConfig
+from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.trace import TraceRecorder
 from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState
-from spray_hil.trajectories import make_trajectory
+from spray_hil.trajectories import ReferenceSample, make_trajectory
 
 TWO_PI = 2.0 * math.pi
 
@@ -66,12 +77,40 @@ def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict[str, float]:
     }
 
 
+@dataclass(slots=True, eq=False)
+class _Run:
+    """The bookkeeping of one :meth:`ControlLoop.run`: buffers taken up front, counters, the last exchange."""
+
+    n: int  # the cycle the scenario ends at (exclusive)
+    k0: int
+    k: int
+    timeout_ns: int  # how long one exchange waits for feedback
+    trace: TraceRecorder
+    jitter_ns: np.ndarray
+    latency_ns: np.ndarray
+    compute_ns: np.ndarray
+    cpu0_ns: int
+    t0_ns: int = 0  # the clock at cycle 0: cycle k is due at t0 + k·T
+    fb: WheelFeedback = field(init=False)  # the latest feedback (stale while coasting)
+    command: WheelCommand | None = None  # what the next exchange sends
+    history_u: list[tuple[float, float]] = field(default_factory=list)
+    history_c: list[tuple[int, int]] = field(default_factory=list)
+    overruns: int = 0  # periods coasted through after stalls of ours
+    missed: int = 0  # consecutive exchanges without feedback
+    total_missed: int = 0
+    miss_start_ns: int = 0  # from when the drives' current silence is counted
+
+
 class ControlLoop:
-    """Runs one scenario against a :class:`~spray_hil.drivers.base.DrivePair` and returns what happened."""
+    """Runs one scenario against a :class:`~spray_hil.drivers.base.DrivePair` and returns what happened.
+
+    ``telemetry`` and ``recorder`` are :class:`~spray_hil.sinks.LoopSink` s (either may be None):
+    each gets every cycle's :class:`~spray_hil.state.LoopState` and the controller's faults.
+    """
 
     def __init__(
         self, cfg: Config, hil: HilConfig, scenario: ScenarioName, drives: DrivePair, *,
-        duration_s: float | None = None, telemetry: Any = None, recorder: Any = None,
+        duration_s: float | None = None, telemetry: LoopSink | None = None, recorder: LoopSink | None = None,
         keep_history: bool = False, install_signal_handlers: bool = True,
         on_cycle: Callable[[int, ControlOutput], None] | None = None,
         start_cycle: int = 0, start_pose: Pose | None = None,
@@ -79,6 +118,7 @@ class ControlLoop:
         self.cfg, self.hil, self.scenario, self.drives = cfg, hil, scenario, drives
         self.duration_s = cfg.scenario.duration_s if duration_s is None else duration_s
         self.telemetry, self.recorder = telemetry, recorder
+        self._sink = SinkFanout(telemetry, recorder)
         self.keep_history = keep_history
         self._signals = install_signal_handlers
         self._on_cycle = on_cycle
@@ -111,18 +151,226 @@ class ControlLoop:
         self._stop_reason = reason
         self._stop.set()
 
+    # ------------------------------------------------------------------- run
+
+    def run(self) -> LoopResult:
+        """The scenario from ``start_cycle`` to its end, a stop request or a safety stop.
+
+        A :class:`~spray_hil.errors.SafetyStop` raised by any step is caught here and
+        only here: recorded, then the safe stop, then raised on (``last_result`` holds
+        what ran until then).
+        """
+        run = self._begin()
+        stop: SafetyStop | None = None
+        with self._signal_handlers():
+            try:
+                self._start(run)
+                while run.k < run.n and not self._stop.is_set():
+                    self._cycle(run)
+                self._k = run.k
+            except SafetyStop as exc:
+                stop = exc
+                self._declare_fault(exc)
+            finally:
+                self._safe_stop()
+        result = self._result(run, stop)
+        self.last_result = result  # also after a safety stop: what ran until then is still worth reporting
+        if stop is not None:
+            raise stop
+        return result
+
+    @contextmanager
+    def _signal_handlers(self) -> Iterator[None]:
+        """SIGINT/SIGTERM request a stop while the loop runs (main thread only)."""
+        old = {}
+        if self._signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
+        try:
+            yield
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+
+    def _begin(self) -> _Run:
+        n = int(round(self.duration_s * 1e9 / self.period_ns))
+        k0 = self._k0
+        rows = max(n - k0, 0) + 1
+        # np.full writes every page now: the buffers are resident from the start, so the
+        # process's memory stays flat for the whole run (zeros would be mapped lazily)
+        jitter = np.full(rows, 0, dtype=np.int64)
+        timeout_ns = int(self.hil.loop.lockstep_feedback_timeout_s * 1e9) if self.lockstep else max(
+            1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns)
+        )
+        self._k = k0
+        return _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, trace=TraceRecorder(rows), jitter_ns=jitter,
+                    latency_ns=np.full_like(jitter, 0), compute_ns=np.full_like(jitter, 0),
+                    cpu0_ns=time.process_time_ns())
+
+    # ----------------------------------------------------------------- steps
+
+    def _start(self, run: _Run) -> None:
+        """Warm-up: clear faults, the first SYNC (its feedback is cycle k0's), reset, enable."""
+        try:
+            run.fb = self._startup()
+        except TimeoutError_ as exc:
+            raise SafetyStop("startup", f"drives did not answer at startup: {exc}", time.monotonic_ns()) from exc
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
+        run.t0_ns = time.monotonic_ns() - run.k0 * self.period_ns
+
+    def _startup(self) -> WheelFeedback:
+        timeout = int(self.hil.loop.startup_timeout_s * 1e9)
+        self.drives.clear_fault()
+        fb = self.drives.cycle(None, self._k0, timeout)
+        self.controller.reset(fb.counts, self._start_pose)
+        self.drives.enable()
+        self._last_feedback_ns = fb.received_ns
+        return fb
+
+    def _cycle(self, run: _Run) -> None:
+        """Control period k, step by step (module docstring); advances ``run.k``."""
+        self._k = run.k
+        deadline_ns = run.t0_ns + run.k * self.period_ns
+        if not self.lockstep:
+            deadline_ns = self._catch_up(run, deadline_ns)
+            if run.k >= run.n:
+                return
+            self._k = run.k
+            self._sleep_until(deadline_ns)
+        start_ns = time.monotonic_ns()
+        got_feedback = self._exchange(run, start_ns)
+        if run.k > run.k0 and got_feedback:
+            self._check_drives(run.fb, start_ns)
+        out = self._control(run, got_feedback, start_ns)
+        self._record(run, deadline_ns, start_ns, got_feedback, out)
+        run.k += 1
+
+    def _catch_up(self, run: _Run, deadline_ns: int) -> int:
+        """After a stall of this process: coast through the lost periods; returns the new deadline.
+
+        The drives' physics ran on without us. The controller coasts through the
+        lost periods on its model (no bus I/O) and the loop resumes on the clock;
+        a stall longer than ``max_stall_s`` is a safety stop.
+        """
+        behind = (time.monotonic_ns() - deadline_ns) // self.period_ns
+        if behind < 1 or run.k <= run.k0:
+            return deadline_ns
+        if behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
+            raise SafetyStop(
+                "overrun", f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
+                time.monotonic_ns(),
+            )
+        for _ in range(int(behind)):
+            coasted = self.controller.step(run.k * self.period_ns, None)
+            run.k += 1
+        run.command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
+        run.overruns += int(behind)
+        return run.t0_ns + run.k * self.period_ns
+
+    def _sleep_until(self, deadline_ns: int) -> None:
+        spin = self.hil.loop.spin_us * 1000
+        while True:
+            left = deadline_ns - time.monotonic_ns()
+            if left <= 0:
+                return
+            if left > spin:
+                time.sleep((left - spin) / 1e9)
+
+    def _exchange(self, run: _Run, start_ns: int) -> bool:
+        """Cycle k−1's command out, SYNC k, both feedbacks in; False if feedback is missing (coast)."""
+        try:
+            if run.k > run.k0:  # the first cycle's feedback came with the startup SYNC
+                run.fb = self.drives.cycle(run.command, run.k, run.timeout_ns)
+                self._last_feedback_ns = run.fb.received_ns
+        except TimeoutError_ as exc:
+            self._watch_feedback(run, start_ns, exc)
+            return False
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", start_ns) from exc
+        run.missed = 0
+        return True
+
+    def _watch_feedback(self, run: _Run, start_ns: int, exc: TimeoutError_) -> None:
+        """A missing feedback: coast one period, or stop if too many cycles or too long without."""
+        run.missed += 1
+        run.total_missed += 1
+        if run.missed >= self.hil.loop.max_missed_feedback:
+            raise SafetyStop("feedback_timeout", f"feedback missing for {run.missed} cycles: {exc}", start_ns)
+        now = time.monotonic_ns()
+        if now - start_ns > run.timeout_ns + self.hil.loop.max_stall_s * 1e9:
+            # this wait overran its timeout by a stall of ours (the catch-up step judges
+            # it): the drives' silence is measured afresh from here
+            run.miss_start_ns = now + self.period_ns
+        elif run.missed == 1:
+            run.miss_start_ns = start_ns
+        # silence counts from the last feedback, but not through a stall of our own
+        silent_ns = now - max(self._last_feedback_ns or start_ns, run.miss_start_ns - self.period_ns)
+        # stop before the next wait could take the silence past the limit
+        if not self.lockstep and silent_ns + run.timeout_ns > self.silence_limit_ns:
+            raise SafetyStop("feedback_timeout", (
+                f"feedback missing for {silent_ns / 1e6:.0f} ms ({run.missed} cycles; limit "
+                f"{self.silence_limit_ns / 1e6:.0f} ms = 1.5 heartbeat periods): {exc}"), start_ns)
+
+    def _check_drives(self, fb: WheelFeedback, start_ns: int) -> None:
+        """A drive in FAULT, or (real time) a drive whose heartbeat stopped: a safety stop."""
+        for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
+            if state == DriveState.FAULT:
+                raise SafetyStop("drive_fault", f"{side} drive reports FAULT (flags 0x{flags:02X})", start_ns)
+        # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
+        if not self.lockstep and self._k % self._health_every == 0:
+            try:
+                nodes = self.drives.health().nodes
+            except BusError as exc:
+                raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
+            for side, node in zip(("left", "right"), nodes):
+                if node.last_heartbeat is not None and not node.heartbeat_alive:
+                    raise SafetyStop(
+                        "drive_fault", f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago)",
+                        start_ns,
+                    )
+
+    def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> ControlOutput:
+        """The controller's step (on a lost feedback it coasts one period on its model)."""
+        out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None)
+        if out.fault:
+            raise SafetyStop("controller", out.fault, start_ns)
+        run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
+        return out
+
+    def _record(self, run: _Run, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
+        """Timing accounts, the trace row, the history, the state to the sinks, ``on_cycle``."""
+        done = time.monotonic_ns()
+        fb, k = run.fb, run.k
+        i = k - run.k0
+        run.jitter_ns[i] = start_ns - deadline_ns if not self.lockstep else 0
+        run.latency_ns[i] = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
+        run.compute_ns[i] = done - fb.received_ns
+        t_ns = k * self.period_ns
+        ref = self.trajectory.sample(t_ns * 1e-9)
+        p = out.pose
+        run.trace.add(t_ns * 1e-9, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), 0.0,
+                      out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
+                      (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s))
+        if self.keep_history:
+            run.history_u.append(out.voltage_v)
+            run.history_c.append(fb.counts)
+        if not self._sink.empty:
+            self._sink.log_state(self._state(
+                k, t_ns, out, ref, fb, int(run.jitter_ns[i]), int(run.latency_ns[i]), int(run.compute_ns[i]),
+                run.overruns,
+            ))
+        if self._on_cycle is not None:
+            self._on_cycle(k, out)
+
     # ----------------------------------------------------------------- safety
 
-    def _fault(self, t_ns: int, code: str, reason: str) -> str:
+    def _declare_fault(self, stop: SafetyStop) -> None:
         self.fault_detail = {
-            "code": code, "reason": reason, "cycle": self._k, "detected_ns": time.monotonic_ns(),
+            "code": stop.code, "reason": stop.reason, "cycle": self._k, "detected_ns": time.monotonic_ns(),
             "last_feedback_ns": self._last_feedback_ns,
         }
-        if self.recorder is not None:
-            self.recorder.log_fault(t_ns, "controller", code, reason)
-        if self.telemetry is not None:
-            self.telemetry.offer_fault(t_ns, "controller", code, reason)
-        return reason
+        self._sink.log_fault(stop.t_ns, "controller", stop.code, stop.reason)
 
     def _safe_stop(self) -> None:
         """Zero voltage with enable cleared, then disable; every step tolerates a dead bus."""
@@ -140,206 +388,56 @@ class ControlLoop:
             self.fault_detail["drive_states_at_stop"] = None if answer is None else [DriveState(s).name for s in answer.drive_state]
             self.fault_detail["drive_flags_at_stop"] = None if answer is None else list(answer.fault_flags)
 
-    def _check_drives(self, fb: WheelFeedback) -> str:
-        for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
-            if state == DriveState.FAULT:
-                return f"{side} drive reports FAULT (flags 0x{flags:02X})"
-        # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
-        if not self.lockstep and self._k % self._health_every == 0:
-            for side, node in zip(("left", "right"), self.drives.health().nodes):
-                if node.last_heartbeat is not None and not node.heartbeat_alive:
-                    return f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago)"
-        return ""
+    # ---------------------------------------------------------------- result
 
-    # ------------------------------------------------------------------- run
-
-    def _sleep_until(self, deadline_ns: int) -> None:
-        spin = self.hil.loop.spin_us * 1000
-        while True:
-            left = deadline_ns - time.monotonic_ns()
-            if left <= 0:
-                return
-            if left > spin:
-                time.sleep((left - spin) / 1e9)
-
-    def _startup(self) -> WheelFeedback:
-        timeout = int(self.hil.loop.startup_timeout_s * 1e9)
-        self.drives.clear_fault()
-        fb = self.drives.cycle(None, self._k0, timeout)
-        self.controller.reset(fb.counts, self._start_pose)
-        self.drives.enable()
-        self._last_feedback_ns = fb.received_ns
-        return fb
-
-    def run(self) -> LoopResult:
-        n = int(round(self.duration_s * 1e9 / self.period_ns))
-        old_handlers = {}
-        if self._signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old_handlers[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
-        k0 = self._k0
-        rec = TraceRecorder(max(n - k0, 0) + 1)
-        # np.full writes every page now: the buffers are resident from the start, so the
-        # process's memory stays flat for the whole run (zeros would be mapped lazily)
-        jitter = np.full(max(n - k0, 0) + 1, 0, dtype=np.int64)
-        latency = np.full_like(jitter, 0)
-        compute = np.full_like(jitter, 0)
-        history_u: list[tuple[float, float]] = []
-        history_c: list[tuple[int, int]] = []
-        fault, overruns, missed, total_missed, miss_start = "", 0, 0, 0, 0
-        timeout_ns = int(self.hil.loop.lockstep_feedback_timeout_s * 1e9) if self.lockstep else max(
-            1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns)
-        )
-        self._k = k0
-        cpu0 = time.process_time_ns()
-        try:
-            fb = self._startup()
-            command: WheelCommand | None = None
-            t0 = time.monotonic_ns() - k0 * self.period_ns
-            k = k0
-            while k < n and not self._stop.is_set():
-                self._k = k
-                deadline = t0 + k * self.period_ns
-                if not self.lockstep:
-                    behind = (time.monotonic_ns() - deadline) // self.period_ns
-                    if behind >= 1 and k > k0:
-                        # the process was stalled: the drives' physics ran on without us. Coast the
-                        # controller through the lost periods (no bus I/O) and resume on the clock.
-                        if behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
-                            fault = self._fault(
-                                time.monotonic_ns(), "overrun",
-                                f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
-                            )
-                            break
-                        for _ in range(int(behind)):
-                            coasted = self.controller.step(k * self.period_ns, None)
-                            k += 1
-                        command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
-                        overruns += int(behind)
-                        if k >= n:
-                            break
-                        self._k = k
-                        deadline = t0 + k * self.period_ns
-                    self._sleep_until(deadline)
-                start = time.monotonic_ns()
-                try:
-                    if k > k0:  # the first cycle's feedback came with the startup SYNC
-                        fb = self.drives.cycle(command, k, timeout_ns)
-                        self._last_feedback_ns = fb.received_ns
-                    missed = 0
-                except TimeoutError_ as exc:
-                    missed += 1
-                    total_missed += 1
-                    if missed >= self.hil.loop.max_missed_feedback:
-                        fault = self._fault(start, "feedback_timeout", f"feedback missing for {missed} cycles: {exc}")
-                        break
-                    now = time.monotonic_ns()
-                    if now - start > timeout_ns + self.hil.loop.max_stall_s * 1e9:
-                        # this wait overran its timeout by a stall of ours (the stall check at the top
-                        # of the loop judges it): the drives' silence is measured afresh from here
-                        miss_start = now + self.period_ns
-                    elif missed == 1:
-                        miss_start = start
-                    # silence counts from the last feedback, but not through a stall of our own
-                    silent_ns = now - max(self._last_feedback_ns or start, miss_start - self.period_ns)
-                    # stop before the next wait could take the silence past the limit
-                    if not self.lockstep and silent_ns + timeout_ns > self.silence_limit_ns:
-                        fault = self._fault(start, "feedback_timeout", (
-                            f"feedback missing for {silent_ns / 1e6:.0f} ms ({missed} cycles; limit "
-                            f"{self.silence_limit_ns / 1e6:.0f} ms = 1.5 heartbeat periods): {exc}"))
-                        break
-                    coast = True
-                except BusError as exc:
-                    fault = self._fault(start, "bus_lost", f"bus link lost: {exc}")
-                    break
-                else:
-                    coast = False
-                if k > k0 and not coast:
-                    fault = self._check_drives(fb)
-                    if fault:
-                        self._fault(start, "drive_fault", fault)
-                        break
-                t_ns = k * self.period_ns
-                # a lost feedback: the controller coasts one period on its model
-                out = self.controller.step(t_ns, None if coast else fb.counts)
-                if out.fault:
-                    fault = self._fault(start, "controller", out.fault)
-                    break
-                command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
-                done = time.monotonic_ns()
-                i = k - k0
-                jitter[i] = start - deadline if not self.lockstep else 0
-                latency[i] = fb.received_ns - fb.sync_sent_ns if not coast else -1
-                compute[i] = done - fb.received_ns
-                ref = self.trajectory.sample(t_ns * 1e-9)
-                p = out.pose
-                rec.add(t_ns * 1e-9, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), 0.0,
-                        out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
-                        (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s))
-                if self.keep_history:
-                    history_u.append(out.voltage_v)
-                    history_c.append(fb.counts)
-                if self.telemetry is not None or self.recorder is not None:
-                    state = self._state(k, t_ns, out, ref, fb, int(jitter[i]), int(latency[i]), int(compute[i]), overruns)
-                    if self.telemetry is not None:
-                        self.telemetry.offer(state)
-                    if self.recorder is not None:
-                        self.recorder.log_state(state)
-                if self._on_cycle is not None:
-                    self._on_cycle(k, out)
-                k += 1
-            self._k = k
-        except TimeoutError_ as exc:
-            fault = self._fault(time.monotonic_ns(), "startup", f"drives did not answer at startup: {exc}")
-        except BusError as exc:
-            fault = self._fault(time.monotonic_ns(), "bus_lost", f"bus link lost: {exc}")
-        finally:
-            self._safe_stop()
-            for sig, handler in old_handlers.items():
-                signal.signal(sig, handler)
-        cpu = time.process_time_ns() - cpu0
-        trace = rec.trace()
+    def _result(self, run: _Run, stop: SafetyStop | None) -> LoopResult:
+        cpu = time.process_time_ns() - run.cpu0_ns
+        trace = run.trace.trace()
         cycles = trace.t_s.size
         metrics: dict[str, Any] = {}
         if cycles > 1:
             trace = path_errors(trace, self.trajectory)
             metrics = compute_metrics(trace, self.cfg.scenario.settle_tolerance_m)
-        wall = (time.monotonic_ns() - t0 - k0 * self.period_ns) * 1e-9 if cycles else math.nan
+        wall = (time.monotonic_ns() - run.t0_ns - run.k0 * self.period_ns) * 1e-9 if cycles else math.nan
+        latency = run.latency_ns[:cycles]
         timing = {
             "time_mode": self.hil.loop.time_mode,
             "rate_hz": self.cfg.controller.rate_hz,
             "cycles": cycles,
             "achieved_rate_hz": cycles / wall if cycles and wall > 0 else math.nan,
-            "overruns": overruns,
-            "missed_feedback": total_missed,
-            "jitter_us": _percentiles(np.abs(jitter[:cycles])),
-            "latency_us": _percentiles(latency[:cycles][latency[:cycles] >= 0]),
-            "compute_us": _percentiles(compute[:cycles]),
+            "overruns": run.overruns,
+            "missed_feedback": run.total_missed,
+            "jitter_us": _percentiles(np.abs(run.jitter_ns[:cycles])),
+            "latency_us": _percentiles(latency[latency >= 0]),
+            "compute_us": _percentiles(run.compute_ns[:cycles]),
             "cpu_us_per_cycle": cpu / max(cycles, 1) / 1e3,
         }
-        result = LoopResult(cycles, metrics, timing, fault, self._stop_reason, trace, history_u, history_c)
-        self.last_result = result  # also after a safety stop: what ran until then is still worth reporting
-        if fault:
-            raise DriveFaultError(fault)
-        return result
+        fault = "" if stop is None else stop.reason
+        return LoopResult(cycles, metrics, timing, fault, self._stop_reason, trace, run.history_u, run.history_c)
 
     def _state(
-        self, k: int, t_ns: int, out: ControlOutput, ref: Any, fb: WheelFeedback,
+        self, k: int, t_ns: int, out: ControlOutput, ref: ReferenceSample, fb: WheelFeedback,
         jitter_ns: int, latency_ns: int, compute_ns: int, overruns: int,
     ) -> LoopState:
-        wheels = []
-        for i, w in enumerate((out.left, out.right)):
-            e = w.estimate
-            wheels.append(WheelState(
-                e.angle_rad, e.angle_rad * self._wheel_per_motor, e.speed_rad_s, e.speed_rad_s * self._wheel_per_motor,
-                w.desired_angle_rad, w.error_rad, w.error_rate_rad_s, w.error_accel_rad_s2, w.sliding_s,
-                w.voltage_v, fb.current_a[i], DriveState(fb.drive_state[i]).name, int(fb.fault_flags[i]),
-            ))
+        """The cycle's LoopState (the one place the loop builds it)."""
+        left, right = (self._wheel_state(w, fb, i) for i, w in enumerate((out.left, out.right)))
         p = out.pose
-        ex, ey = ref.x_m - p.x_m, ref.y_m - p.y_m
         return LoopState(
-            SCHEMA_VERSION, self.cfg.robot.name, t_ns, k, self.cfg.controller.kind, self.scenario,
-            ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
-            out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ex, ey),
-            wheels[0], wheels[1], self.period_ns, jitter_ns, latency_ns, compute_ns, overruns, False, "",
+            schema_version=SCHEMA_VERSION, robot=self.cfg.robot.name, t_ns=t_ns, cycle=k,
+            controller=self.cfg.controller.kind, scenario=self.scenario,
+            ref_x_m=ref.x_m, ref_y_m=ref.y_m, ref_theta_rad=ref.theta_rad, x_m=p.x_m, y_m=p.y_m, theta_rad=p.theta_rad,
+            err_x_m=out.pose_error[0], err_y_m=out.pose_error[1], err_theta_rad=out.pose_error[2],
+            position_error_m=math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m), left=left, right=right,
+            period_ns=self.period_ns, jitter_ns=jitter_ns, latency_ns=latency_ns, compute_ns=compute_ns,
+            overruns=overruns, safe_state=False, fault="",
+        )
+
+    def _wheel_state(self, w: WheelInternals, fb: WheelFeedback, i: int) -> WheelState:
+        e = w.estimate
+        return WheelState(
+            motor_angle_rad=e.angle_rad, wheel_angle_rad=e.angle_rad * self._wheel_per_motor,
+            motor_speed_rad_s=e.speed_rad_s, wheel_speed_rad_s=e.speed_rad_s * self._wheel_per_motor,
+            desired_motor_angle_rad=w.desired_angle_rad, error_rad=w.error_rad, error_rate_rad_s=w.error_rate_rad_s,
+            error_accel_rad_s2=w.error_accel_rad_s2, sliding_s=w.sliding_s, voltage_v=w.voltage_v,
+            current_a=fb.current_a[i], drive_state=DriveState(fb.drive_state[i]).name, fault_flags=int(fb.fault_flags[i]),
         )
