@@ -78,7 +78,9 @@ FAULT_FIELDS: Final[tuple[tuple[str, str], ...]] = (
 )
 
 
-@dataclass(frozen=True, slots=True)
+# kw_only: 13 and 25 fields of mostly floats are too many to place by position without a
+# silent swap; every construction names its fields.
+@dataclass(frozen=True, slots=True, kw_only=True)
 class WheelState:
     """One wheel's drive and controller state in one cycle (motor side unless named wheel)."""
 
@@ -97,7 +99,7 @@ class WheelState:
     fault_flags: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class LoopState:
     """Everything the control loop knows at the end of one cycle; ``fault`` is "" when none."""
 

@@ -98,16 +98,23 @@ def write_sim_log(path: Path, res: Any, cfg: Config) -> None:
     with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc, on_full="wait") as rec:
         for k in range(tr.t_s.size):
             wheels = [
-                WheelState(nan, nan, float(tr.motor_speed_rad_s[k, i]), float(tr.motor_speed_rad_s[k, i]) * wheel_per_motor,
-                           nan, nan, nan, nan, float(tr.sliding_s[k, i]), float(tr.voltage_v[k, i]), float(tr.current_a[k, i]), "SIMULATED", 0)
+                WheelState(
+                    motor_angle_rad=nan, wheel_angle_rad=nan, motor_speed_rad_s=float(tr.motor_speed_rad_s[k, i]),
+                    wheel_speed_rad_s=float(tr.motor_speed_rad_s[k, i]) * wheel_per_motor,
+                    desired_motor_angle_rad=nan, error_rad=nan, error_rate_rad_s=nan, error_accel_rad_s2=nan,
+                    sliding_s=float(tr.sliding_s[k, i]), voltage_v=float(tr.voltage_v[k, i]),
+                    current_a=float(tr.current_a[k, i]), drive_state="SIMULATED", fault_flags=0)
                 for i in (0, 1)
             ]
             p, r = tr.pose[k], tr.reference[k]
             rec.log_state(LoopState(
-                SCHEMA_VERSION, cfg.robot.name, round(float(tr.t_s[k]) * 1e9), k, res.controller, res.scenario,
-                float(r[0]), float(r[1]), float(r[2]), float(p[0]), float(p[1]), float(p[2]),
-                nan, nan, nan, math.hypot(r[0] - p[0], r[1] - p[1]), wheels[0], wheels[1],
-                cfg.controller.period_ns, 0, 0, 0, 0, False, "",
+                schema_version=SCHEMA_VERSION, robot=cfg.robot.name, t_ns=round(float(tr.t_s[k]) * 1e9), cycle=k,
+                controller=res.controller, scenario=res.scenario,
+                ref_x_m=float(r[0]), ref_y_m=float(r[1]), ref_theta_rad=float(r[2]),
+                x_m=float(p[0]), y_m=float(p[1]), theta_rad=float(p[2]),
+                err_x_m=nan, err_y_m=nan, err_theta_rad=nan, position_error_m=math.hypot(r[0] - p[0], r[1] - p[1]),
+                left=wheels[0], right=wheels[1], period_ns=cfg.controller.period_ns,
+                jitter_ns=0, latency_ns=0, compute_ns=0, overruns=0, safe_state=False, fault="",
             ))
 
 

@@ -38,7 +38,8 @@ u64 = st.integers(min_value=0, max_value=2**64 - 1)
 
 
 def wheels(floats: st.SearchStrategy[float]) -> st.SearchStrategy[WheelState]:
-    return st.builds(WheelState, *([floats] * 11), drive_state=text, fault_flags=u64)
+    names = [f.name for f in dataclasses.fields(WheelState) if f.name not in ("drive_state", "fault_flags")]
+    return st.builds(WheelState, **{n: floats for n in names}, drive_state=text, fault_flags=u64)
 
 
 def states(floats: st.SearchStrategy[float] = finite) -> st.SearchStrategy[LoopState]:
@@ -173,3 +174,14 @@ def test_value_types_are_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         state.x_m = 1.0  # type: ignore[misc]
     assert not hasattr(state, "__dict__")  # slots
+
+
+def test_states_are_built_by_keyword_only() -> None:
+    """A positional LoopState/WheelState would let two of its many floats swap silently."""
+    state = example_state()
+    values = [getattr(state, f.name) for f in dataclasses.fields(LoopState)]
+    with pytest.raises(TypeError):
+        LoopState(*values)  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        WheelState(*[getattr(state.left, f.name) for f in dataclasses.fields(WheelState)])  # type: ignore[misc]
+    assert LoopState(**{f.name: v for f, v in zip(dataclasses.fields(LoopState), values)}) == state
