@@ -44,3 +44,7 @@ class SafetyStop(DriveFaultError):
     def __init__(self, code: str, reason: str, t_ns: int) -> None:
         super().__init__(reason)
         self.code, self.reason, self.t_ns = code, reason, t_ns
+
+    def __reduce__(self) -> tuple[type[SafetyStop], tuple[str, str, int]]:
+        # the default reduce would rebuild it from args = (reason,) alone
+        return type(self), (self.code, self.reason, self.t_ns)
