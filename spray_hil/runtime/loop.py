@@ -233,11 +233,16 @@ class ControlLoop:
         self._k = run.k
         deadline_ns = run.t0_ns + run.k * self.period_ns
         if not self.lockstep:
-            deadline_ns = self._catch_up(run, deadline_ns)
-            if run.k >= run.n:
-                return
-            self._k = run.k
-            self._sleep_until(deadline_ns)
+            # the stall check runs after the sleep too: a process frozen while it slept must
+            # not send, after it wakes, the command it computed before the freeze
+            while True:
+                deadline_ns = self._catch_up(run, deadline_ns)
+                if run.k >= run.n:
+                    return
+                self._k = run.k
+                self._sleep_until(deadline_ns)
+                if time.monotonic_ns() - deadline_ns < self.period_ns or run.k <= run.k0:
+                    break
         start_ns = time.monotonic_ns()
         got_feedback = self._exchange(run, start_ns)
         if run.k > run.k0 and got_feedback:
