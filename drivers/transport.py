@@ -1,5 +1,8 @@
 """Opening python-can buses from a validated config, and CanFrame <-> can.Message.
 
+The config model (:class:`~spray_hil.hil_config.TransportConfig`) is pure and lives in the
+core; it is re-exported here for the callers that open a bus.
+
 Only three interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
 CAN support), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub
 or a real daemon) and ``virtual`` (in-process). UDP multicast cannot be
@@ -8,53 +11,20 @@ configured: it would send traffic off the machine.
 
 from __future__ import annotations
 
-import ipaddress
 import socket
 import time
-from typing import Any, Literal
+from typing import Any
 
 import can
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from spray_hil.errors import BusError, ConfigError, FrameError
 from spray_hil.frames import CanFrame
+from spray_hil.hil_config import ALLOWED_INTERFACES, TransportConfig
 
-ALLOWED_INTERFACES = ("socketcan", "socketcand", "virtual")
-SOCKETCAND_DEFAULT_PORT = 29536
-
-
-class TransportConfig(BaseModel):
-    """Where the CAN bus is. ``bitrate_bps`` documents the physical bus (used for the
-    bus-load budget); SocketCAN takes its bitrate from ``ip link``, not from here."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    interface: Literal["socketcan", "socketcand", "virtual"] = "virtual"
-    channel: str = Field("vcan0", min_length=1)
-    host: str = "127.0.0.1"
-    port: int = Field(SOCKETCAND_DEFAULT_PORT, ge=1, le=65535)
-    bitrate_bps: int = Field(1_000_000, gt=0)
-    receive_own_messages: bool = False
-    tcp_tune: bool = Field(True, description="socketcand: TCP_NODELAY / QUICKACK for low latency")
-    connect_timeout_ns: int = Field(10_000_000_000, gt=0, description="socketcand: wait this long for the server")
-    allow_remote: bool = Field(False, description="socketcand: permit a non-loopback host")
-
-    @model_validator(mode="after")
-    def _loopback_unless_allowed(self) -> TransportConfig:
-        if self.interface == "socketcand" and not self.allow_remote and not _is_loopback(self.host):
-            raise ValueError(
-                f"socketcand host {self.host!r} is not a loopback address; set allow_remote: true to reach another machine"
-            )
-        return self
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+__all__ = [
+    "ALLOWED_INTERFACES", "TransportConfig", "frame_to_message", "link_dead_reason", "message_to_frame", "open_bus",
+    "socketcan_available",
+]
 
 
 def socketcan_available() -> tuple[bool, str]:

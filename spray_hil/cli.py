@@ -32,6 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in _MODULES:
+        if name == _PASSTHROUGH["telemetry"]:
+            # main() hands `telemetry ARGS` to the module before parsing: listed without importing it,
+            # so that building the parser does not import zenoh
+            sub.add_parser("telemetry", help="watch a running controller's live state over Zenoh", add_help=False)
+            continue
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:

@@ -1,30 +1,28 @@
 """Configuration models: frozen pydantic v2 models loaded from YAML.
 
 Every model forbids unknown keys, so a misspelt key is an error rather than a
-silently ignored default. :func:`load_config` turns pydantic and YAML errors into
+silently ignored default. :func:`parse_config` turns pydantic and YAML errors into
 :class:`~spray_hil.errors.ConfigError` whose message names the file, the field
-path and the reason. Parsing is pure: the caller reads the text (see
-:func:`load_config_file` for the thin file-reading edge).
+path and the reason, one line per wrong field (:mod:`spray_hil.config_base`).
+Parsing is pure: the caller reads the text (see :func:`load_config_file` for the
+thin file-reading edge). The ``hil:`` section is typed (:mod:`spray_hil.hil_config`)
+and validated with the rest, by every command.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from annotated_types import Le
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
+from spray_hil.config_base import Frozen, format_validation_error
 from spray_hil.errors import ConfigError
-
-PositiveFloat = float
-
-
-class Frozen(BaseModel):
-    """Base for every config model: immutable, strict about keys, finite numbers."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+from spray_hil.hil_config import HilConfig
+from spray_hil.protocol import ProtocolConfig
 
 
 # --------------------------------------------------------------------- robot
@@ -74,6 +72,13 @@ class MotorConfig(Frozen):
     rotor_inertia_kg_m2: float = Field(0.062e-3, gt=0, le=1)
     viscous_damping_n_m_s_per_rad: float = Field(6.59e-6, ge=0, le=1)
     coulomb_friction_n_m: float = Field(0.0, ge=0, le=10)
+
+    @property
+    def no_load_speed_rad_s_per_v(self) -> float:
+        """C/A3 of eq. 17 (Kt / (Ra·B + Kt·Ke)), as :class:`spray_hil.motor.MotorCoefficients`
+        computes it; here so that the config's own checks need nothing but the config."""
+        kt = self.torque_constant_n_m_per_a
+        return kt / (self.resistance_ohm * self.viscous_damping_n_m_s_per_rad + kt * self.back_emf_v_s_per_rad)
 
 
 class DriveConfig(Frozen):
@@ -212,6 +217,25 @@ class PhysicsConfig(Frozen):
     substeps: int = Field(4, ge=1, le=1000, description="physics steps per control period")
 
 
+def _wire_limit() -> float:
+    for bound in ProtocolConfig.model_fields["voltage_limit_v"].metadata:
+        if isinstance(bound, Le):
+            return float(bound.le)  # type: ignore[arg-type]
+    raise AssertionError("ProtocolConfig.voltage_limit_v has no upper bound")
+
+
+# the largest |voltage| a command frame carries: the drives' clamp never exceeds it
+_WIRE_VOLTAGE_MAX_V = _wire_limit()
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _derived(model: _M, **values: Any) -> _M:
+    """``model`` with derived ``values``, still counted as unset: a later re-validation
+    (:func:`with_overrides`) derives them again instead of freezing them as given."""
+    return type(model).model_construct(_fields_set=set(model.model_fields_set), **{**dict(model), **values})
+
+
 class Config(Frozen):
     """The whole run configuration."""
 
@@ -222,10 +246,40 @@ class Config(Frozen):
     scenario: ScenarioConfig = ScenarioConfig()
     physics: PhysicsConfig = PhysicsConfig()
     seed: int = Field(1, ge=0, le=2**32 - 1)
-    hil: dict[str, Any] = Field(
-        default_factory=dict,
-        description="bus, drive, loop, telemetry and recording sections; validated by spray_hil.runtime.hil_config",
-    )
+    hil: HilConfig = HilConfig()
+
+    @model_validator(mode="after")
+    def _derive_hil(self) -> "Config":
+        """The drives' supply and counter width follow from the rest of the config."""
+        supply = min(self.drive.supply_voltage_v, _WIRE_VOLTAGE_MAX_V)
+        protocol, logic = self.hil.protocol, self.hil.drive_logic
+        if "supply_voltage_v" in logic.model_fields_set and logic.supply_voltage_v != supply:
+            raise ValueError(
+                f"hil.drive_logic.supply_voltage_v={logic.supply_voltage_v} differs from the drives' supply "
+                f"{supply} V: set drive.supply_voltage_v instead"
+            )
+        if "voltage_limit_v" not in protocol.model_fields_set:
+            protocol = _derived(protocol, voltage_limit_v=supply)
+        if protocol.voltage_limit_v < self.controller.voltage_margin * self.drive.supply_voltage_v:
+            raise ValueError(
+                f"hil.protocol.voltage_limit_v={protocol.voltage_limit_v} is below what the controller may "
+                f"command ({self.controller.voltage_margin} × {self.drive.supply_voltage_v} V)"
+            )
+        # the controller unwraps the counter from one SYNC to the next: a period's travel at
+        # top speed must stay well inside half the counter's range
+        top_rad_s = self.drive.supply_voltage_v * self.motor.no_load_speed_rad_s_per_v
+        per_period = top_rad_s * self.drive.encoder_counts_per_rev / (2 * math.pi) * self.controller.period_ns * 1e-9
+        if 2 * per_period >= 2 ** (protocol.counts_width_bits - 1):
+            raise ValueError(
+                f"hil.protocol.counts_width_bits={protocol.counts_width_bits} is too narrow: at top speed the "
+                f"encoder moves {per_period:.0f} counts per control period, which needs at least "
+                f"{int(2 * per_period).bit_length() + 1} bits to unwrap"
+            )
+        hil = _derived(self.hil, protocol=protocol, drive_logic=_derived(logic, supply_voltage_v=supply))
+        # pydantic refuses a replacement instance from a top-level validator; this one is still
+        # being built (nothing else holds it), so setting the field in place keeps it immutable to callers
+        object.__setattr__(self, "hil", hil)
+        return self
 
     def disturbance_for(self, scenario: ScenarioName) -> DisturbanceConfig:
         return self.scenario.disturbance.get(scenario, DisturbanceConfig())
@@ -234,36 +288,47 @@ class Config(Frozen):
         return self.model_copy(update={"controller": self.controller.model_copy(update={"kind": kind})})
 
 
-def _format_validation_error(source: str, err: ValidationError) -> str:
-    lines = [f"{source}: invalid configuration"]
-    for e in err.errors():
-        where = ".".join(str(p) for p in e["loc"]) or "<root>"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (misspelt?)"
-        lines.append(f"  {where}: {msg} (got {e.get('input')!r})" if e["type"] != "extra_forbidden" else f"  {where}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_config(text: str, source: str = "<string>", model: type[BaseModel] = Config) -> Any:
-    """Parse YAML text into ``model``; every failure is a ConfigError naming ``source``."""
+    """Parse YAML text into ``model``; every failure is a ConfigError naming ``source``.
+
+    A document with nothing in it (empty, only comments, ``null`` or ``{}``) is refused: a file
+    someone named on purpose and left empty would otherwise run on defaults nobody chose.
+    """
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
-        reason = getattr(exc, "problem", None) or str(exc)
+        reason = " ".join(str(getattr(exc, "problem", None) or exc).split())
         raise ConfigError(f"{source}:{where}: not valid YAML: {reason}") from exc
-    if data is None:
-        data = {}
+    if data is None or data == {}:
+        raise ConfigError(f"{source}: {_empty_hint(model)}")
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: top level must be a mapping of sections, got {type(data).__name__}")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_validation_error(source, exc)) from exc
+        raise ConfigError(format_validation_error(source, exc)) from exc
     except (TypeError, ValueError, RecursionError) as exc:  # pathological inputs pydantic does not wrap
-        raise ConfigError(f"{source}: invalid configuration: {exc}") from exc
+        raise ConfigError(f"{source}: invalid configuration: {' '.join(str(exc).split())}") from exc
+
+
+def _empty_hint(model: type[BaseModel]) -> str:
+    if model is Config:
+        from spray_hil.resources import builtin_config_names
+
+        return f"empty config file — name a built-in ({', '.join(builtin_config_names())}) or give a full config"
+    return "empty file — give at least one setting, or do not name the file"
+
+
+def config_from_dict(data: Any, source: str) -> Config:
+    """A config from an already parsed mapping (e.g. the one a flight record carries)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a configuration must be a mapping of sections, got {type(data).__name__}")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(source, exc)) from exc
 
 
 def load_config_file(path: str | Path, model: type[BaseModel] = Config) -> Any:
@@ -274,7 +339,7 @@ def load_config_file(path: str | Path, model: type[BaseModel] = Config) -> Any:
     except FileNotFoundError as exc:
         raise ConfigError(f"{p}: config file not found") from exc
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read config file: {exc}") from exc
+        raise ConfigError(f"{p}: cannot read config file: {' '.join(str(exc).split())}") from exc
     return parse_config(text, str(p), model)
 
 
@@ -307,9 +372,16 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def with_overrides(cfg: Config, overrides: dict[str, Any], source: str = "<overrides>") -> Config:
-    """A copy of ``cfg`` with nested ``overrides`` merged in and validated again."""
+def with_overrides(cfg: Config, overrides: dict[str, Any], source: str = "<overrides>",
+                   labels: dict[str, str] | None = None) -> Config:
+    """A copy of ``cfg`` with nested ``overrides`` merged in and validated again, through the
+    same path as a file. ``labels`` names the fields as the user gave them (e.g.
+    ``{"hil.transport.port": "--port"}``), so an error says ``--port``, not the field path.
+
+    Only what was given is carried over (``exclude_unset``): derived values (the ``hil:``
+    voltage limits) are derived again from the overridden config.
+    """
     try:
-        return Config.model_validate(_merge(cfg.model_dump(), overrides))
+        return Config.model_validate(_merge(cfg.model_dump(exclude_unset=True), overrides))
     except ValidationError as exc:
-        raise ConfigError(_format_validation_error(source, exc)) from exc
+        raise ConfigError(format_validation_error(source, exc, labels=labels)) from exc

@@ -357,10 +357,11 @@ def _run_rig(args: argparse.Namespace, out: Path, duration_s: float) -> dict[str
 
 
 def run_soak(args: argparse.Namespace) -> tuple[list[Check], dict[str, Any]]:
-    from spray_hil.runtime.hil_config import load_run_config
+    from spray_hil.config import resolve_config
     from spray_hil.runtime.logread import read_log
 
-    cfg, hil = load_run_config(str(args.config) if args.config else None)
+    cfg = resolve_config(str(args.config) if args.config else None)
+    hil = cfg.hil
     rate = float(args.rate or cfg.controller.rate_hz)
     duration_s = args.minutes * 60.0
     out = args.out
@@ -454,9 +455,10 @@ def _relaxed_config(config: Path | None, out: Path) -> Path:
     """The run config with the relaxed timing of :data:`RELAXED_HIL` merged into its ``hil:``."""
     import yaml
 
-    from spray_hil.runtime.hil_config import load_run_config
+    from spray_hil.config import resolve_config
 
     source = config or ROOT / "configs" / "asr.yaml"
+    resolve_config(str(source))  # an empty or invalid file is refused as itself, not after the merge below
     data = yaml.safe_load(source.read_text())
     hil = data.setdefault("hil", {}) or {}
     data["hil"] = hil
@@ -465,7 +467,7 @@ def _relaxed_config(config: Path | None, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{source.stem}-relaxed.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
-    load_run_config(str(path))  # refuse a bad merge now, not in a child process
+    resolve_config(str(path))  # refuse a bad merge now, not in a child process
     return path
 
 

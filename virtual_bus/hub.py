@@ -81,6 +81,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
+from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
 from spray_hil.virtual_bus.faults import FaultScript, load_fault_script
 from spray_hil.virtual_bus.hub_core import (
     CHANNEL_RE, CLIENT_KEYS, NS_PER_S, CanFrame, HubChannel, HubClient, frame_bits, parse_frame_command,
@@ -91,7 +92,7 @@ __all__ = ["DEFAULT_PORT", "READY_PREFIX", "STATS_SCHEMA", "CanFrame", "Socketca
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PORT = 29536
+DEFAULT_PORT = SOCKETCAND_DEFAULT_PORT
 READY_PREFIX = "socketcand-hub ready"
 STATS_SCHEMA = "spray_hil.virtual_bus.hub_stats/1"
 _CLOSED_KEPT = 256

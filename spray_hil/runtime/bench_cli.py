@@ -29,8 +29,10 @@ def _bench_config(config: str | None) -> str:
 
     import yaml
 
+    from spray_hil.config import resolve_config
     from spray_hil.resources import builtin_config
 
+    resolve_config(config)  # an empty or invalid file is refused as itself, not after the merge below
     if config and Path(config).exists():
         text, name = Path(config).read_text(), Path(config).name
     else:

@@ -19,41 +19,35 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from spray_hil.config import Config
-from spray_hil.errors import BusError, ConfigError, DriveFaultError, SprayHilError
-from spray_hil.runtime.hil_config import HilConfig, load_run_config
+from spray_hil.config import Config, resolve_config, with_overrides
+from spray_hil.errors import BusError, DriveFaultError, SprayHilError
+from spray_hil.hil_config import HilConfig
 from spray_hil.runtime.sim_cli import CONTROLLERS, SCENARIOS, metrics_table, positive_float, seed_int
 
 DEMO_DEFAULT_S = 12.0
 
 
-def _transport_overrides(hil: HilConfig, args: argparse.Namespace) -> HilConfig:
-    upd: dict[str, Any] = {}
-    for name in ("interface", "host", "port", "channel"):
-        value = getattr(args, name, None)
-        if value is not None:
-            upd[name] = value
-    loop = hil.loop
+def _transport_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """The bus, loop and telemetry options over the config's ``hil:``, validated as a file is."""
+    options = ("interface", "host", "port", "channel")
+    hil: dict[str, Any] = {"transport": {n: getattr(args, n) for n in options if getattr(args, n, None) is not None}}
     if getattr(args, "time_mode", None):
-        loop = loop.model_copy(update={"time_mode": args.time_mode})
-    tel = hil.telemetry
+        hil["loop"] = {"time_mode": args.time_mode}
+    tel: dict[str, Any] = {}
     if getattr(args, "telemetry_port", None) is not None:
-        tel = tel.model_copy(update={"listen": (f"tcp/127.0.0.1:{args.telemetry_port}",)})
+        tel["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
     if getattr(args, "no_telemetry", False):
-        tel = tel.model_copy(update={"enabled": False})
-    try:
-        transport = hil.transport.model_validate({**hil.transport.model_dump(), **upd})
-    except Exception as exc:  # pydantic's ValidationError: the override is the user's input
-        raise ConfigError(f"command line: bad bus option: {exc}") from exc
-    return hil.model_copy(update={"transport": transport, "loop": loop, "telemetry": tel})
+        tel["enabled"] = False
+    hil["telemetry"] = tel
+    labels = {f"hil.transport.{n}": f"--{n}" for n in options}
+    labels.update({"hil.loop.time_mode": "--time-mode", "hil.telemetry.listen": "--telemetry-port"})
+    return with_overrides(cfg, {"hil": hil}, "command line", labels)
 
 
 def _with_rate(cfg: Config, args: argparse.Namespace) -> Config:
     if getattr(args, "rate", None) is None:
         return cfg
-    from spray_hil.config import with_overrides
-
-    return with_overrides(cfg, {"controller": {"rate_hz": args.rate}}, "--rate")
+    return with_overrides(cfg, {"controller": {"rate_hz": args.rate}}, "command line", {"controller.rate_hz": "--rate"})
 
 
 def _add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -81,11 +75,11 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
     _quiet_socketcand_logger()
-    cfg, hil = load_run_config(args.config)
-    cfg = _with_rate(cfg, args)
+    cfg = _with_rate(resolve_config(args.config), args)
     if args.seed is not None:
         cfg = cfg.model_copy(update={"seed": args.seed})
-    hil = _transport_overrides(hil, args)
+    cfg = _transport_overrides(cfg, args)
+    hil = cfg.hil
     faults = None
     if args.faults:
         from spray_hil.virtual_bus.faults import load_fault_script
@@ -240,11 +234,11 @@ def _stamp() -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg, hil = load_run_config(args.config)
-    cfg = _with_rate(cfg.with_controller(args.controller), args)
+    cfg = _with_rate(resolve_config(args.config).with_controller(args.controller), args)
     if args.seed is not None:
         cfg = cfg.model_copy(update={"seed": args.seed})
-    hil = _transport_overrides(hil, args)
+    cfg = _transport_overrides(cfg, args)
+    hil = cfg.hil
     log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
     summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None, args.supervise)
     if args.json:
@@ -315,7 +309,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Hub, virtual drives and controller as three processes on loopback, then the summary."""
     from spray_hil.virtual_bus.hub import parse_ready_line
 
-    cfg, hil = load_run_config(args.config)
+    cfg = resolve_config(args.config)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     py = sys.executable

@@ -36,7 +36,7 @@ from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
 from spray_hil.protocol import DriveState
-from spray_hil.runtime.hil_config import HilConfig
+from spray_hil.hil_config import HilConfig
 from spray_hil.simulator import TraceRecorder
 from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState
 from spray_hil.trajectories import make_trajectory

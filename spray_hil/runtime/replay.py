@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from spray_hil.config import Config
+from spray_hil.config import Config, config_from_dict
 from spray_hil.errors import SprayHilError
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
 from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState
@@ -40,7 +40,7 @@ def replay_metrics(log: Any) -> tuple[dict[str, Any], RunTrace, str]:
         raise SprayHilError(f"{log.path}: no state messages in the log")
     if not log.config or "config" not in log.config:
         raise SprayHilError(f"{log.path}: the log carries no run configuration")
-    cfg = Config.model_validate(log.config["config"])
+    cfg = config_from_dict(log.config["config"], f"{log.path}: recorded config")
     scenario = log.config.get("scenario", log.states[0].scenario)
     trace = path_errors(trace_from_states(log.states), make_trajectory(scenario, cfg.scenario))
     metrics = compute_metrics(trace, cfg.scenario.settle_tolerance_m)

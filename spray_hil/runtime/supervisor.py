@@ -42,7 +42,7 @@ from spray_hil.config import Config, ScenarioName
 from spray_hil.errors import BusError, DriveFaultError, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.protocol import DriveState
-from spray_hil.runtime.hil_config import HilConfig
+from spray_hil.hil_config import HilConfig
 from spray_hil.runtime.loop import ControlLoop
 
 EventSink = Callable[[dict[str, Any]], None]

@@ -44,79 +44,19 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from spray_hil.errors import ConfigError
+from spray_hil.hil_config import TelemetryConfig
 from spray_hil.schemas import SCHEMA_FILES, schema_bytes
 from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, dumps_compact, to_json_bytes
 from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
 
 ROBOT_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
-_PREFIX_RE: Final = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
-_ENDPOINT_RE: Final = re.compile(r"^[a-z0-9]+/\S+$")
-_CONFIG_KEY_RE: Final = re.compile(r"^[A-Za-z0-9_]+(/[A-Za-z0-9_]+)*$")
 STATUS_SCHEMA: Final = "spray_hil.TelemetryStatus"
 FAULT_QUEUE_SIZE: Final = 1024
-
-
-class TelemetryConfig(BaseModel):
-    """Telemetry settings (the ``telemetry:`` section of a run configuration)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    enabled: bool = True
-    rate_hz: float = Field(50.0, gt=0, le=100_000, description="publish rate, decimated from the loop")
-    key_prefix: str = "spray_hil"
-    mode: Literal["peer", "client"] = "peer"
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    connect: tuple[str, ...] = ()
-    zenoh_config_file: Path | None = Field(
-        None, description="a user's Zenoh json5 config, used as is (our defaults then do not apply)"
-    )
-    zenoh_overrides: dict[str, Any] = Field(
-        default_factory=dict,
-        description="Zenoh config keys ('/'-separated, e.g. 'listen/endpoints', "
-                    "'transport/link/tls/root_ca_certificate') set on top of the file or our defaults")
-    queue_size: int = Field(64, ge=1, le=1_000_000)
-
-    @field_validator("key_prefix")
-    @classmethod
-    def _prefix(cls, value: str) -> str:
-        if not _PREFIX_RE.match(value):
-            raise ValueError(
-                f"key_prefix {value!r} must be '/'-separated chunks of letters, digits, '_' or '-'"
-            )
-        return value
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        for endpoint in value:
-            if not _ENDPOINT_RE.match(endpoint):
-                raise ValueError(f"endpoint {endpoint!r} is not of the form proto/address, "
-                                 "e.g. tcp/127.0.0.1:7447")
-        return value
-
-    @field_validator("zenoh_overrides")
-    @classmethod
-    def _overrides(cls, value: dict[str, Any]) -> dict[str, Any]:
-        for key, item in value.items():
-            if not _CONFIG_KEY_RE.match(key):
-                raise ValueError(f"zenoh_overrides key {key!r} is not a '/'-separated Zenoh config path")
-            try:
-                json.dumps(item, allow_nan=False)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"zenoh_overrides[{key!r}] is not a JSON value: {exc}") from exc
-        return value
-
-    @model_validator(mode="after")
-    def _client_connects(self) -> TelemetryConfig:
-        if self.mode == "client" and not self.connect and self.zenoh_config_file is None:
-            raise ValueError("mode 'client' needs at least one connect endpoint")
-        return self
 
 
 def validate_robot_name(robot: str) -> str:

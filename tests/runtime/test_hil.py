@@ -16,7 +16,6 @@ from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig, open_bus, message_to_frame
 from spray_hil.config import load_config_file
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig, decode
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.simulator import simulate
 
@@ -36,7 +35,7 @@ def test_lockstep_hil_matches_the_offline_simulator(hub: int, tmp_path: Path) ->
     drives = start_drives(hub, "lockstep", cfg_path, "curve")
     try:
         cfg = load_config_file(cfg_path)
-        hil = hil_config(cfg)
+        hil = cfg.hil
         transport = TransportConfig(interface="socketcand", host="127.0.0.1", port=hub, channel="can0")
         with CanDrivePair.open(transport=transport, protocol=hil.protocol) as pair:
             res = ControlLoop(cfg, hil, "curve", pair, duration_s=1.5, keep_history=True, install_signal_handlers=False).run()

@@ -46,7 +46,6 @@ from spray_hil.protocol import (
     encode_sync,
     frame_crc,
 )
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from safety_rig import write_config

@@ -32,7 +32,6 @@ from spray_hil.config import load_config_file
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import DriveState, FaultFlags, ProtocolConfig, RejectReason, VoltageCommand, encode_command, frame_crc
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from safety_rig import Child, last_json, start_drives, start_hub, write_config
@@ -86,7 +85,7 @@ def malformed(last_sent: CanFrame, proto: ProtocolConfig, *, socketcand: bool) -
 @pytest.fixture
 def virtual_rig(tmp_path: Path) -> Iterator[tuple[VirtualDrives, CanDrivePair, can.BusABC, list[CanFrame]]]:
     cfg = load_config_file(write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}}))
-    hil = hil_config(cfg)
+    hil = cfg.hil
     channel = f"malformed-{uuid.uuid4().hex}"
     drives = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
                            DriveLogicConfig(bad_frame_trip_count=5), "lockstep")
@@ -189,7 +188,7 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
         cfg = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
         drives = start_drives(port, "lockstep", cfg)
         children.append(drives)
-        proto = hil_config(load_config_file(cfg)).protocol
+        proto = load_config_file(cfg).hil.protocol
         transport = TransportConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
         sent: list[CanFrame] = []
         attacker = open_bus(transport)

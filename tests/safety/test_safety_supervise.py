@@ -23,7 +23,6 @@ from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.config import load_config_file
 from spray_hil.errors import BusError
 from spray_hil.protocol import DriveState
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.supervisor import Backoff, Supervisor
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
@@ -61,7 +60,7 @@ def _assert_no_motion_commanded(sniffer: Sniffer, since_ns: int) -> None:
 def test_supervisor_reconnects_and_resumes_only_on_a_fresh_request(tmp_path: Path) -> None:
     """The state machine on python-can's virtual bus: link cut, stale request dropped, resume on request."""
     cfg = load_config_file(write_config(tmp_path, "asr", hil=relaxed_hil()))
-    hil = hil_config(cfg)
+    hil = cfg.hil
     channel = f"sup-{uuid.uuid4().hex}"
     drives = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
                            hil.drive_logic, "realtime")

@@ -20,7 +20,6 @@ from spray_hil.drivers.transport import TransportConfig
 from spray_hil.config import load_config_file
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import Feedback, FrameRejected, decode
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.simulator import simulate
 
@@ -45,7 +44,7 @@ def test_counter_wrap_gives_no_jump_in_the_estimate(width: int, below_wrap: int,
             extra = ["--faults", str(script)]
         children.append(start_drives(port, "lockstep", cfg_path, "straight", extra))
         cfg = load_config_file(cfg_path)
-        hil = hil_config(cfg)
+        hil = cfg.hil
         raw: list[tuple[int, int]] = []
 
         def tap(direction: str, frame: CanFrame) -> None:

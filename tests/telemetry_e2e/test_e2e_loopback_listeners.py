@@ -13,7 +13,7 @@ from pathlib import Path
 
 from spray_hil.drivers.transport import TransportConfig
 from e2e_rig import CLI, ROOT, Child, LongRun, free_port, listening_sockets, lockstep_drives, run_argv
-from spray_hil.runtime.hil_config import HilConfig
+from spray_hil.hil_config import HilConfig
 from spray_hil.runtime.telemetry import TelemetryConfig
 
 

@@ -20,7 +20,6 @@ from e2e_rig import (
 )
 from spray_hil.config import load_config_file
 from spray_hil.protocol import SYNC_MODULUS, Feedback, Sync, decode
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.logread import read_log
 from spray_hil.virtual_bus.hub import query_stats
 
@@ -32,7 +31,7 @@ def test_every_frame_sent_and_received_is_in_the_log_in_order(
 ) -> None:
     _, port = hub
     cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
-    protocol = hil_config(load_config_file(cfg_path)).protocol
+    protocol = load_config_file(cfg_path).hil.protocol
     log_path = tmp_path / "run.mcap"
     with Sniffer(port) as sniffer:
         drives = start_drives(port, "lockstep", cfg_path)

@@ -10,9 +10,8 @@ import pytest
 import zenoh
 
 from e2e_rig import ROOT
-from spray_hil.config import Config, resolve_config
+from spray_hil.config import resolve_config, with_overrides
 from spray_hil.errors import ConfigError
-from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.telemetry import TelemetryConfig, zenoh_config
 
 SECURE = ROOT / "configs" / "zenoh" / "secure"
@@ -71,6 +70,5 @@ def test_bad_overrides_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(pydantic.ValidationError, match="not a JSON value"):
         TelemetryConfig(zenoh_overrides={"a/b": float("nan")})
     base = resolve_config("asr")
-    bad: Config = base.model_copy(update={"hil": {"telemetry": {"zenoh_overrides": {"x y": 1}}}})
     with pytest.raises(ConfigError, match="hil.telemetry.zenoh_overrides"):
-        hil_config(bad)
+        with_overrides(base, {"hil": {"telemetry": {"zenoh_overrides": {"x y": 1}}}})
