@@ -21,13 +21,14 @@ import sys
 from pathlib import Path
 
 from spray_hil.errors import BusError, ConfigError
+from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
 from spray_hil.virtual_bus.client import READY_PREFIX
 from spray_hil.virtual_bus.faults import load_fault_script
 from spray_hil.virtual_bus.hub import SocketcandHub
 
 __all__ = ["DEFAULT_PORT", "build_parser", "main"]
 
-DEFAULT_PORT = 29536
+DEFAULT_PORT = SOCKETCAND_DEFAULT_PORT
 
 
 def build_parser() -> argparse.ArgumentParser:

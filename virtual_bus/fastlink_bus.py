@@ -1,7 +1,7 @@
 """``sprayhub``: a python-can interface for the spray-hil hub's binary link.
 
 Registered through python-can's ``can.interface`` entry point, so any python-can program can
-use it: ``can.Bus(interface="sprayhub", channel="can0", host="127.0.0.1", port=29536)``.
+use it: ``can.Bus(interface="sprayhub", channel="can0", host="127.0.0.1", port=...)``.
 It speaks the hub's socketcand handshake, then switches to fixed-size binary records
 (:mod:`spray_hil.virtual_bus.fastlink`). Compared with python-can's ``socketcand`` client it
 saves the ASCII formatting and parsing on every frame, turns Nagle off, and can put several
@@ -19,6 +19,7 @@ from typing import Any
 
 import can
 
+from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
 from spray_hil.virtual_bus.fastlink import (
     BINARY_COMMAND,
     EFF_FLAG,
@@ -35,7 +36,7 @@ _RECV_BYTES = 64 * RECORD_SIZE
 class SprayHubBus(can.BusABC):
     """A CAN channel of the spray-hil hub over its binary link (TCP on loopback)."""
 
-    def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = 29536,
+    def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = SOCKETCAND_DEFAULT_PORT,
                  connect_timeout: float = 5.0, **kwargs: Any) -> None:
         self.channel = channel
         self.channel_info = f"sprayhub on {channel}@{host}:{port}"
@@ -160,3 +161,15 @@ class SprayHubBus(can.BusABC):
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def link_dead_reason(self) -> str | None:
+        """Why the link is known to be dead (a receive timeout and a closed hub look alike)."""
+        if self._closed or self._sock.fileno() < 0:
+            return "sprayhub connection closed locally"
+        try:
+            peeked = self._sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            return f"sprayhub connection failed: {exc}"
+        return "the hub closed the connection" if peeked == b"" else None

@@ -46,7 +46,7 @@ from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError
 from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
 from spray_hil.protocol import DriveState
-from spray_hil.runtime.hil_config import HilConfig
+from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.trace import TraceRecorder
 from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState

@@ -24,7 +24,7 @@ from spray_hil.drivers.transport import frame_to_message, message_to_frame
 from spray_hil.errors import DriveFaultError, SafetyStop
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import NmtCommand, NmtCommandCode, VoltageCommand, decode, encode
-from spray_hil.runtime.hil_config import HilConfig, hil_config
+from spray_hil.hil_config import HilConfig
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.simulator import simulate
 from spray_hil.state import LoopState
@@ -60,7 +60,7 @@ class ListSink:
 def setup(tmp_path: Path) -> tuple[Config, HilConfig]:
     cfg = load_config_file(write_config(tmp_path, "asr", hil={"loop": {
         "time_mode": "lockstep", "startup_timeout_s": 0.2, "lockstep_feedback_timeout_s": 0.5}}))
-    return cfg, hil_config(cfg)
+    return cfg, cfg.hil
 
 
 @pytest.fixture
