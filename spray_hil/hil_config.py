@@ -73,7 +73,9 @@ class LoopConfig(Frozen):
     time_mode: Literal["realtime", "lockstep"] = "realtime"
     driver: str = Field("can", description="drive family, from the spray_hil.drivers registry")
     feedback_timeout_fraction: float = Field(0.8, gt=0, le=10, description="wait for feedback this share of a period")
-    lockstep_feedback_timeout_s: float = Field(2.0, gt=0, le=60, description="lockstep: how long a SYNC may take")
+    # well below the virtual drives' stretched lockstep watchdog (2 s): a frame lost on the bus
+    # (a fault script's drop) costs one coasted cycle, not a watchdog trip
+    lockstep_feedback_timeout_s: float = Field(0.5, gt=0, le=60, description="lockstep: how long a SYNC may take")
     max_missed_feedback: int = Field(10, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
     max_stall_s: float = Field(0.025, gt=0, le=10, description="a loop stalled longer → safe stop (drive watchdog: 50 ms)")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)

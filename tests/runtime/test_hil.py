@@ -31,7 +31,8 @@ def hub():
 
 def test_lockstep_hil_matches_the_offline_simulator(hub: int, tmp_path: Path) -> None:
     """Three processes (hub, drives, this controller): same voltages as simulate(), bit for bit."""
-    cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
+    # a generous SYNC timeout: on a loaded machine a coasted cycle would (rightly) change the voltages
+    cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep", "lockstep_feedback_timeout_s": 10.0}})
     drives = start_drives(hub, "lockstep", cfg_path, "curve")
     try:
         cfg = load_config_file(cfg_path)
