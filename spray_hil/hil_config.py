@@ -79,7 +79,29 @@ class LoopConfig(Frozen):
     max_missed_feedback: int = Field(10, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
     max_stall_s: float = Field(0.025, gt=0, le=10, description="a loop stalled longer → safe stop (drive watchdog: 50 ms)")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)
-    spin_us: int = Field(300, ge=0, le=5000, description="busy-wait this long before each deadline")
+    # busy-waiting burns the CPU the robot's small computer does not have; SCHED_FIFO
+    # (hil.realtime) gives a punctual wake-up without it
+    spin_us: int = Field(0, ge=0, le=5000, description="busy-wait this long before each deadline")
+
+
+class RealtimeConfig(Frozen):
+    """``hil.realtime``: settings each HIL process applies to itself at start, where the OS
+    permits, reporting the ones it refuses (:mod:`spray_hil.runtime.realtime`)."""
+
+    enabled: bool = Field(True, description="apply the settings below (each one best effort, reported)")
+    priority: int = Field(50, ge=0, le=99, description="SCHED_FIFO priority; 0 keeps the normal scheduler")
+    cpus: tuple[int, ...] = Field((), description="CPU affinity; empty keeps the OS's choice")
+    lock_memory: bool = Field(True, description="mlockall(MCL_CURRENT | MCL_FUTURE)")
+    gc: Literal["freeze", "disable", "default"] = Field(
+        "freeze", description="garbage collector during the run: freeze start-up objects, disable, or leave it"
+    )
+
+    @field_validator("cpus")
+    @classmethod
+    def _cpus(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if any(c < 0 for c in value):
+            raise ValueError(f"cpus {list(value)} must be CPU numbers >= 0")
+        return value
 
 
 # ------------------------------------------------------------------ telemetry
@@ -171,3 +193,4 @@ class HilConfig(Frozen):
     loop: LoopConfig = LoopConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     recorder: RecorderConfig = RecorderConfig()
+    realtime: RealtimeConfig = RealtimeConfig()

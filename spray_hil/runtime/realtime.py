@@ -26,26 +26,11 @@ import ctypes.util
 import gc
 import os
 from dataclasses import dataclass, field
-from typing import Literal
 
-from pydantic import Field
-
-from spray_hil.config import Frozen
+from spray_hil.hil_config import RealtimeConfig
 
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
-
-
-class RealtimeConfig(Frozen):
-    """``hil.realtime``: settings each spray-hil process applies to itself at start."""
-
-    enabled: bool = Field(True, description="apply the settings below (each one best effort, reported)")
-    priority: int = Field(50, ge=0, le=99, description="SCHED_FIFO priority; 0 keeps the normal scheduler")
-    cpus: tuple[int, ...] = Field((), description="CPU affinity of the process; empty keeps the OS's choice")
-    lock_memory: bool = Field(True, description="mlockall(MCL_CURRENT | MCL_FUTURE)")
-    gc: Literal["freeze", "disable", "default"] = Field(
-        "freeze", description="garbage collector during the run: freeze start-up objects, disable, or leave"
-    )
 
 
 @dataclass
@@ -64,7 +49,7 @@ class RealtimeReport:
         return ", ".join(parts) if parts else "none requested"
 
 
-def apply_realtime(cfg: RealtimeConfig, *, role: str = "controller") -> RealtimeReport:
+def apply_realtime(cfg: RealtimeConfig) -> RealtimeReport:
     """Apply ``cfg`` to the calling process; never raises for a refused setting."""
     report = RealtimeReport()
     if not cfg.enabled:
