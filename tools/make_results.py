@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 from spray_hil.analysis import analyze  # noqa: E402
 from spray_hil.config import Config, load_config_file, with_overrides  # noqa: E402
 from spray_hil.motor import top_speed_m_s  # noqa: E402
-from spray_hil.runtime.figures import plot_compare, plot_run  # noqa: E402
+from spray_hil.cli.figures import plot_compare, plot_run  # noqa: E402
 from spray_hil.simulator import simulate  # noqa: E402
 
 CONFIGS = ("paper", "asr")

@@ -20,7 +20,7 @@ import pytest
 import zenoh
 
 from spray_hil.errors import ConfigError
-from spray_hil.runtime import telemetry_cli
+from spray_hil.cli import telemetry as telemetry_cli
 from spray_hil.runtime.telemetry import (
     TelemetryConfig,
     TelemetryPublisher,
@@ -31,7 +31,7 @@ from spray_hil.schemas import load_schema
 from spray_hil.state import example_state, fault_from_json_dict, from_json_dict
 
 REPO = Path(__file__).resolve().parents[2]
-CLI = [sys.executable, "-m", "spray_hil.runtime.telemetry_cli"]
+CLI = [sys.executable, "-m", "spray_hil.cli.telemetry"]
 
 
 def free_port() -> int:

@@ -21,7 +21,7 @@ from spray_hil.config import Config, DisturbanceConfig, load_config_file, with_o
 from spray_hil.errors import ConfigError, SprayHilError
 from spray_hil.kinematics import Pose
 from spray_hil.plant import RobotPlant, jit_available
-from spray_hil.runtime.bench_sim import ContinuousPlant, comparison_config, reference_simulate, trajectory_difference
+from spray_hil.bench.sim import ContinuousPlant, comparison_config, reference_simulate, trajectory_difference
 from spray_hil.simulator import simulate
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"

@@ -17,21 +17,26 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
-import zenoh
-
+from spray_hil.cli.common import COUNT, TIMEOUT_S, Parser, bounded_help
 from spray_hil.errors import ConfigError, FrameError
-from spray_hil.runtime.telemetry import open_session, validate_robot_name, zenoh_config
 from spray_hil.state import LoopState, from_json_dict
+
+if TYPE_CHECKING:
+    import zenoh
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 _INBOX_SIZE = 10_000
 EXIT_OK, EXIT_ERROR, EXIT_TIMEOUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
+class _Parser(Parser):
+    error_status = EXIT_ERROR  # this command's documented status for bad arguments
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="spray-hil telemetry", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="spray-hil telemetry", description=__doc__.split("\n\n")[0])
     p.add_argument("--robot", default=None, help="robot name (default: every robot)")
     p.add_argument("--prefix", default="spray_hil", help="key prefix (default: spray_hil)")
     p.add_argument("--json", action="store_true", help="one JSON line per message instead of a table")
@@ -39,15 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_CONNECT})")
     p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
                    help="your own Zenoh json5 config (then used as is; --connect still applies)")
-    p.add_argument("--count", type=int, default=None, metavar="N", help="exit after N messages")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="exit with status 2 if no message arrives for S seconds")
+    p.add_argument("--count", type=COUNT, default=None, metavar="N", help=bounded_help("exit after N messages", COUNT))
+    p.add_argument("--timeout", type=TIMEOUT_S, default=None, metavar="S",
+                   help=bounded_help("exit with status 2 if no message arrives for S seconds", TIMEOUT_S))
     p.add_argument("--query", choices=("status", "config", "schema"), default=None,
                    help="ask a queryable once, print the replies as JSON lines, exit")
     return p
 
 
 def _session(args: argparse.Namespace) -> zenoh.Session:
+    from spray_hil.runtime.telemetry import open_session, zenoh_config
+
     connect = args.connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
     config = zenoh_config(mode="peer", listen=(), connect=connect, config_file=args.zenoh_config)
     if args.zenoh_config is not None and args.connect:
@@ -213,6 +220,8 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None,
     out = out or sys.stdout
     err = err or sys.stderr
     args = build_parser().parse_args(argv)
+    from spray_hil.runtime.telemetry import validate_robot_name
+
     try:
         if args.robot is not None:
             validate_robot_name(args.robot)
@@ -234,6 +243,11 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None,
         return EXIT_OK  # e.g. piped into `head`
     finally:
         session.close()
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    # listed in `spray-hil --help`; spray_hil.cli.main hands `telemetry ARGS` to main() before parsing
+    sub.add_parser("telemetry", help=__doc__.splitlines()[0].split(": ", 1)[1], add_help=False)
 
 
 if __name__ == "__main__":

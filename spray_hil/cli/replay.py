@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from spray_hil.cli.common import metrics_table
 from spray_hil.config import Config
 from spray_hil.errors import SprayHilError
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
@@ -64,15 +65,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                "states": len(log.states), "frames": len(log.frames), "faults": [f.reason for f in log.faults],
                                "truncated": log.truncated}
     if args.out:
-        from spray_hil.runtime.figures import plot_run
+        from spray_hil.cli.figures import plot_run
 
         summary["figures"] = [str(f) for f in plot_run(trace, f"replay {scenario} / {controller}", Path(args.out))]
     if args.json:
         print(json.dumps(summary, default=str))
     else:
         from rich.console import Console
-
-        from spray_hil.runtime.sim_cli import metrics_table
 
         console = Console()
         console.print(metrics_table([summary], f"replay of {path.name}: {scenario}"))

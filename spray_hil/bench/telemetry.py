@@ -9,7 +9,7 @@ Measures, in one run on this machine:
     tcp/127.0.0.1 (p50 / p99, µs; both sides read CLOCK_MONOTONIC);
   * MCAP bytes per minute at 1 kHz with 5 CAN frames per cycle.
 
-Usage: python -m spray_hil.runtime.bench_telemetry [--seconds S] [--json]
+Usage: python -m spray_hil.bench.telemetry [--seconds S] [--json]
 ``run_benchmark(seconds)`` returns the figures as a dict (for ``spray-hil bench telemetry``).
 """
 
@@ -206,8 +206,11 @@ def _print_table(result: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=5.0)
+    from spray_hil.cli.common import BENCH_DURATION_S, Parser, bounded_help
+
+    parser = Parser(prog="spray-hil bench telemetry", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=BENCH_DURATION_S, default=5.0,
+                        help=bounded_help("seconds per measurement (default 5)", BENCH_DURATION_S))
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     result = run_benchmark(args.seconds)

@@ -1,4 +1,4 @@
-"""``spray-hil bus``, ``drive-sim``, ``run`` and ``demo``: the HIL side of the CLI."""
+"""``spray-hil drive-sim``, ``run`` and ``demo``: the HIL side of the CLI."""
 
 from __future__ import annotations
 
@@ -8,21 +8,34 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
 
 from spray_hil.config import Config
+from spray_hil.cli.common import (
+    CONTROLLERS,
+    PORT,
+    RATE_HZ,
+    RUN_DURATION_S,
+    SCENARIOS,
+    SEED,
+    SERVE_DURATION_S,
+    SIM_DURATION_S,
+    TIME_MODES,
+    bounded_help,
+    metrics_table,
+)
 from spray_hil.errors import BusError, ConfigError, DriveFaultError, SprayHilError
-from spray_hil.runtime.hil_config import HilConfig, load_run_config
-from spray_hil.runtime.sim_cli import CONTROLLERS, SCENARIOS, metrics_table, positive_float, seed_int
+
+if TYPE_CHECKING:
+    from spray_hil.runtime.hil_config import HilConfig
 
 DEMO_DEFAULT_S = 12.0
 
@@ -44,7 +57,10 @@ def _transport_overrides(hil: HilConfig, args: argparse.Namespace) -> HilConfig:
     try:
         transport = hil.transport.model_validate({**hil.transport.model_dump(), **upd})
     except Exception as exc:  # pydantic's ValidationError: the override is the user's input
-        raise ConfigError(f"command line: bad bus option: {exc}") from exc
+        errors = getattr(exc, "errors", None)
+        first = errors()[0] if callable(errors) and errors() else None
+        why = f"{'.'.join(str(x) for x in first['loc'])}: {first['msg']}" if first else str(exc).splitlines()[0]
+        raise ConfigError(f"command line: bad bus option: {why}") from exc
     return hil.model_copy(update={"transport": transport, "loop": loop, "telemetry": tel})
 
 
@@ -57,12 +73,12 @@ def _with_rate(cfg: Config, args: argparse.Namespace) -> Config:
 
 
 def _add_bus_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rate", type=positive_float, metavar="HZ", help="control rate (overrides the config)")
+    p.add_argument("--rate", type=RATE_HZ, metavar="HZ", help=bounded_help("control rate (overrides the config)", RATE_HZ))
     p.add_argument("--interface", choices=("socketcand", "socketcan", "virtual"), help="python-can interface")
     p.add_argument("--host", help="socketcand host (loopback unless the config allows remote)")
-    p.add_argument("--port", type=int, help="socketcand port")
+    p.add_argument("--port", type=PORT, help=bounded_help("socketcand port", PORT))
     p.add_argument("--channel", help="CAN channel (can0, vcan0, or the hub's bus name)")
-    p.add_argument("--time-mode", choices=("realtime", "lockstep"))
+    p.add_argument("--time-mode", choices=TIME_MODES)
 
 
 def _quiet_socketcand_logger() -> None:
@@ -81,6 +97,8 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
     _quiet_socketcand_logger()
+    from spray_hil.runtime.hil_config import load_run_config
+
     cfg, hil = load_run_config(args.config)
     cfg = _with_rate(cfg, args)
     if args.seed is not None:
@@ -186,7 +204,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
         else:
             trace = _run_once(cfg, hil, scenario, duration, telemetry, recorder, tap, summary)
         if out_dir is not None and trace is not None and trace.t_s.size > 1:
-            from spray_hil.runtime.figures import plot_run
+            from spray_hil.cli.figures import plot_run
 
             summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir)]
     finally:
@@ -240,6 +258,8 @@ def _stamp() -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from spray_hil.runtime.hil_config import load_run_config
+
     cfg, hil = load_run_config(args.config)
     cfg = _with_rate(cfg.with_controller(args.controller), args)
     if args.seed is not None:
@@ -282,78 +302,38 @@ def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run")
 # ------------------------------------------------------------------ demo
 
 
-class _Proc:
-    """A child process whose first stdout line announces readiness."""
-
-    def __init__(self, argv: list[str], ready_prefix: str, timeout_s: float = 20.0) -> None:
-        self.argv = argv
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + timeout_s
-        assert self.proc.stdout is not None
-        while True:
-            line = self.proc.stdout.readline()
-            if line.startswith(ready_prefix):
-                self.ready_line = line.strip()
-                return
-            if not line and self.proc.poll() is not None or time.monotonic() > deadline:
-                err = self.proc.stderr.read() if self.proc.stderr else ""
-                self.stop()
-                raise BusError(f"{' '.join(argv[:4])}…: did not start: {err.strip()[-500:]}")
-
-    def stop(self) -> tuple[str, str]:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            out, err = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, err = self.proc.communicate()
-        return out, err
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     """Hub, virtual drives and controller as three processes on loopback, then the summary."""
-    from spray_hil.virtual_bus.hub import parse_ready_line
+    from spray_hil.runtime import rig
+
+    from spray_hil.runtime.hil_config import load_run_config
 
     cfg, hil = load_run_config(args.config)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    py = sys.executable
     common = ["--config", args.config] if args.config else []
-    hub_argv = [py, "-m", "spray_hil.virtual_bus.hub", "--port", "0", "--stats-json"]
-    if args.faults:
-        hub_argv += ["--faults", args.faults]
-    hub = _Proc(hub_argv, "socketcand-hub ready")
-    parsed = parse_ready_line(hub.ready_line)
-    assert parsed is not None
-    _, port = parsed
-    bus_args = ["--interface", "socketcand", "--host", "127.0.0.1", "--port", str(port), "--channel", "can0", "--time-mode", args.time_mode]
-    drive_argv = [py, "-m", "spray_hil.cli", "drive-sim", "--scenario", args.scenario, "--json", *common, *bus_args]
-    if args.faults:
-        drive_argv += ["--faults", args.faults]
+    faults = ["--faults", args.faults] if args.faults else []
     console = Console(stderr=True)
-    drives = None
-    try:
-        drives = _Proc(drive_argv, "drive-sim ready")
+    with rig.hub_and_drives(args.time_mode, ["--scenario", args.scenario, *common, *faults], faults) as (hub, drives, port):
         log = out_dir / "demo.mcap"
-        run_argv = [py, "-m", "spray_hil.cli", "run", "--scenario", args.scenario, "--controller", args.controller,
-                    "--duration", str(args.duration), "--json", "--log", str(log), "--out", str(out_dir), *common, *bus_args]
+        run_args = ["--scenario", args.scenario, "--controller", args.controller, "--duration", str(args.duration),
+                    "--log", str(log), "--out", str(out_dir), *common]
         if args.telemetry_port is not None:
-            run_argv += ["--telemetry-port", str(args.telemetry_port)]
+            run_args += ["--telemetry-port", str(args.telemetry_port)]
         if not args.json:
             console.print(f"[bold]spray-hil demo[/]: hub on 127.0.0.1:{port}, virtual drives, controller "
                           f"({args.controller}, {args.scenario}, {args.duration:g} s, {args.time_mode}); "
                           f"watch live with: spray-hil telemetry --robot {cfg.robot.name}")
-        run = subprocess.run(run_argv, capture_output=True, text=True, timeout=args.duration * 20 + 60)
-    finally:
-        drive_out = drives.stop()[0] if drives is not None else ""
-        hub_out = hub.stop()[0]
-    try:
-        summary = json.loads(run.stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError) as exc:
-        raise SprayHilError(f"demo: the controller process printed no summary (exit {run.returncode}): {run.stderr.strip()[-800:]}") from exc
-    summary["bus"] = _last_json(hub_out)
-    summary["drives"] = _last_json(drive_out)
+        with rig.start_controller(port, args.time_mode, *run_args) as ctrl:
+            try:
+                run = ctrl.wait(args.duration * 20 + 60)
+            except SprayHilError:
+                run = ctrl.stop()
+    summary = rig.last_json(run.stdout)
+    if not summary:
+        raise SprayHilError(f"demo: the controller process printed no summary (exit {run.returncode}): {run.stderr.strip()[-800:]}")
+    summary["bus"] = hub.last_json()
+    summary["drives"] = drives.last_json()
     summary["processes"] = {"controller_exit": run.returncode}
     if args.json:
         print(json.dumps(summary, default=str))
@@ -366,29 +346,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 3 if summary.get("fault") else 0
 
 
-def _last_json(text: str) -> dict[str, Any]:
-    for line in reversed(text.strip().splitlines()):
-        try:
-            value = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(value, dict):
-            return value
-    return {}
-
-
 # -------------------------------------------------------------- register
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    # `spray-hil bus ARGS` is handed to spray_hil.virtual_bus.hub.main before parsing (spray_hil.cli)
-    sub.add_parser("bus", help="the socketcand-protocol CAN hub on 127.0.0.1 (spray-hil bus --help)", add_help=False)
-
     p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight", help="sets the robot's initial pose and disturbances")
-    p.add_argument("--seed", type=seed_int)
-    p.add_argument("--duration", type=positive_float, metavar="S", help="serve this long (default: until SIGTERM)")
+    p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
+    p.add_argument("--duration", type=SERVE_DURATION_S, metavar="S",
+                   help=bounded_help("serve this long in seconds (default: until SIGTERM)", SERVE_DURATION_S))
     p.add_argument("--faults", metavar="FILE|NAME", help="fault script, a file or a built-in name (drive-level faults: silence, encoder glitches)")
     p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
@@ -399,13 +366,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
-    p.add_argument("--seed", type=seed_int)
-    p.add_argument("--duration", type=positive_float, metavar="S")
+    p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
+    p.add_argument("--duration", type=RUN_DURATION_S, metavar="S",
+                   help=bounded_help("run length in seconds (default: the scenario's)", RUN_DURATION_S))
     p.add_argument("--json", action="store_true")
     p.add_argument("--log", metavar="FILE", help="MCAP flight record (default out/run/<robot>-<time>.mcap)")
     p.add_argument("--no-log", action="store_true")
     p.add_argument("--out", metavar="DIR", help="write figures here")
-    p.add_argument("--telemetry-port", type=int, metavar="PORT", help="Zenoh listen port on 127.0.0.1")
+    p.add_argument("--telemetry-port", type=PORT, metavar="PORT", help=bounded_help("Zenoh listen port on 127.0.0.1", PORT))
     p.add_argument("--no-telemetry", action="store_true")
     p.add_argument("--supervise", action="store_true",
                    help="stay up after a safety stop or a lost bus: reconnect with backoff, keep the drives "
@@ -417,12 +385,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
-    p.add_argument("--duration", type=positive_float, default=DEMO_DEFAULT_S, metavar="S")
+    p.add_argument("--duration", type=SIM_DURATION_S, default=DEMO_DEFAULT_S, metavar="S",
+                   help=bounded_help(f"run length in seconds (default {DEMO_DEFAULT_S:g})", SIM_DURATION_S))
     # lockstep by default: the same frames over the same processes, reproducible on any machine however
     # loaded; --time-mode realtime runs the loop on the wall clock (see `spray-hil bench hil`)
-    p.add_argument("--time-mode", choices=("realtime", "lockstep"), default="lockstep")
+    p.add_argument("--time-mode", choices=TIME_MODES, default="lockstep")
     p.add_argument("--faults", metavar="FILE|NAME", help="run the demo under a fault script: a file or a built-in name (realistic, harsh)")
-    p.add_argument("--telemetry-port", type=int, metavar="PORT")
+    p.add_argument("--telemetry-port", type=PORT, metavar="PORT", help=bounded_help("Zenoh listen port on 127.0.0.1", PORT))
     p.add_argument("--out", default="out/demo", metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

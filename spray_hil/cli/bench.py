@@ -1,0 +1,34 @@
+"""``spray-hil bench sim|hil|telemetry``: the benchmarks (:mod:`spray_hil.bench`) on the command line."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+from spray_hil.cli.common import BENCH_DURATION_S, RATE_HZ, bounded_help
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "sim":
+        from spray_hil.config import resolve_config
+        from spray_hil.bench.sim import bench_sim
+
+        return bench_sim(resolve_config(args.config), args.json)
+    if args.what == "hil":
+        from spray_hil.bench.hil import bench_hil
+
+        return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json)
+    return subprocess.call([sys.executable, "-m", "spray_hil.bench.telemetry", *(["--json"] if args.json else [])])
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("bench", help="benchmarks: simulator speed, HIL loop timing, telemetry/logging cost")
+    p.add_argument("what", choices=("sim", "hil", "telemetry"))
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--rate", type=RATE_HZ, action="append", metavar="HZ",
+                   help=bounded_help("hil: control rate(s) (default 500 and 1000)", RATE_HZ))
+    p.add_argument("--duration", type=BENCH_DURATION_S, metavar="S",
+                   help=bounded_help("hil: seconds per rate (default 60)", BENCH_DURATION_S))
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
