@@ -289,15 +289,22 @@ def start_hub(*extra: str, port: int = 0, log_dir: Path | None = None) -> tuple[
     return hub, parse_hub_port(hub.ready_line)
 
 
-def start_drives(port: int, time_mode: str, *args: str, log_dir: Path | None = None) -> Child:
+def _config_args(config: str | Path | None, scenario: str | None) -> list[str]:
+    return [*(["--config", str(config)] if config is not None else []), *(["--scenario", scenario] if scenario else [])]
+
+
+def start_drives(port: int, time_mode: str, *args: str, config: str | Path | None = None, scenario: str | None = None,
+                 log_dir: Path | None = None) -> Child:
     """A ``drive-sim --json`` child on the hub at ``port``; ``args`` are more drive-sim options."""
-    return Child(cli_argv("drive-sim", "--json", *args, *bus_args(port, time_mode)), DRIVES_READY, name="drives",
-                 log_dir=log_dir)
+    argv = cli_argv("drive-sim", "--json", *_config_args(config, scenario), *args, *bus_args(port, time_mode))
+    return Child(argv, DRIVES_READY, name="drives", log_dir=log_dir)
 
 
-def start_controller(port: int, time_mode: str, *args: str, log_dir: Path | None = None) -> Child:
+def start_controller(port: int, time_mode: str, *args: str, config: str | Path | None = None,
+                     scenario: str | None = None, log_dir: Path | None = None) -> Child:
     """A ``run --json`` child on the hub at ``port``; it prints no readiness line, so none is awaited."""
-    return Child(cli_argv("run", "--json", *args, *bus_args(port, time_mode)), name="controller", log_dir=log_dir)
+    argv = cli_argv("run", "--json", *_config_args(config, scenario), *args, *bus_args(port, time_mode))
+    return Child(argv, name="controller", log_dir=log_dir)
 
 
 @contextmanager

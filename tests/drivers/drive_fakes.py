@@ -113,15 +113,6 @@ class FakeDrives:
         self._bus.shutdown()
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
-
-
 @dataclass
 class Rig:
     driver: CanDrivePair

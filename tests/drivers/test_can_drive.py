@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 import pytest
-from drive_fakes import Rig, unique_channel, wait_for
+from drive_fakes import Rig, unique_channel
 
 from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
@@ -12,6 +12,7 @@ from spray_hil.drivers.transport import TransportConfig
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
+from spray_hil.runtime.rig import wait_until
 from spray_hil.protocol import (
     DriveState,
     FaultFlags,
@@ -58,7 +59,7 @@ def test_commands_carry_increasing_alive_counters_and_valid_crcs(make_rig, proto
     n = 40  # more than one wrap of the 4-bit counter
     for k in range(n):
         rig.driver.cycle(WheelCommand(0.5, -0.5), k, TIMEOUT_NS)
-    assert wait_for(lambda: len(_commands(rig.drives.received_frames(), protocol)) == 2 * n)
+    wait_until(lambda: len(_commands(rig.drives.received_frames(), protocol)) == 2 * n, 10, "the drives to receive every command", poll_s=0.005)
     cmds = _commands(rig.drives.received_frames(), protocol)
     for node in (1, 2):
         alive = [c.alive for c in cmds if c.node_id == node]
@@ -175,7 +176,7 @@ def test_watchdog_trips_when_commands_stop(make_rig) -> None:
         k += 1
         return fb.drive_state == (DriveState.FAULT, DriveState.FAULT)
 
-    assert wait_for(tripped)
+    wait_until(tripped, 10, "the bad-frame trip", poll_s=0.005)
     assert all(FaultFlags.WATCHDOG in n.faults for n in rig.drives.nodes.values())
 
 

@@ -3,24 +3,33 @@
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 import pytest
 
-from spray_hil.drivers.can_drive import CanDrivePair
-from spray_hil.drivers.transport import TransportConfig, open_bus, message_to_frame
+from spray_hil.bench.soak import BusSniffer
 from spray_hil.config import load_config_file
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig, decode
+from spray_hil.protocol import FrameRejected
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.loop import ControlLoop
+from spray_hil.runtime.rig import (
+    RELAXED_HIL,
+    Child,
+    config_with_hil,
+    last_json,
+    start_controller,
+    start_drives,
+    start_hub,
+    wait_until,
+)
 from spray_hil.simulator import simulate
 
-from hil_procs import ROOT, bus_args, last_json, start_drives, start_hub, write_config
+PROTO = ProtocolConfig(voltage_limit_v=24.0)
 
 
 @pytest.fixture
@@ -32,8 +41,8 @@ def hub():
 
 def test_lockstep_hil_matches_the_offline_simulator(hub: int, tmp_path: Path) -> None:
     """Three processes (hub, drives, this controller): same voltages as simulate(), bit for bit."""
-    cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
-    drives = start_drives(hub, "lockstep", cfg_path, "curve")
+    cfg_path = config_with_hil("asr", {"loop": {"time_mode": "lockstep"}}, tmp_path)
+    drives = start_drives(hub, "lockstep", config=cfg_path, scenario="curve")
     try:
         cfg = load_config_file(cfg_path)
         hil = hil_config(cfg)
@@ -49,23 +58,45 @@ def test_lockstep_hil_matches_the_offline_simulator(hub: int, tmp_path: Path) ->
     assert np.abs(u_hil).max() > 1.0  # the robot really moved
 
 
-def _relaxed(tmp_path: Path) -> Path:
-    # a shared CI machine may stall a process for tens of ms: give the realtime test room
-    return write_config(tmp_path, "asr", hil={
-        "drive_logic": {"watchdog_timeout_ns": 300_000_000},
-        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
-    })
+def _heartbeats(sniffer: BusSniffer, since_ns: int = 0) -> list[tuple[int, Heartbeat]]:
+    out = []
+    for frame in list(sniffer.frames):
+        if frame.timestamp_ns < since_ns:
+            continue
+        try:
+            msg = decode(frame, PROTO)
+        except FrameRejected:
+            continue
+        if isinstance(msg, Heartbeat):
+            out.append((frame.timestamp_ns, msg))
+    return out
+
+
+def _both(sniffer: BusSniffer, state: DriveState, since_ns: int = 0, flag: FaultFlags | None = None) -> bool:
+    """Each drive's latest heartbeat since ``since_ns`` says ``state`` (with ``flag`` set)."""
+    latest: dict[int, Heartbeat] = {}
+    for _, hb in _heartbeats(sniffer, since_ns):
+        latest[hb.node_id] = hb
+    return set(latest) == set(PROTO.node_ids) and all(
+        hb.state is state and (flag is None or hb.faults & flag) for hb in latest.values())
+
+
+def _controller(cfg_path: Path, port: int, duration_s: float = 60) -> Child:
+    """A real-time `spray-hil run` in its own process."""
+    return start_controller(port, "realtime", "--duration", str(duration_s), "--no-telemetry", "--no-log", config=cfg_path)
+
+
+def _running(sniffer: BusSniffer, ctrl: Child) -> None:
+    """Until the controller drives both drives (ENABLED in their heartbeats); it must not have exited."""
+    wait_until(lambda: not ctrl.running() or _both(sniffer, DriveState.ENABLED), 60, "both drives ENABLED")
+    assert ctrl.running(), ctrl.stop()
 
 
 def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
-    cfg_path = _relaxed(tmp_path)
-    drives = start_drives(hub, "realtime", cfg_path)
+    cfg_path = config_with_hil("asr", RELAXED_HIL, tmp_path)
+    drives = start_drives(hub, "realtime", config=cfg_path)
     try:
-        run = subprocess.run(
-            [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "5", "--json",
-             "--no-telemetry", "--no-log", *bus_args(hub, "realtime")],
-            capture_output=True, text=True, timeout=120, cwd=ROOT,
-        )
+        run = _controller(cfg_path, hub, 5).wait(120)
     finally:
         code, out, _ = drives.stop()
     summary = last_json(run.stdout)
@@ -77,93 +108,77 @@ def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
     assert last_json(out)["syncs"] == timing["cycles"] + 1
 
 
-def _controller(cfg_path: Path, port: int) -> subprocess.Popen[str]:
-    """A long real-time `spray-hil run` in its own process."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg_path), "--duration", "60", "--json",
-         "--no-telemetry", "--no-log", *bus_args(port, "realtime")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-    )
-
-
-def _heartbeats(port: int, seconds: float) -> list[tuple[float, Heartbeat]]:
-    proto = ProtocolConfig(voltage_limit_v=24.0)
-    bus = open_bus(TransportConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0"))
-    out = []
-    try:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            msg = bus.recv(timeout=0.05)
-            if msg is None:
-                continue
-            try:
-                decoded = decode(message_to_frame(msg), proto)
-            except Exception:  # noqa: BLE001 - other traffic
-                continue
-            if isinstance(decoded, Heartbeat):
-                out.append((time.monotonic(), decoded))
-    finally:
-        bus.shutdown()
-    return out
+WATCHDOG_NS = 100_000_000
+# a loaded 2-core machine may delay the drive process's own watchdog check by tens of ms
+WATCHDOG_MARGIN_NS = 150_000_000
 
 
 def test_killed_controller_leaves_drives_at_zero_with_a_latched_fault(hub: int, tmp_path: Path) -> None:
-    cfg_path = write_config(tmp_path, "asr", hil={
-        "drive_logic": {"watchdog_timeout_ns": 100_000_000},
-        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
-    })
-    drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = _controller(cfg_path, hub)
-    try:
-        time.sleep(3.0)
-        assert ctrl.poll() is None, ctrl.communicate()
-        ctrl.send_signal(signal.SIGKILL)
-        killed_at = time.monotonic()
-        ctrl.communicate(timeout=10)
-        beats = _heartbeats(hub, 1.0)
-    finally:
-        code, out, _ = drives.stop()
-    faulted = [(t, hb) for t, hb in beats if hb.state == DriveState.FAULT and hb.faults & FaultFlags.WATCHDOG]
-    assert {hb.node_id for _, hb in faulted} == {1, 2}
+    cfg_path = config_with_hil("asr", {"drive_logic": {"watchdog_timeout_ns": WATCHDOG_NS},
+                                       "loop": RELAXED_HIL["loop"]}, tmp_path)
+    drives = start_drives(hub, "realtime", config=cfg_path)
+    with BusSniffer(hub) as sniffer:
+        ctrl = _controller(cfg_path, hub)
+        try:
+            _running(sniffer, ctrl)
+            ctrl.send_signal(signal.SIGKILL)
+            killed_ns = time.monotonic_ns()
+            ctrl.wait(10)
+            wait_until(lambda: _both(sniffer, DriveState.FAULT, killed_ns, FaultFlags.WATCHDOG), 10,
+                       "WATCHDOG faults in both heartbeats")
+            seen_ns = time.monotonic_ns()
+        finally:
+            ctrl.kill()
+            code, out, _ = drives.stop()
     summary = last_json(out)
     assert summary["states"] == ["FAULT", "FAULT"] and summary["output_voltage_v"] == [0.0, 0.0]
     assert any("WATCHDOG" in f for f in summary["faults"])
-    del killed_at
+    for node in summary["nodes"]:
+        # on the drive's own clock: latched one watchdog timeout after the last valid command
+        after = node["fault_after_feed_ns"]
+        print(f"node {node['node']}: watchdog latched {after / 1e6:.1f} ms after the last valid command; "
+              f"FAULT seen on the bus {(seen_ns - killed_ns) / 1e6:.0f} ms after the kill")
+        assert WATCHDOG_NS <= after <= WATCHDOG_NS + WATCHDOG_MARGIN_NS
+    # and seen from outside: the kill's last command plus the watchdog, plus a heartbeat period and
+    # the same margin for a loaded machine, bounds when both heartbeats say FAULT
+    heartbeat_ns = hil_config(load_config_file(cfg_path)).drive_logic.heartbeat_period_ns
+    assert seen_ns - killed_ns <= WATCHDOG_NS + heartbeat_ns + WATCHDOG_MARGIN_NS + 1_000_000_000
 
 
 def test_stopped_drive_endpoint_stops_the_controller(hub: int, tmp_path: Path) -> None:
-    cfg_path = _relaxed(tmp_path)
-    drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = _controller(cfg_path, hub)
-    try:
-        time.sleep(2.0)
-        drives.kill()
-        out, err = ctrl.communicate(timeout=30)
-    finally:
-        if ctrl.poll() is None:
+    cfg_path = config_with_hil("asr", RELAXED_HIL, tmp_path)
+    drives = start_drives(hub, "realtime", config=cfg_path)
+    with BusSniffer(hub) as sniffer:
+        ctrl = _controller(cfg_path, hub)
+        try:
+            _running(sniffer, ctrl)
+            drives.kill()
+            run = ctrl.wait(30)
+        finally:
             ctrl.kill()
-    assert ctrl.returncode == 3
-    summary = last_json(out)
+    assert run.returncode == 3
+    summary = last_json(run.stdout)
     assert "feedback missing" in summary["fault"] or "heartbeat lost" in summary["fault"]
-    assert "safety stop" in err
+    assert "safety stop" in run.stderr
 
 
 def test_sigterm_zeroes_and_disables_the_drives_before_exit(hub: int, tmp_path: Path) -> None:
-    cfg_path = _relaxed(tmp_path)
-    drives = start_drives(hub, "realtime", cfg_path)
-    ctrl = _controller(cfg_path, hub)
-    try:
-        time.sleep(2.5)
-        assert ctrl.poll() is None, ctrl.communicate()
-        ctrl.send_signal(signal.SIGTERM)
-        out, err = ctrl.communicate(timeout=30)
-        time.sleep(0.3)  # let a heartbeat or two pass
-    finally:
-        if ctrl.poll() is None:
+    cfg_path = config_with_hil("asr", RELAXED_HIL, tmp_path)
+    drives = start_drives(hub, "realtime", config=cfg_path)
+    with BusSniffer(hub) as sniffer:
+        ctrl = _controller(cfg_path, hub)
+        try:
+            _running(sniffer, ctrl)
+            ctrl.send_signal(signal.SIGTERM)
+            stopped_ns = time.monotonic_ns()
+            run = ctrl.wait(30)
+            # a heartbeat after the stop shows the drives' state as the controller left them
+            wait_until(lambda: _both(sniffer, DriveState.DISABLED, stopped_ns), 10, "both drives DISABLED")
+        finally:
             ctrl.kill()
-        code, drive_out, _ = drives.stop()
-    assert ctrl.returncode == 0, err[-2000:]
-    summary = last_json(out)
+            code, drive_out, _ = drives.stop()
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = last_json(run.stdout)
     assert summary["stopped_by"] == "SIGTERM" and summary["fault"] == ""
     drive = last_json(drive_out)
     # disabled on purpose, not by the watchdog: no fault latched, and nothing driven

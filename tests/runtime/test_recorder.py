@@ -26,6 +26,7 @@ from spray_hil.errors import ConfigError, FrameError, SprayHilError
 from spray_hil.frames import CanFrame, parse_candump
 from spray_hil.runtime.logread import read_log, iter_candump
 from spray_hil.runtime.recorder import TOPICS, FlightRecorder, can_frame_json, recorder_schemas
+from spray_hil.runtime.rig import wait_until
 from spray_hil.schemas import load_schema
 from spray_hil.state import example_state
 
@@ -46,14 +47,6 @@ def random_frames(n: int, seed: int = 1) -> list[tuple[str, CanFrame]]:
                          is_error_frame=kind == "err", timestamp_ns=1_000_000 + i * 200)
         out.append((rng.choice(["tx", "rx"]), frame))
     return out
-
-
-def wait_for(predicate: Any, timeout_s: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 def write_log(path: Path, frames: list[tuple[str, CanFrame]], n_states: int, **kw: Any) -> None:
@@ -253,7 +246,7 @@ def test_sigkilled_writer_leaves_a_readable_prefix(tmp_path: Path) -> None:
     try:
         # Behavioural, not timed: wait until the live file already holds 3000
         # frames on disk, then kill; all of them must survive.
-        wait_for(lambda: path.exists() and len(read_log(path).frames) >= 3000, 120,
+        wait_until(lambda: path.exists() and len(read_log(path).frames) >= 3000, 120,
                  "the child to flush 3000 frames")
     finally:
         child.send_signal(signal.SIGKILL)
@@ -273,7 +266,7 @@ def test_disk_full_sets_failed_and_loop_calls_stay_harmless() -> None:
     rec = FlightRecorder("/dev/full", config_json=CONFIG, dbc_text=DBC * 2000)
     for d, f in random_frames(2000):
         rec.log_frame(d, f)
-    wait_for(lambda: rec.failed, what="the recorder to notice ENOSPC")
+    wait_until(lambda: rec.failed, 30, "the recorder to notice ENOSPC")
     assert rec.failed_reason is not None and "No space left" in rec.failed_reason
     rec.log_state(example_state())  # no-ops now, nothing raises
     rec.log_frame("tx", CanFrame(1, b""))
@@ -316,7 +309,7 @@ def test_disk_full_mid_run_keeps_what_was_written(tmp_path: Path) -> None:
         rec.log_frame(d, f)
         if i % 100 == 0:
             time.sleep(0.0005)  # a loop's pace, so that the writer keeps up until the disk fills
-    wait_for(lambda: rec.failed, what="the recorder to hit the quota")
+    wait_until(lambda: rec.failed, 30, "the recorder to hit the quota")
     rec.close()
     assert "No space left" in (rec.failed_reason or "")
     sink.close()

@@ -21,6 +21,7 @@ import zenoh
 
 from spray_hil.errors import ConfigError
 from spray_hil.cli import telemetry as telemetry_cli
+from spray_hil.runtime.rig import wait_until
 from spray_hil.runtime.telemetry import (
     TelemetryConfig,
     TelemetryPublisher,
@@ -142,14 +143,6 @@ def local_subscriber(endpoint: str) -> Iterator[tuple[zenoh.Session, list[bytes]
     session.close()
 
 
-def wait_for(predicate: Any, what: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.01)
-
-
 def test_decimation_and_fault_lane(endpoint: str, local_subscriber: Any) -> None:
     _, states, faults = local_subscriber
     cfg = TelemetryConfig(listen=(endpoint,), rate_hz=100.0)
@@ -157,15 +150,15 @@ def test_decimation_and_fault_lane(endpoint: str, local_subscriber: Any) -> None
         assert pub.keys.state == "spray_hil/asr-01/state"
         # wait until the link is up (probe states), then start a clean batch
         offer_until(pub, lambda: states, "the local subscriber to connect", first_cycle=10**6)
-        wait_for(lambda: pub.stats().published == pub.stats().offered, "probe drain")
+        wait_until(lambda: pub.stats().published == pub.stats().offered, 30, "probe drain")
         time.sleep(0.1)
         states.clear()
         before = pub.stats().offered
         for cycle in range(200):
             pub.offer(example_state(cycle=cycle))
         pub.offer_fault(123, "left_drive", "OVERCURRENT", "9.1 A for 5 ms")
-        wait_for(lambda: pub.stats().offered - before == 20 and len(states) >= 20 and faults,
-                 "decimated states and the fault")
+        wait_until(lambda: pub.stats().offered - before == 20 and len(states) >= 20 and faults, 30,
+                   "decimated states and the fault")
     assert pub.stats().decimation == 10
     cycles = [from_json_dict(json.loads(b)).cycle for b in states]
     assert len(cycles) == 20 and cycles[0] < 10
@@ -204,8 +197,8 @@ def test_stuck_subscriber_does_not_block_the_publisher(endpoint: str) -> None:
             assert pub.stats().offered - offered_before == 3000
             # The background thread keeps going, so every offered sample ends up
             # published or dropped.
-            wait_for(lambda: (lambda s: s.published + s.dropped + s.errors == s.offered)(
-                pub.stats()), "the publisher thread to drain despite the stuck subscriber", 60)
+            wait_until(lambda: (lambda s: s.published + s.dropped + s.errors == s.offered)(
+                pub.stats()), 60, "the publisher thread to drain despite the stuck subscriber")
             proc.send_signal(signal.SIGCONT)
             # ... and once the subscriber recovers it sees live states again.
             offer_until(pub, lambda: json.loads(lines[-1])["cycle"] >= 10**7,

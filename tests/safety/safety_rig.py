@@ -1,6 +1,6 @@
-"""Helpers for the safety tests: a bus sniffer, a stderr watcher, controller processes.
+"""Helpers for the safety tests: a bus sniffer and controller processes.
 
-Builds on ``tests/runtime/hil_procs.py`` (hub, drives, configs) for the
+Builds on :mod:`spray_hil.runtime.rig` (hub, drives, controller, configs) for the
 multi-process rigs; everything here is real: socketcand clients of the real
 hub, real ``spray-hil`` processes, real signals.
 """
@@ -8,22 +8,15 @@ hub, real ``spray-hil`` processes, real signals.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
-
-from hil_procs import ROOT, Child, bus_args, last_json, start_drives, start_hub, write_config  # noqa: E402
-
-from spray_hil.drivers.transport import TransportConfig, frame_to_message, message_to_frame, open_bus  # noqa: E402
-from spray_hil.errors import FrameError  # noqa: E402
-from spray_hil.frames import CanFrame  # noqa: E402
-from spray_hil.protocol import (  # noqa: E402
+from spray_hil.drivers.transport import TransportConfig, frame_to_message, message_to_frame, open_bus
+from spray_hil.errors import FrameError
+from spray_hil.frames import CanFrame
+from spray_hil.protocol import (
     DriveState,
     FrameRejected,
     Heartbeat,
@@ -32,28 +25,11 @@ from spray_hil.protocol import (  # noqa: E402
     decode,
 )
 
-__all__ = [
-    "ROOT", "Child", "bus_args", "last_json", "start_drives", "start_hub", "write_config",
-    "PROTO", "Sniffer", "LineWatcher", "relaxed_hil", "start_controller", "cpu_seconds", "wait_until",
-]
+from spray_hil.runtime.rig import Child, start_controller as _start_run
+
+__all__ = ["PROTO", "Sniffer", "start_controller", "cpu_seconds"]
 
 PROTO = ProtocolConfig(voltage_limit_v=24.0)
-
-
-def relaxed_hil(**drive_logic: Any) -> dict[str, Any]:
-    """A ``hil:`` section for real-time rigs on a loaded 2-core machine."""
-    return {
-        "drive_logic": {"watchdog_timeout_ns": 300_000_000, **drive_logic},
-        "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
-    }
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(poll_s)
 
 
 class Sniffer:
@@ -131,51 +107,9 @@ class Sniffer:
             pass
 
 
-class LineWatcher:
-    """Collects a child's stderr lines in a thread (so its pipe never fills)."""
-
-    def __init__(self, stream: Any) -> None:
-        self.lines: list[tuple[int, str]] = []
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, args=(stream,), daemon=True)
-        self._thread.start()
-
-    def _run(self, stream: Any) -> None:
-        for line in stream:
-            with self._lock:
-                self.lines.append((time.monotonic_ns(), line.rstrip("\n")))
-
-    def count(self, text: str) -> int:
-        with self._lock:
-            return sum(1 for _, line in self.lines if text in line)
-
-    def wait_for(self, text: str, timeout_s: float, occurrence: int = 1) -> int:
-        """Monotonic ns when ``text`` appeared for the ``occurrence``-th time."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            with self._lock:
-                hits = [t for t, line in self.lines if text in line]
-            if len(hits) >= occurrence:
-                return hits[occurrence - 1]
-            if time.monotonic() > deadline:
-                raise AssertionError(f"no {text!r} (x{occurrence}) on stderr within {timeout_s} s:\n{self.text()[-3000:]}")
-            time.sleep(0.02)
-
-    def text(self) -> str:
-        with self._lock:
-            return "\n".join(line for _, line in self.lines)
-
-    def join(self, timeout_s: float = 10) -> None:
-        self._thread.join(timeout=timeout_s)
-
-
-def start_controller(cfg: Path, port: int, *extra: str, duration_s: float = 60) -> tuple[subprocess.Popen[str], LineWatcher]:
-    argv = [sys.executable, "-m", "spray_hil.cli", "run", "--config", str(cfg), "--duration", str(duration_s), "--json",
-            "--no-telemetry", "--no-log", *bus_args(port, "realtime"), *extra]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-    assert proc.stderr is not None
-    return proc, LineWatcher(proc.stderr)
+def start_controller(cfg: Path, port: int, *extra: str, duration_s: float = 60) -> Child:
+    """A real-time ``spray-hil run`` on the hub at ``port``, without telemetry or log."""
+    return _start_run(port, "realtime", "--duration", str(duration_s), "--no-telemetry", "--no-log", *extra, config=cfg)
 
 
 def cpu_seconds(pid: int) -> float:

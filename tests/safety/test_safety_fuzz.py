@@ -49,7 +49,7 @@ from spray_hil.protocol import (
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
-from safety_rig import write_config
+from spray_hil.runtime.rig import config_with_hil
 
 N_FRAMES = 100_000
 PROTO = ProtocolConfig(voltage_limit_v=24.0)
@@ -90,7 +90,7 @@ def random_frame(rng: random.Random, *, keep_valid: tuple[type, ...] = (Sync,)) 
 
 @pytest.fixture
 def drives(tmp_path: Path) -> Iterator[VirtualDrives]:
-    cfg = load_config_file(write_config(tmp_path, "asr", hil={}))
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={}))
     logic = DriveLogicConfig(watchdog_timeout_ns=50_000_000, bad_frame_trip_count=5)
     bus = can.Bus(interface="virtual", channel=f"fuzz-{uuid.uuid4().hex}")
     with VirtualDrives(bus, cfg, "straight", PROTO, logic, "realtime") as vd:

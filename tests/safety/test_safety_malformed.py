@@ -35,7 +35,7 @@ from spray_hil.protocol import DriveState, FaultFlags, ProtocolConfig, RejectRea
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
-from safety_rig import Child, last_json, start_drives, start_hub, write_config
+from spray_hil.runtime.rig import Child, config_with_hil, last_json, start_drives, start_hub
 
 LEFT = 1
 CID = 0x201
@@ -85,7 +85,7 @@ def malformed(last_sent: CanFrame, proto: ProtocolConfig, *, socketcand: bool) -
 
 @pytest.fixture
 def virtual_rig(tmp_path: Path) -> Iterator[tuple[VirtualDrives, CanDrivePair, can.BusABC, list[CanFrame]]]:
-    cfg = load_config_file(write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}}))
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={"loop": {"time_mode": "lockstep"}}))
     hil = hil_config(cfg)
     channel = f"malformed-{uuid.uuid4().hex}"
     drives = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
@@ -186,8 +186,8 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
     hub, port = start_hub()
     children: list[Child] = [hub]
     try:
-        cfg = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
-        drives = start_drives(port, "lockstep", cfg)
+        cfg = config_with_hil("asr", out_dir=tmp_path, hil={"loop": {"time_mode": "lockstep"}})
+        drives = start_drives(port, "lockstep", config=cfg)
         children.append(drives)
         proto = hil_config(load_config_file(cfg)).protocol
         transport = TransportConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0")

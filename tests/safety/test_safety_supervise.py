@@ -27,20 +27,9 @@ from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.supervisor import Backoff, Supervisor
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
-from safety_rig import (
-    PROTO,
-    Child,
-    LineWatcher,
-    Sniffer,
-    cpu_seconds,
-    last_json,
-    relaxed_hil,
-    start_controller,
-    start_drives,
-    start_hub,
-    wait_until,
-    write_config,
-)
+from spray_hil.runtime.rig import Child, config_with_hil, last_json, relaxed_hil, start_drives, start_hub, wait_until
+
+from safety_rig import PROTO, Sniffer, cpu_seconds, start_controller
 
 
 def _enabled_since(sniffer: Sniffer, since_ns: int) -> bool:
@@ -60,7 +49,7 @@ def _assert_no_motion_commanded(sniffer: Sniffer, since_ns: int) -> None:
 
 def test_supervisor_reconnects_and_resumes_only_on_a_fresh_request(tmp_path: Path) -> None:
     """The state machine on python-can's virtual bus: link cut, stale request dropped, resume on request."""
-    cfg = load_config_file(write_config(tmp_path, "asr", hil=relaxed_hil()))
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil=relaxed_hil()))
     hil = hil_config(cfg)
     channel = f"sup-{uuid.uuid4().hex}"
     drives = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
@@ -130,11 +119,8 @@ def children():
         child.kill()
 
 
-def _finish(ctrl: Any, err: LineWatcher) -> dict[str, Any]:
-    ctrl.send_signal(signal.SIGTERM)
-    out, _ = ctrl.communicate(timeout=30)
-    err.join()
-    return last_json(out)
+def _finish(ctrl: Child) -> dict[str, Any]:
+    return last_json(ctrl.stop(signal.SIGTERM, 30).stdout)
 
 
 @pytest.mark.parametrize("how", ["silent", "restarted"])
@@ -143,43 +129,43 @@ def test_silent_or_restarted_drive_endpoint_is_detected_and_motion_resumes_only_
 ) -> None:
     hub, port = start_hub()
     children.append(hub)
-    cfg = write_config(tmp_path, "asr", hil=relaxed_hil())
+    cfg = config_with_hil("asr", out_dir=tmp_path, hil=relaxed_hil())
     extra: list[str] = []
     if how == "silent":
         script = tmp_path / "silent.yaml"
         script.write_text("drive_silent:\n  - {node: 1, start_s: 3.0, duration_s: 1.0}\n")
         extra = ["--faults", str(script)]
-    drives = start_drives(port, "realtime", cfg, extra=extra)
+    drives = start_drives(port, "realtime", *extra, config=cfg)
     children.append(drives)
     sniffer = Sniffer(port)
-    ctrl, err = start_controller(cfg, port, "--supervise")
+    ctrl = start_controller(cfg, port, "--supervise")
     try:
-        running_ns = err.wait_for("supervise: running", 30)
+        running_ns = ctrl.wait_line("supervise: running", 30)
         wait_until(lambda: _enabled_since(sniffer, running_ns), 20, "drives ENABLED")
         gone_ns = None
         if how == "restarted":
             time.sleep(1.5)
             gone_ns = time.monotonic_ns()  # SIGKILL is sent right after: latencies below are upper bounds
             drives.kill()
-            drives = start_drives(port, "realtime", cfg)
+            drives = start_drives(port, "realtime", config=cfg)
             children.append(drives)
-        stop_ns = err.wait_for("supervise: safety_stop", 30)
-        back_ns = err.wait_for("supervise: drives DISABLED/DISABLED", 30)
+        stop_ns = ctrl.wait_line("supervise: safety_stop", 30)
+        back_ns = ctrl.wait_line("supervise: drives DISABLED/DISABLED", 30)
         assert ctrl.poll() is None  # the supervisor outlives the fault
         time.sleep(1.0)
         _assert_no_motion_commanded(sniffer, stop_ns)
-        assert err.count("supervise: running") == 1
+        assert ctrl.count("supervise: running") == 1
         ctrl.send_signal(signal.SIGUSR1)
-        resumed_ns = err.wait_for("supervise: running", 20, occurrence=2)
+        resumed_ns = ctrl.wait_line("supervise: running", 20, occurrence=2)
         wait_until(lambda: _enabled_since(sniffer, resumed_ns), 20, "drives ENABLED again")
         assert any(cmd.enable and cmd.voltage_v != 0.0 for _, cmd in sniffer.commands(resumed_ns))
-        summary = _finish(ctrl, err)
+        summary = _finish(ctrl)
     finally:
         if ctrl.poll() is None:
             ctrl.kill()
         sniffer.close()
     _, drive_out, _ = drives.stop()
-    assert ctrl.returncode == 0, err.text()[-2000:]
+    assert ctrl.proc.returncode == 0, ctrl.stderr()[-2000:]
     first, second = summary["segments"]
     detail = first["fault_detail"]
     assert detail["code"] == "feedback_timeout"
@@ -198,41 +184,41 @@ def test_silent_or_restarted_drive_endpoint_is_detected_and_motion_resumes_only_
 def test_killed_and_restarted_hub_reconnects_without_motion_until_reenabled(children: list[Child], tmp_path: Path) -> None:
     hub, port = start_hub()
     children.append(hub)
-    cfg = write_config(tmp_path, "asr", hil=relaxed_hil())
-    drives = start_drives(port, "realtime", cfg, extra=["--reconnect"])
+    cfg = config_with_hil("asr", out_dir=tmp_path, hil=relaxed_hil())
+    drives = start_drives(port, "realtime", "--reconnect", config=cfg)
     children.append(drives)
     sniffer = Sniffer(port)
-    ctrl, err = start_controller(cfg, port, "--supervise")
+    ctrl = start_controller(cfg, port, "--supervise")
     try:
-        running_ns = err.wait_for("supervise: running", 30)
+        running_ns = ctrl.wait_line("supervise: running", 30)
         wait_until(lambda: _enabled_since(sniffer, running_ns), 20, "drives ENABLED")
         time.sleep(1.0)
         killed_ns = time.monotonic_ns()
         hub.kill()
         sniffer.close()
-        lost_ns = err.wait_for("supervise: link_lost", 10)
+        lost_ns = ctrl.wait_line("supervise: link_lost", 10)
         assert ctrl.poll() is None
         cpu0, t0 = cpu_seconds(ctrl.pid), time.monotonic()
         time.sleep(1.5)  # the hub stays down: the controller must back off, not spin
         cpu_share = (cpu_seconds(ctrl.pid) - cpu0) / (time.monotonic() - t0)
-        hub = Child([*hub.proc.args[:3], "--port", str(port), "--stats-json"], "socketcand-hub ready")
+        hub, _ = start_hub(port=port)
         children.append(hub)
         sniffer = Sniffer(port)
-        back_ns = err.wait_for("supervise: reconnected", 20)
+        back_ns = ctrl.wait_line("supervise: reconnected", 20)
         wait_until(lambda: len(sniffer.heartbeats(back_ns)) >= 4, 20, "the drives back on the new hub")
         time.sleep(1.0)
         _assert_no_motion_commanded(sniffer, back_ns)
         assert {hb.state for _, hb in sniffer.heartbeats(back_ns)} <= {DriveState.FAULT, DriveState.DISABLED}
         ctrl.send_signal(signal.SIGUSR1)
-        resumed_ns = err.wait_for("supervise: running", 20, occurrence=2)
+        resumed_ns = ctrl.wait_line("supervise: running", 20, occurrence=2)
         wait_until(lambda: _enabled_since(sniffer, resumed_ns), 20, "drives ENABLED after SIGUSR1")
-        summary = _finish(ctrl, err)
+        summary = _finish(ctrl)
     finally:
         if ctrl.poll() is None:
             ctrl.kill()
         sniffer.close()
     _, drive_out, _ = drives.stop()
-    assert ctrl.returncode == 0, err.text()[-2000:]
+    assert ctrl.proc.returncode == 0, ctrl.stderr()[-2000:]
     first = summary["segments"][0]
     assert first["fault_detail"]["code"] == "bus_lost"
     assert summary["link_losses"] == 1 and summary["reconnects"] == 1 and len(summary["segments"]) == 2

@@ -23,7 +23,9 @@ from spray_hil.drivers.transport import TransportConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import DriveState, FaultFlags, Sync, encode_sync, frame_crc
 
-from safety_rig import PROTO, Child, Sniffer, last_json, relaxed_hil, start_controller, start_drives, start_hub, wait_until, write_config
+from spray_hil.runtime.rig import Child, config_with_hil, last_json, relaxed_hil, start_drives, start_hub, wait_until
+
+from safety_rig import PROTO, Sniffer, start_controller
 
 WATCHDOG_NS = 300_000_000
 
@@ -57,11 +59,11 @@ def _check_watchdog_record(node: dict) -> None:
 
 def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig, tmp_path: Path) -> None:
     port, children = rig
-    cfg = write_config(tmp_path, "asr", hil=relaxed_hil())
-    drives = start_drives(port, "realtime", cfg)
+    cfg = config_with_hil("asr", out_dir=tmp_path, hil=relaxed_hil())
+    drives = start_drives(port, "realtime", config=cfg)
     children.append(drives)
     sniffer = Sniffer(port)
-    ctrl, err = start_controller(cfg, port)
+    ctrl = start_controller(cfg, port)
     try:
         wait_until(lambda: _enabled_both(sniffer), 30, "both drives ENABLED")
         time.sleep(0.5)
@@ -71,8 +73,7 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
         time.sleep(max(0.0, 1.0 - (time.monotonic_ns() - frozen_ns) / 1e9))  # frozen ≥ 3 watchdog timeouts
         os.kill(ctrl.pid, signal.SIGCONT)
         resumed_ns = time.monotonic_ns()
-        out, _ = ctrl.communicate(timeout=30)
-        err.join()
+        out = ctrl.wait(30).stdout
     finally:
         if ctrl.poll() is None:
             os.kill(ctrl.pid, signal.SIGCONT)
@@ -81,7 +82,7 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
     # on resume the controller stops safely — by its own stall check, or on the drives' FAULT in the
     # feedback if the freeze hit while that feedback was already being read — and records the drives'
     # latched WATCHDOG fault from their answer to the stop; it neither cleared it nor re-enabled
-    assert ctrl.returncode == 3, err.text()[-2000:]
+    assert ctrl.proc.returncode == 3, ctrl.stderr()[-2000:]
     detail = summary["fault_detail"]
     assert detail["code"] == "overrun" or summary["fault"].startswith("left drive reports FAULT (flags 0x01)"), summary["fault"]
     # the heartbeats it read on the way out say FAULT + WATCHDOG; so does the answer to the stop,
@@ -141,16 +142,16 @@ def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp
     the watchdog still trips on time, and not one of those frames was accepted as a command."""
     port, children = rig
     # a bad-frame trip would mask the watchdog: only the watchdog may end this run
-    cfg = write_config(tmp_path, "asr", hil=relaxed_hil(bad_frame_trip_count=10_000_000))
-    drives = start_drives(port, "realtime", cfg)
+    cfg = config_with_hil("asr", out_dir=tmp_path, hil=relaxed_hil(bad_frame_trip_count=10_000_000))
+    drives = start_drives(port, "realtime", config=cfg)
     children.append(drives)
     sniffer = Sniffer(port)  # listening before the controller sends anything: it sees every command
-    ctrl, err = start_controller(cfg, port)
+    ctrl = start_controller(cfg, port)
     try:
         wait_until(lambda: _enabled_both(sniffer), 30, "both drives ENABLED")
         time.sleep(1.0)
         ctrl.send_signal(signal.SIGKILL)
-        ctrl.wait(timeout=10)
+        ctrl.wait(10)
         killed_ns = time.monotonic_ns()
     finally:
         if ctrl.poll() is None:

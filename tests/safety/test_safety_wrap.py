@@ -24,7 +24,7 @@ from spray_hil.runtime.hil_config import hil_config
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.simulator import simulate
 
-from safety_rig import Child, start_drives, start_hub, write_config
+from spray_hil.runtime.rig import Child, config_with_hil, start_drives, start_hub
 
 DURATION_S = 1.5
 
@@ -34,7 +34,7 @@ def test_counter_wrap_gives_no_jump_in_the_estimate(width: int, below_wrap: int,
     hub, port = start_hub()
     children: list[Child] = [hub]
     try:
-        cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"},
+        cfg_path = config_with_hil("asr", out_dir=tmp_path, hil={"loop": {"time_mode": "lockstep"},
                                                       "protocol": {"counts_width_bits": width}})
         extra: list[str] = []
         if below_wrap:
@@ -43,7 +43,7 @@ def test_counter_wrap_gives_no_jump_in_the_estimate(width: int, below_wrap: int,
             script.write_text(f"encoder_glitch:\n  - {{node: 1, at_s: 0, jump_counts: {jump}}}\n"
                               f"  - {{node: 2, at_s: 0, jump_counts: {jump}}}\n")
             extra = ["--faults", str(script)]
-        children.append(start_drives(port, "lockstep", cfg_path, "straight", extra))
+        children.append(start_drives(port, "lockstep", *extra, config=cfg_path, scenario="straight"))
         cfg = load_config_file(cfg_path)
         hil = hil_config(cfg)
         raw: list[tuple[int, int]] = []

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from e2e_rig import Child, start_hub
+from spray_hil.runtime.rig import Child, start_hub
 
 
 @pytest.fixture

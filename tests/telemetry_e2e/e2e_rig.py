@@ -1,4 +1,8 @@
-"""Shared parts of the end-to-end telemetry/recording tests: processes, sockets, a bus sniffer."""
+"""Shared parts of the end-to-end telemetry/recording tests: a long controller run, sockets of a process.
+
+The rig (hub, drives, controller, configs) is :mod:`spray_hil.runtime.rig`; the sniffer and
+the frame accounting are the soak's (:mod:`spray_hil.bench.soak`).
+"""
 
 from __future__ import annotations
 
@@ -7,37 +11,15 @@ import signal
 import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-_TESTS = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(_TESTS / "runtime"))
-sys.path.insert(0, str(_TESTS.parent / "tools"))
+from spray_hil.runtime.rig import Child, bus_args, config_with_hil, start_drives, wait_until
 
-from hil_procs import ROOT, Child, bus_args, last_json, start_drives, start_hub, write_config  # noqa: E402
-from soak import (  # noqa: E402
-    BusSniffer as Sniffer, account_frames, controller_client, controller_ids, frame_key, free_port,
-)
+__all__ = ["CLI", "ROOT", "LongRun", "lockstep_drives", "listening_sockets", "run_argv"]
 
-__all__ = ["CLI", "ROOT", "Child", "LongRun", "Sniffer", "lockstep_drives", "account_frames", "bus_args", "controller_client", "controller_ids",
-           "frame_key", "free_port", "last_json", "listening_sockets", "run_argv", "start_drives", "start_hub",
-           "wait_for", "write_config"]
-
+ROOT = Path(__file__).resolve().parents[2]
 CLI = [sys.executable, "-m", "spray_hil.cli"]
-
-
-def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, every_s: float = 0.05) -> Any:
-    """Poll ``cond`` until it returns something truthy; AssertionError naming ``what`` otherwise."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
-        time.sleep(every_s)
 
 
 def run_argv(cfg: Path, port: int, mode: str, duration_s: float, *extra: str) -> list[str]:
@@ -48,8 +30,8 @@ def run_argv(cfg: Path, port: int, mode: str, duration_s: float, *extra: str) ->
 
 def lockstep_drives(port: int, children: list[Child], directory: Path, **hil: Any) -> Path:
     """Write a lockstep asr config (``hil`` sections merged in) and start the drive-sim on it."""
-    cfg = write_config(directory, "asr", hil={"loop": {"time_mode": "lockstep"}, **hil})
-    children.append(start_drives(port, "lockstep", cfg))
+    cfg = config_with_hil("asr", {"loop": {"time_mode": "lockstep"}, **hil}, directory)
+    children.append(start_drives(port, "lockstep", config=cfg))
     return cfg
 
 
@@ -66,7 +48,7 @@ class LongRun:
                 return True
             found = listening_sockets(self.proc.pid)
             return ("tcp", "127.0.0.1", port) in found if port is not None else bool(found)
-        wait_for(ready, timeout_s, "the controller to listen for Zenoh")
+        wait_until(ready, timeout_s, "the controller to listen for Zenoh")
         assert self.proc.poll() is None, self.proc.communicate()
 
     def finish(self) -> tuple[int, str, str]:

@@ -14,11 +14,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from e2e_rig import (
-    CLI, ROOT, Child, LongRun, free_port, last_json, lockstep_drives, run_argv, start_drives, wait_for,
-    write_config,
-)
-from soak import RELAXED_HIL
+from spray_hil.runtime.rig import Child, RELAXED_HIL, config_with_hil, free_port, last_json, start_drives, wait_until
+
+from e2e_rig import CLI, LongRun, ROOT, lockstep_drives, run_argv
 from spray_hil.runtime.telemetry import zenoh_config
 from spray_hil.state import fault_from_json_dict
 
@@ -29,8 +27,8 @@ def test_realtime_run_on_a_full_disk_completes_its_duration(
     hub: tuple[Child, int], children: list[Child], tmp_path: Path,
 ) -> None:
     _, port = hub
-    cfg = write_config(tmp_path, "asr", hil=RELAXED_HIL)  # a shared CI machine may stall a process for tens of ms
-    drives = start_drives(port, "realtime", cfg)
+    cfg = config_with_hil("asr", out_dir=tmp_path, hil=RELAXED_HIL)  # a shared CI machine may stall a process for tens of ms
+    drives = start_drives(port, "realtime", config=cfg)
     children.append(drives)
     run = subprocess.run(run_argv(cfg, port, "realtime", 2.0, "--log", "/dev/full",
                                   "--telemetry-port", str(free_port())),
@@ -59,7 +57,7 @@ def _status_once_faulted(endpoint: str) -> dict[str, Any]:
                     if value["last_fault"] is not None and value["latest"] is not None:
                         return dict(value)
             return None
-        return wait_for(ask, 60, "a status reply with the recorder's fault", every_s=0.2)
+        return wait_until(ask, 60, "a status reply with the recorder's fault", poll_s=0.2)
 
 
 def test_recorder_failure_is_a_live_fault_and_the_state_keeps_flowing(

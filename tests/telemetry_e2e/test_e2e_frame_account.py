@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import math
 
-from e2e_rig import account_frames
-from soak import slope_kib_per_min
+from spray_hil.bench.soak import account_frames, slope_kib_per_min
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import ProtocolConfig
 

@@ -12,7 +12,9 @@ import time
 from pathlib import Path
 
 from spray_hil.drivers.transport import TransportConfig
-from e2e_rig import CLI, ROOT, Child, LongRun, free_port, listening_sockets, lockstep_drives, run_argv
+from spray_hil.runtime.rig import Child, free_port
+
+from e2e_rig import CLI, LongRun, ROOT, listening_sockets, lockstep_drives, run_argv
 from spray_hil.runtime.hil_config import HilConfig
 from spray_hil.runtime.telemetry import TelemetryConfig
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from e2e_rig import (
-    ROOT, Child, Sniffer, account_frames, controller_client, controller_ids, frame_key, last_json, run_argv,
-    start_drives, write_config,
-)
+from spray_hil.runtime.rig import Child, config_with_hil, last_json, start_drives
+from spray_hil.bench.soak import BusSniffer as Sniffer, account_frames, controller_client, controller_ids, frame_key
+
+from e2e_rig import ROOT, run_argv
 from spray_hil.config import load_config_file
 from spray_hil.protocol import SYNC_MODULUS, Feedback, Sync, decode
 from spray_hil.runtime.hil_config import hil_config
@@ -31,11 +31,11 @@ def test_every_frame_sent_and_received_is_in_the_log_in_order(
     hub: tuple[Child, int], children: list[Child], tmp_path: Path,
 ) -> None:
     _, port = hub
-    cfg_path = write_config(tmp_path, "asr", hil={"loop": {"time_mode": "lockstep"}})
+    cfg_path = config_with_hil("asr", out_dir=tmp_path, hil={"loop": {"time_mode": "lockstep"}})
     protocol = hil_config(load_config_file(cfg_path)).protocol
     log_path = tmp_path / "run.mcap"
     with Sniffer(port) as sniffer:
-        drives = start_drives(port, "lockstep", cfg_path)
+        drives = start_drives(port, "lockstep", config=cfg_path)
         children.append(drives)
         ids_before = {c["id"] for c in query_stats("127.0.0.1", port)["clients"]}
         run = subprocess.run(run_argv(cfg_path, port, "lockstep", DURATION_S, "--log", str(log_path),

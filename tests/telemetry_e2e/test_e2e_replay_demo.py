@@ -7,7 +7,9 @@ import math
 import subprocess
 from pathlib import Path
 
-from e2e_rig import CLI, ROOT, free_port, last_json
+from spray_hil.runtime.rig import free_port, last_json
+
+from e2e_rig import CLI, ROOT
 
 DURATION_S = 2.0
 

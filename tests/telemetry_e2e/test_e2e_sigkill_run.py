@@ -8,7 +8,9 @@ from pathlib import Path
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
-from e2e_rig import Child, LongRun, lockstep_drives, run_argv, wait_for
+from spray_hil.runtime.rig import Child, wait_until
+
+from e2e_rig import LongRun, lockstep_drives, run_argv
 from spray_hil.runtime.logread import read_log
 
 
@@ -41,7 +43,7 @@ def test_sigkilled_run_leaves_a_log_readable_up_to_its_last_chunk(
     log_path = tmp_path / "killed.mcap"
     with LongRun(run_argv(cfg, port, "lockstep", 600, "--log", str(log_path), "--no-telemetry")) as run:
         # behavioural, not timed: kill once the live file already holds 1000 states on disk
-        wait_for(lambda: run.proc.poll() is not None or _states_on_disk(log_path) >= 1000, 120,
+        wait_until(lambda: run.proc.poll() is not None or _states_on_disk(log_path) >= 1000, 120,
                  "the running controller to flush 1000 states")
         assert run.proc.poll() is None, run.proc.communicate()
         before = read_log(log_path)  # what a reader saw while the run was alive

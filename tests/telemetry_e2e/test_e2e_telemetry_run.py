@@ -9,7 +9,9 @@ from pathlib import Path
 
 import jsonschema
 
-from e2e_rig import CLI, ROOT, Child, LongRun, free_port, last_json, lockstep_drives, run_argv
+from spray_hil.runtime.rig import Child, free_port, last_json
+
+from e2e_rig import CLI, LongRun, ROOT, lockstep_drives, run_argv
 from spray_hil.runtime.logread import read_log
 from spray_hil.schemas import load_schema
 from spray_hil.state import from_json_dict, to_json_bytes

@@ -9,6 +9,7 @@ import pydantic
 import pytest
 import zenoh
 
+
 from e2e_rig import ROOT
 from spray_hil.config import Config, resolve_config
 from spray_hil.errors import ConfigError

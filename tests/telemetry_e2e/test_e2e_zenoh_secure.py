@@ -26,9 +26,9 @@ import pytest
 pytest.importorskip("cryptography", reason="needs the 'cryptography' package (test extras) to make certificates")
 import zenoh  # noqa: E402
 
-from e2e_rig import (  # noqa: E402
-    CLI, ROOT, Child, LongRun, free_port, last_json, listening_sockets, lockstep_drives, run_argv, wait_for,
-)
+from spray_hil.runtime.rig import Child, free_port, last_json, wait_until
+
+from e2e_rig import CLI, LongRun, ROOT, listening_sockets, lockstep_drives, run_argv
 from spray_hil.schemas import load_schema  # noqa: E402
 from spray_hil.state import from_json_dict  # noqa: E402
 
@@ -115,7 +115,7 @@ def test_without_a_valid_certificate_a_viewer_cannot_connect(controller: tuple[s
     inboxes = {what: Inbox(s, "spray_hil/**") for what, s in bad.items()}
     good, good_inbox = authorized(endpoint)
     try:
-        wait_for(lambda: len(good_inbox.items) >= ENOUGH, 60, "the authorized viewer's states")
+        wait_until(lambda: len(good_inbox.items) >= ENOUGH, 60, "the authorized viewer's states")
         for what, session in bad.items():
             assert list(session.info.peers_zid()) == [], what
             assert inboxes[what].items == [], what
@@ -131,7 +131,7 @@ def test_default_deny_a_certified_stranger_gets_nothing(controller: tuple[str, z
     inbox = Inbox(stranger, "spray_hil/**")
     good, good_inbox = authorized(endpoint)
     try:
-        wait_for(lambda: len(good_inbox.items) >= ENOUGH, 60, "the authorized viewer's states")
+        wait_until(lambda: len(good_inbox.items) >= ENOUGH, 60, "the authorized viewer's states")
         assert len(list(stranger.info.peers_zid())) == 1  # TLS accepted it ...
         assert inbox.items == []  # ... the access control gives it nothing
         assert [r.ok for r in stranger.get(STATUS, timeout=2.0) if r.ok is not None] == []
@@ -147,7 +147,7 @@ def pump(publisher: zenoh.Publisher, inbox: Inbox, count: int) -> None:
     def sent() -> bool:
         publisher.put(b"anchor")
         return len(inbox.items) >= count
-    wait_for(sent, 60, "anchors to reach the authorized viewer", every_s=0.01)
+    wait_until(sent, 60, "anchors to reach the authorized viewer", poll_s=0.01)
 
 
 def _puts_reach(ctrl_endpoint: str, viewer: dict[str, Any], ctrl_overrides: dict[str, Any]) -> list[bytes]:
@@ -158,7 +158,7 @@ def _puts_reach(ctrl_endpoint: str, viewer: dict[str, Any], ctrl_overrides: dict
     peer = open_secure("telemetry", ctrl_endpoint, **viewer)
     good, good_inbox = authorized(ctrl_endpoint)
     try:
-        wait_for(lambda: ctrl.info.peers_zid() and len(list(ctrl.info.peers_zid())) == 2, 60, "both viewers")
+        wait_until(lambda: ctrl.info.peers_zid() and len(list(ctrl.info.peers_zid())) == 2, 60, "both viewers")
         for n in range(ENOUGH):
             peer.put(STATE, b"viewer-state")
             peer.put("spray_hil/asr-01/cmd/stop", b"viewer-command")
@@ -192,7 +192,7 @@ def _impostor_reaches(viewer_overrides: dict[str, Any]) -> bool:
     viewer = open_secure("telemetry", [real_ep, fake_ep], **viewer_overrides)
     inbox = Inbox(viewer, "spray_hil/*/state")
     try:
-        wait_for(lambda: len(list(viewer.info.peers_zid())) == 2, 60, "the viewer to reach both")
+        wait_until(lambda: len(list(viewer.info.peers_zid())) == 2, 60, "the viewer to reach both")
         real_pub, fake_pub = real.declare_publisher(STATE), impostor.declare_publisher(STATE)
         for n in range(ENOUGH):
             fake_pub.put(b"impostor")

@@ -10,6 +10,7 @@ from typing import Any
 import can
 import pytest
 
+from spray_hil.runtime.rig import wait_until as rig_wait_until
 from spray_hil.virtual_bus.hub import SocketcandHub
 
 HubFactory = Callable[..., SocketcandHub]
@@ -133,14 +134,6 @@ def _recv_until(bus: can.BusABC, arbitration_id: int, timeout_s: float = 10.0) -
                          f"last {got[-3:]}")
 
 
-def _wait_until(predicate: Callable[[], bool], what: str, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
-
-
 @pytest.fixture
 def recv_frames() -> Callable[..., list[can.Message]]:
     return _recv_frames
@@ -152,5 +145,6 @@ def recv_until() -> Callable[..., list[can.Message]]:
 
 
 @pytest.fixture
-def wait_until() -> Callable[..., None]:
-    return _wait_until
+def wait_until() -> Callable[..., object]:
+    """The rig's one :func:`~spray_hil.runtime.rig.wait_until`, as ``wait_until(predicate, what, timeout_s=10)``."""
+    return lambda predicate, what, timeout_s=10.0: rig_wait_until(predicate, timeout_s, what, poll_s=0.005)
