@@ -1,12 +1,13 @@
 # Two commands for a fresh machine with Python 3.11+ and make:
-#   make demo   run the main job on its embedded default and show the result
-#   make test   run the test suite
+#   make demo        run the main job on its embedded default and show the result
+#   make test        run the test suite (in parallel: real-time rigs one at a time, see tests/conftest.py)
+#   make test-fast   only the pure and in-process tests (no child processes)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench results clean env
+.PHONY: demo test test-fast bench results clean env
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "spray-hil needs Python 3.11+, found " + sys.version' 
@@ -20,8 +21,15 @@ env: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/spray-hil demo --out out/demo
 
+# two workers (this project's build machines have two cores); --dist loadgroup keeps the
+# xdist_group("realtime") tests on one worker, one after another
+XDIST := -n 2 --dist loadgroup
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(XDIST)
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not processes" $(XDIST)
 
 bench: $(STAMP)
 	$(BIN)/spray-hil bench sim

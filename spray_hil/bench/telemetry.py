@@ -206,11 +206,11 @@ def _print_table(result: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from spray_hil.cli.common import BENCH_DURATION_S, Parser, bounded_help
+    from spray_hil.cli.common import DURATION_S, Parser, bounded_help
 
     parser = Parser(prog="spray-hil bench telemetry", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=BENCH_DURATION_S, default=5.0,
-                        help=bounded_help("seconds per measurement (default 5)", BENCH_DURATION_S))
+    parser.add_argument("--seconds", type=DURATION_S, default=5.0,
+                        help=bounded_help("seconds per measurement (default 5)", DURATION_S))
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     result = run_benchmark(args.seconds)

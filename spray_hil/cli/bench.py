@@ -6,7 +6,7 @@ import argparse
 import subprocess
 import sys
 
-from spray_hil.cli.common import BENCH_DURATION_S, RATE_HZ, bounded_help
+from spray_hil.cli.common import DURATION_S, RATE_HZ, bounded_help
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--rate", type=RATE_HZ, action="append", metavar="HZ",
                    help=bounded_help("hil: control rate(s) (default 500 and 1000)", RATE_HZ))
-    p.add_argument("--duration", type=BENCH_DURATION_S, metavar="S",
-                   help=bounded_help("hil: seconds per rate (default 60)", BENCH_DURATION_S))
+    p.add_argument("--duration", type=DURATION_S, metavar="S",
+                   help=bounded_help("hil: seconds per rate (default 60)", DURATION_S))
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

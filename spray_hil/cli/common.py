@@ -72,10 +72,9 @@ class Bounded:
 PORT = Bounded(True, 0, 65535)
 SEED = Bounded(True, 0, 2**32 - 1)
 RATE_HZ = Bounded(False, 1.0, 10_000.0)
-SIM_DURATION_S = Bounded(False, 0.0, 600.0, lo_open=True)  # the offline trace is held in memory
-RUN_DURATION_S = Bounded(False, 0.0, 3600.0, lo_open=True)  # the loop preallocates its timing buffers
+# as the config's scenario.duration_s: offline traces and the loop's buffers are held in memory
+DURATION_S = Bounded(False, 0.0, 3600.0, lo_open=True)
 SERVE_DURATION_S = Bounded(False, 0.0, 7 * 86_400.0, lo_open=True)
-BENCH_DURATION_S = Bounded(False, 0.0, 3600.0, lo_open=True)
 TIMEOUT_S = Bounded(False, 0.0, 86_400.0, lo_open=True)
 COUNT = Bounded(True, 1, 10**9)
 
@@ -88,7 +87,7 @@ def bounded_help(text: str, kind: Bounded) -> str:
 def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="YAML config, or a built-in name: asr (default), paper")
     p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
-    p.add_argument("--duration", type=SIM_DURATION_S, metavar="S", help=bounded_help("run length in seconds", SIM_DURATION_S))
+    p.add_argument("--duration", type=DURATION_S, metavar="S", help=bounded_help("run length in seconds", DURATION_S))
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 

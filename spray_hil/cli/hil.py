@@ -23,11 +23,10 @@ from spray_hil.cli.common import (
     CONTROLLERS,
     PORT,
     RATE_HZ,
-    RUN_DURATION_S,
+    DURATION_S,
     SCENARIOS,
     SEED,
     SERVE_DURATION_S,
-    SIM_DURATION_S,
     TIME_MODES,
     bounded_help,
     metrics_table,
@@ -367,8 +366,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
     p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
-    p.add_argument("--duration", type=RUN_DURATION_S, metavar="S",
-                   help=bounded_help("run length in seconds (default: the scenario's)", RUN_DURATION_S))
+    p.add_argument("--duration", type=DURATION_S, metavar="S",
+                   help=bounded_help("run length in seconds (default: the scenario's)", DURATION_S))
     p.add_argument("--json", action="store_true")
     p.add_argument("--log", metavar="FILE", help="MCAP flight record (default out/run/<robot>-<time>.mcap)")
     p.add_argument("--no-log", action="store_true")
@@ -385,8 +384,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
-    p.add_argument("--duration", type=SIM_DURATION_S, default=DEMO_DEFAULT_S, metavar="S",
-                   help=bounded_help(f"run length in seconds (default {DEMO_DEFAULT_S:g})", SIM_DURATION_S))
+    p.add_argument("--duration", type=DURATION_S, default=DEMO_DEFAULT_S, metavar="S",
+                   help=bounded_help(f"run length in seconds (default {DEMO_DEFAULT_S:g})", DURATION_S))
     # lockstep by default: the same frames over the same processes, reproducible on any machine however
     # loaded; --time-mode realtime runs the loop on the wall clock (see `spray-hil bench hil`)
     p.add_argument("--time-mode", choices=TIME_MODES, default="lockstep")

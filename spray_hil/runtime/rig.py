@@ -196,7 +196,11 @@ class Child:
             if hit is not None:
                 return hit[1]
             if self._out.closed or self.proc.poll() is not None or time.monotonic() > deadline:
-                self.proc.poll()
+                if self._out.closed:  # its stdout ended: it is exiting, give it a moment to say how
+                    try:
+                        self.proc.wait(2.0)
+                    except subprocess.TimeoutExpired:
+                        pass
                 self._err.join(1.0)
                 why = "exited" if self.proc.returncode is not None else f"no {prefix!r} line within {timeout_s:g} s"
                 raise BusError(f"{self.name} did not start ({why}): {self._err.text().strip()[-800:]}")

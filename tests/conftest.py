@@ -1,0 +1,65 @@
+"""Test lanes and parallel groups, in one place.
+
+- ``processes``: the test starts child processes (hub, drives, controller, viewers, writers).
+  ``make test-fast`` runs everything else (``-m "not processes"``): the pure and in-process tests.
+- ``xdist_group("realtime")``: the test runs a real-time rig whose timing limits a second
+  heavy test on the other core could break; with ``--dist loadgroup`` (``make test``) these
+  run one after another on one worker while the rest run beside them.
+
+Every rig takes its ports from the kernel (port 0) or from a just-freed one, so tests do not
+collide across workers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+_TESTS = Path(__file__).resolve().parent
+
+# whole modules that start processes
+_PROCESS_MODULES = {
+    "runtime/test_hil.py",
+    "runtime/test_rig.py",
+    "safety/test_safety_watchdog.py",
+    "safety/test_safety_wrap.py",
+}
+_PROCESS_FOLDERS = {"telemetry_e2e"}
+# single tests that start processes in otherwise in-process modules
+_PROCESS_TESTS = {
+    "runtime/test_telemetry.py": {
+        "test_cli_exits_cleanly_on_ctrl_c", "test_cli_times_out_with_a_clear_message",
+        "test_status_and_config_queryables_answer", "test_stuck_subscriber_does_not_block_the_publisher",
+        "test_subscribe_example_script_prints_states", "test_subscriber_process_receives_states_that_validate",
+    },
+    "runtime/test_recorder.py": {"test_sigkilled_writer_leaves_a_readable_prefix"},
+    "virtual_bus/test_hub.py": {
+        "test_child_processes_exchange_frames_through_the_hub",
+        "test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm",
+        "test_hub_process_rejects_a_bad_fault_script", "test_hub_process_reports_a_busy_port",
+    },
+    "safety/test_safety_malformed.py": {"test_malformed_frames_through_the_hub_to_the_drive_process"},
+    "safety/test_safety_supervise.py": {
+        "test_killed_and_restarted_hub_reconnects_without_motion_until_reenabled",
+        "test_silent_or_restarted_drive_endpoint_is_detected_and_motion_resumes_only_on_request",
+    },
+    "cli/test_cli.py": {"test_module_entry_point_runs_in_a_child"},
+}
+# real-time rigs: serial among themselves under xdist
+_REALTIME_MODULES = {
+    "runtime/test_hil.py",
+    "safety/test_safety_watchdog.py",
+    "safety/test_safety_supervise.py",
+    "telemetry_e2e/test_e2e_disk_full.py",
+}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        rel = item.path.resolve().relative_to(_TESTS).as_posix()
+        name = item.originalname if isinstance(item, pytest.Function) else item.name
+        if rel in _PROCESS_MODULES or rel.split("/")[0] in _PROCESS_FOLDERS or name in _PROCESS_TESTS.get(rel, ()):
+            item.add_marker(pytest.mark.processes)
+        if rel in _REALTIME_MODULES:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
