@@ -1,6 +1,6 @@
 # Two commands for a fresh machine with Python 3.11+ and make:
 #   make demo        run the main job on its embedded default and show the result
-#   make test        run the test suite (in parallel: real-time rigs one at a time, see tests/conftest.py)
+#   make test        run the test suite (two workers; then the real-time rigs alone, see tests/conftest.py)
 #   make test-fast   only the pure and in-process tests (no child processes)
 PYTHON ?= python3
 VENV   ?= .venv
@@ -21,15 +21,16 @@ env: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/spray-hil demo --out out/demo
 
-# two workers (this project's build machines have two cores); --dist loadgroup keeps the
-# xdist_group("realtime") tests on one worker, one after another
-XDIST := -n 2 --dist loadgroup
+# two workers (this project's build machines have two cores); the real-time rigs run alone
+# afterwards, so that no test on the other core stalls their drives past the safety limits
+XDIST := -n 2
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST)
+	$(BIN)/python -m pytest -q $(XDIST) -m "not realtime"
+	$(BIN)/python -m pytest -q -m realtime
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not processes" $(XDIST)
+	$(BIN)/python -m pytest -q $(XDIST) -m "not processes"
 
 bench: $(STAMP)
 	$(BIN)/spray-hil bench sim

@@ -2,9 +2,9 @@
 
 - ``processes``: the test starts child processes (hub, drives, controller, viewers, writers).
   ``make test-fast`` runs everything else (``-m "not processes"``): the pure and in-process tests.
-- ``xdist_group("realtime")``: the test runs a real-time rig whose timing limits a second
-  heavy test on the other core could break; with ``--dist loadgroup`` (``make test``) these
-  run one after another on one worker while the rest run beside them.
+- ``realtime``: the test runs a real-time rig whose timing limits (a drive silent for 1.5
+  heartbeat periods, a stall of 250 ms) a heavy test on the other core could break. ``make test``
+  runs everything else on two pytest-xdist workers, then these alone, one after another.
 
 Every rig takes its ports from the kernel (port 0) or from a just-freed one, so tests do not
 collide across workers.
@@ -46,7 +46,7 @@ _PROCESS_TESTS = {
     },
     "cli/test_cli.py": {"test_module_entry_point_runs_in_a_child"},
 }
-# real-time rigs: serial among themselves under xdist
+# real-time rigs: run alone, after the parallel part
 _REALTIME_MODULES = {
     "runtime/test_hil.py",
     "safety/test_safety_watchdog.py",
@@ -62,4 +62,4 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if rel in _PROCESS_MODULES or rel.split("/")[0] in _PROCESS_FOLDERS or name in _PROCESS_TESTS.get(rel, ()):
             item.add_marker(pytest.mark.processes)
         if rel in _REALTIME_MODULES:
-            item.add_marker(pytest.mark.xdist_group("realtime"))
+            item.add_marker(pytest.mark.realtime)
