@@ -81,3 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stats_json:
         print(json.dumps(hub.stats(), separators=(",", ":")), flush=True)
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

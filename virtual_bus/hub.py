@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import importlib
 import json
 import logging
 import os
@@ -43,8 +42,6 @@ from typing import Any, Self
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
-# re-export for callers outside virtual_bus until they import virtual_bus.client
-from spray_hil.virtual_bus.client import parse_ready_line, query_stats  # noqa: F401
 from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.session import CLIENT_KEYS, ClientSession, SessionLimits
@@ -330,12 +327,3 @@ class SocketcandHub:
     def note(self, event: str) -> None:
         self._hub_counts[event] += 1
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Shim until spray_hil/cli.py and ``-m spray_hil.virtual_bus.hub`` callers use
-    :func:`spray_hil.virtual_bus.cli.main` (imported by name: the CLI imports this module)."""
-    return int(importlib.import_module("spray_hil.virtual_bus.cli").main(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -30,7 +30,7 @@ from spray_hil.simulator import simulate
 from spray_hil.state import LoopState
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
-from hil_procs import write_config
+from spray_hil.runtime.rig import config_with_hil
 
 DURATION_S = 0.2
 
@@ -58,7 +58,7 @@ class ListSink:
 
 @pytest.fixture
 def setup(tmp_path: Path) -> tuple[Config, HilConfig]:
-    cfg = load_config_file(write_config(tmp_path, "asr", hil={"loop": {
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={"loop": {
         "time_mode": "lockstep", "startup_timeout_s": 0.2, "lockstep_feedback_timeout_s": 0.5}}))
     return cfg, cfg.hil
 

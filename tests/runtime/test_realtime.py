@@ -14,6 +14,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.processes
+
 PROBE = """
 import json, os, gc, sys
 from spray_hil.hil_config import RealtimeConfig

@@ -217,12 +217,10 @@ def test_several_wrong_fields_give_one_line_each(tmp_path: Path) -> None:
 def test_command_line_overrides_name_the_option(tmp_path: Path) -> None:
     run = _cli("run", "--port", "70000", "--no-log", cwd=tmp_path)
     assert run.returncode == 2
-    assert run.stderr == ("spray-hil run: error: command line: --port: Input should be less than or equal to 65535 "
-                          "(got 70000)\n")
+    assert run.stderr == "spray-hil run: error: --port: 70000 is outside 0..65535\n"
     rate = _cli("drive-sim", "--rate", "1e6", cwd=tmp_path)
     assert rate.returncode == 2
-    assert rate.stderr.splitlines() == [
-        "spray-hil drive-sim: error: command line: --rate: Input should be less than or equal to 20000 (got 1000000.0)"]
+    assert rate.stderr.splitlines() == ["spray-hil drive-sim: error: --rate: 1e6 is outside 1..10000"]
 
 
 def test_override_errors_label_their_fields() -> None:

@@ -346,7 +346,7 @@ def test_hub_process_ready_line_live_query_stats_file_and_clean_sigterm(tmp_path
     assert json.loads(stats_file.read_text())["totals"]["frames_routed"] == len(got)
 
 
-@pytest.mark.parametrize("module", ["spray_hil.virtual_bus", "spray_hil.virtual_bus.hub"])
+@pytest.mark.parametrize("module", ["spray_hil.virtual_bus", "spray_hil.virtual_bus.cli"])
 def test_hub_process_rejects_a_bad_fault_script(tmp_path, module: str) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("drop:\n  - probability: 1.5\n")
@@ -361,7 +361,7 @@ def test_hub_process_reports_a_busy_port() -> None:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus.hub", "--port", str(port)], cwd=REPO,
+        proc = subprocess.run([sys.executable, "-m", "spray_hil.virtual_bus", "--port", str(port)], cwd=REPO,
                               capture_output=True, text=True, timeout=30, env={**os.environ})
     assert proc.returncode == 1 and f"127.0.0.1:{port}" in proc.stderr
 
@@ -416,12 +416,3 @@ def test_emulated_wire_lets_control_ids_past_a_high_id_flood(hub_factory, bus_fa
         assert flood_seen <= flood_routed + 3, (cycle, flood_seen, flood_routed)
 
 
-def test_old_module_path_still_starts_the_hub_with_the_same_ready_line_and_stats_json() -> None:
-    proc, port = _start_hub_process("--stats-json", module="spray_hil.virtual_bus.hub")
-    try:
-        assert query_stats("127.0.0.1", port)["schema"] == STATS_SCHEMA
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
-    assert proc.returncode == 0, err
-    assert json.loads(out.strip().splitlines()[-1])["port"] == port
