@@ -266,7 +266,11 @@ class ControlLoop:
                 "overrun", f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
                 time.monotonic_ns(),
             )
-        for _ in range(int(behind)):
+        # a stall that runs past the scenario's end only costs the periods that were left
+        behind = min(int(behind), run.n - run.k)
+        if behind < 1:
+            return deadline_ns
+        for _ in range(behind):
             coasted = self.controller.step(run.k * self.period_ns, None)
             run.k += 1
         run.command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
