@@ -49,11 +49,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--handshake-timeout", type=float, default=30.0, help="0 disables")
     p.add_argument("--max-clients", type=int, default=128)
     p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="0..99",
+                   help="run the hub SCHED_FIFO at this priority (0: normal scheduler); refused ones are reported")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if not 0 <= args.realtime_priority <= 99:
+        print(f"socketcand-hub: error: --realtime-priority: {args.realtime_priority} is outside 0..99", file=sys.stderr)
+        return 2
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
@@ -71,6 +76,13 @@ def main(argv: list[str] | None = None) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, h.request_stop)
+        if args.realtime_priority:
+            from spray_hil.hil_config import RealtimeConfig
+            from spray_hil.runtime.realtime import apply_realtime
+
+            report = apply_realtime(RealtimeConfig(priority=args.realtime_priority, lock_memory=False))
+            if report.refused:
+                print(f"socketcand-hub: real-time settings not applied: {report.summary()}", file=sys.stderr)
         print(f"{READY_PREFIX} host={h.host} port={h.port} pid={os.getpid()}", flush=True)
 
     try:

@@ -18,7 +18,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "hil":
         from spray_hil.bench.hil import bench_hil
 
-        return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json)
+        return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json,
+                         relaxed=args.relaxed, emulate_bitrate=args.emulate_bitrate, faults=args.faults)
     return subprocess.call([sys.executable, "-m", "spray_hil.bench.telemetry", *(["--json"] if args.json else [])])
 
 
@@ -30,5 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help=bounded_help("hil: control rate(s) (default 500 and 1000)", RATE_HZ))
     p.add_argument("--duration", type=DURATION_S, metavar="S",
                    help=bounded_help("hil: seconds per rate (default 60)", DURATION_S))
+    p.add_argument("--emulate-bitrate", action="store_true", help="hil: the hub holds each frame for its time on the wire")
+    p.add_argument("--faults", metavar="FILE|NAME", help="hil: run under a fault script (realistic, harsh or a file)")
+    p.add_argument("--relaxed", action="store_true",
+                   help="hil: the rig's relaxed safety limits (stalls counted, not stopping the run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

@@ -69,6 +69,20 @@ def _add_bus_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-mode", choices=TIME_MODES)
 
 
+def _apply_realtime(hil: HilConfig, command: str) -> dict[str, dict[str, str]]:
+    """``hil.realtime`` on this process; what the OS refused is said on stderr, and the run goes on."""
+    from spray_hil.runtime.realtime import apply_realtime
+
+    if hil.loop.time_mode == "lockstep":
+        # a lockstep run keeps no time, it runs flat out: SCHED_FIFO would only starve the machine
+        return {"applied": {"realtime": "off (lockstep)"}, "refused": {}}
+    report = apply_realtime(hil.realtime)
+    if report.refused:
+        print(f"spray-hil {command}: real-time settings not applied: "
+              + "; ".join(f"{k}: {v}" for k, v in report.refused.items()), file=sys.stderr, flush=True)
+    return report.as_dict()
+
+
 def _quiet_socketcand_logger() -> None:
     # the stock client warns on every partial TCP read while a backlog drains
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
@@ -99,6 +113,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: drives.stop())
+    realtime = _apply_realtime(hil, "drive-sim")
     print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids}", flush=True)
     code = 0
     try:
@@ -114,7 +129,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     finally:
         drives.close()
     if args.json:
-        print(json.dumps(drives.summary()), flush=True)
+        print(json.dumps({**drives.summary(), "realtime": realtime}), flush=True)
     return code
 
 
@@ -177,6 +192,9 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             telemetry = TelemetryPublisher(hil.telemetry, cfg.robot.name, cfg.controller.rate_hz)
             telemetry.set_config(_config_json(cfg, hil, scenario))
         watch = _watch_recorder(recorder, telemetry)
+        # last, so that only this (the loop's) thread runs SCHED_FIFO: the recorder's and
+        # telemetry's threads, started above, keep the normal scheduler (the policy is per thread)
+        summary["realtime"] = _apply_realtime(hil, "run")
         tap = recorder.log_frame if recorder is not None else None
         trace = None
         if supervise:
@@ -296,7 +314,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     common = ["--config", args.config] if args.config else []
     faults = ["--faults", args.faults] if args.faults else []
     console = Console(stderr=True)
-    with rig.hub_and_drives(args.time_mode, ["--scenario", args.scenario, *common, *faults], faults) as (hub, drives, port):
+    with rig.hub_and_drives(args.time_mode, ["--scenario", args.scenario, *common, *faults],
+                            [*faults, *rig.hub_realtime_args(cfg, args.time_mode)]) as (hub, drives, port):
         log = out_dir / "demo.mcap"
         run_args = ["--scenario", args.scenario, "--controller", args.controller, "--duration", str(args.duration),
                     "--log", str(log), "--out", str(out_dir), *common]

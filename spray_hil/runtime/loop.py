@@ -67,6 +67,19 @@ class LoopResult:
     counts: list[tuple[int, int]] = field(default_factory=list)
 
 
+def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
+    """Sleep to ``deadline_ns`` on the monotonic clock, busy-waiting its last ``spin_ns``.
+
+    The loop and the benchmark's floor (:mod:`spray_hil.bench.floor`) wake the same way.
+    """
+    while True:
+        left = deadline_ns - time.monotonic_ns()
+        if left <= 0:
+            return
+        if left > spin_ns:
+            time.sleep((left - spin_ns) / 1e9)
+
+
 def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict[str, float]:
     if values.size == 0:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan}
@@ -278,13 +291,7 @@ class ControlLoop:
         return run.t0_ns + run.k * self.period_ns
 
     def _sleep_until(self, deadline_ns: int) -> None:
-        spin = self.hil.loop.spin_us * 1000
-        while True:
-            left = deadline_ns - time.monotonic_ns()
-            if left <= 0:
-                return
-            if left > spin:
-                time.sleep((left - spin) / 1e9)
+        sleep_until(deadline_ns, self.hil.loop.spin_us * 1000)
 
     def _exchange(self, run: _Run, start_ns: int) -> bool:
         """Cycle k−1's command out, SYNC k, both feedbacks in; False if feedback is missing (coast)."""

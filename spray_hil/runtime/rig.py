@@ -23,9 +23,12 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Any, NamedTuple, TypeVar
+from typing import IO, TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
+
+if TYPE_CHECKING:
+    from spray_hil.config import Config
 
 T = TypeVar("T")
 
@@ -324,6 +327,14 @@ def hub_and_drives(time_mode: str, drive_args: Sequence[str] = (), hub_args: Seq
             drives.stop()
     finally:
         hub.stop()
+
+
+def hub_realtime_args(cfg: Config, time_mode: str) -> list[str]:
+    """The hub's share of ``hil.realtime`` (the hub takes no config file): its SCHED_FIFO priority."""
+    rt = cfg.hil.realtime
+    if time_mode != "realtime" or not rt.enabled or rt.priority == 0:
+        return []
+    return ["--realtime-priority", str(rt.priority)]
 
 
 def config_with_hil(source: str | Path | None, hil: Mapping[str, Mapping[str, Any]], out_dir: Path | None = None,
