@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 from spray_hil.config import Config, ControllerKind
 from spray_hil.errors import ConfigError
-from spray_hil.guidance import Guidance
-from spray_hil.kinematics import Pose, odometry_step
+from spray_hil.guidance import Guidance, feedforward_of, navigation_of
+from spray_hil.kinematics import Pose, odometry_increment, odometry_step
 from spray_hil.motor import coefficients, effective_inertia
 from spray_hil.observer import WheelEstimate, WheelModel, WheelObserver, make_wheel_model
 from spray_hil.trajectories import ReferenceSample, Trajectory
@@ -95,6 +95,55 @@ def saturate_pair(u_left: float, u_right: float, limit_v: float) -> tuple[float,
     return u_left * k, u_right * k, True
 
 
+# The per-cycle glue on plain floats: TrackingController.step and the compiled offline loop
+# (spray_hil/offline_kernel.py) call the same functions around the same observer and law code.
+
+
+def odometry_from_counts(
+    x_m: float, y_m: float, theta_rad: float, counts_l: int, counts_r: int, last_l: int, last_r: int,
+    motor_rad_per_count: float, wheel_per_motor: float, wheel_radius_m: float, half_track_m: float,
+) -> tuple[float, float, float]:
+    """Eq. 10 odometry over the encoder increments since the last cycle: the new (x, y, θ)."""
+    return odometry_increment(
+        x_m, y_m, theta_rad, (counts_l - last_l) * motor_rad_per_count * wheel_per_motor,
+        (counts_r - last_r) * motor_rad_per_count * wheel_per_motor, wheel_radius_m, half_track_m,
+    )
+
+
+def wheel_references(
+    x_m: float, y_m: float, theta_rad: float, est_l_rad: float, est_r_rad: float, pred_l_rad: float, pred_r_rad: float,
+    ref_x_m: float, ref_y_m: float, ref_theta_rad: float, v: float, w: float, dv: float, dw: float, ddv: float, ddw: float,
+    wheel_per_motor: float, wheel_radius_m: float, half_track_m: float,
+    motor_rad_per_m: float, guidance_half_track_m: float, lookahead_m: float, max_navigation_rad: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
+    """Guidance at t_{k+1}: (θd, θd′, θd″, θd‴) left, the same right, and the pose error (x_e, y_e, θ_e).
+
+    The pose is predicted to t_{k+1} by the observers' predicted motor increments.
+    """
+    px, py, pth = odometry_increment(
+        x_m, y_m, theta_rad, (pred_l_rad - est_l_rad) * wheel_per_motor, (pred_r_rad - est_r_rad) * wheel_per_motor,
+        wheel_radius_m, half_track_m,
+    )
+    e_left, e_right, xe, ye, the = navigation_of(
+        ref_x_m, ref_y_m, ref_theta_rad, px, py, pth, motor_rad_per_m, guidance_half_track_m, lookahead_m, max_navigation_rad
+    )
+    rate_l, accel_l, jerk_l, rate_r, accel_r, jerk_r = feedforward_of(
+        v, w, dv, dw, ddv, ddw, motor_rad_per_m, guidance_half_track_m
+    )
+    return pred_l_rad + e_left, rate_l, accel_l, jerk_l, pred_r_rad + e_right, rate_r, accel_r, jerk_r, xe, ye, the
+
+
+def limit_pair(raw_l: float, raw_r: float, limit_v: float) -> tuple[float, float, bool, bool]:
+    """(u_left, u_right, saturated, non-finite): a non-finite output becomes 0 V, then :func:`saturate_pair`."""
+    nonfinite = False
+    if not math.isfinite(raw_l):
+        raw_l, nonfinite = 0.0, True
+    if not math.isfinite(raw_r):
+        raw_r, nonfinite = 0.0, True
+    ul, ur, saturated = saturate_pair(raw_l, raw_r, limit_v)
+    return ul, ur, saturated, nonfinite
+
+
 class TrackingController:
     """Reference → voltages. ``reset`` once with the first counts, then ``step`` every period."""
 
@@ -114,6 +163,7 @@ class TrackingController:
         self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
         self._r, self._b = cfg.robot.wheel_radius_m, cfg.robot.half_track_m
         self._limit = self.model.voltage_limit_v
+        self._guidance_par = self.guidance.parameters
         self._started = False
         self.reset((0, 0))
 
@@ -156,8 +206,10 @@ class TrackingController:
             c_l, c_r = counts
             est = (self.observers[0].update(c_l, u_l), self.observers[1].update(c_r, u_r))
             last_l, last_r = self._counts
-            per_count = self._motor_rad_per_count
-            self.pose = odometry_step(self.pose, (c_l - last_l) * per_count * k_wheel, (c_r - last_r) * per_count * k_wheel, self._r, self._b)
+            p = self.pose
+            self.pose = Pose(*odometry_from_counts(
+                p.x_m, p.y_m, p.theta_rad, c_l, c_r, last_l, last_r, self._motor_rad_per_count, k_wheel, self._r, self._b
+            ))
         else:
             for obs, c in zip(self.observers, counts):
                 obs.reset(c)
@@ -167,23 +219,24 @@ class TrackingController:
         est_l, est_r = est
         a_l, a_r = self._u_active
         pred_l, pred_r = self.observers[0].predict(a_l), self.observers[1].predict(a_r)
-        pose_next = odometry_step(
-            self.pose, (pred_l.angle_rad - est_l.angle_rad) * k_wheel, (pred_r.angle_rad - est_r.angle_rad) * k_wheel, self._r, self._b
-        )
         ref = self.trajectory.sample(t_ns * 1e-9 + self._t)
-        e_left, e_right, xe, ye, the = self.guidance.navigation(ref, pose_next)
-        (rate_l, accel_l, jerk_l), (rate_r, accel_r, jerk_r) = self.guidance.motor_feedforward(ref)
-        ref_l = WheelReference(pred_l.angle_rad + e_left, rate_l, accel_l, jerk_l)
-        ref_r = WheelReference(pred_r.angle_rad + e_right, rate_r, accel_r, jerk_r)
+        p = self.pose
+        gk, gb, look, max_nav = self._guidance_par
+        th_l, rate_l, accel_l, jerk_l, th_r, rate_r, accel_r, jerk_r, xe, ye, the = wheel_references(
+            p.x_m, p.y_m, p.theta_rad, est_l.angle_rad, est_r.angle_rad, pred_l.angle_rad, pred_r.angle_rad,
+            ref.x_m, ref.y_m, ref.theta_rad, ref.v_m_s, ref.omega_rad_s, ref.dv_m_s2, ref.domega_rad_s2, ref.ddv_m_s3,
+            ref.ddomega_rad_s3, k_wheel, self._r, self._b, gk, gb, look, max_nav,
+        )
+        ref_l = WheelReference(th_l, rate_l, accel_l, jerk_l)
+        ref_r = WheelReference(th_r, rate_r, accel_r, jerk_r)
         law_l, law_r = self.laws
         out_l, out_r = law_l.voltage(ref_l, pred_l), law_r.voltage(ref_r, pred_r)
-        fault = ""
         raw_l, raw_r = out_l.voltage_v, out_r.voltage_v
-        if not math.isfinite(raw_l):
-            raw_l, fault = 0.0, "non-finite control output"
-        if not math.isfinite(raw_r):
-            raw_r, fault = 0.0, "non-finite control output"
-        ul, ur, saturated = saturate_pair(raw_l, raw_r, self._limit)
+        ul, ur, saturated, nonfinite = limit_pair(raw_l, raw_r, self._limit)
+        fault = "non-finite control output" if nonfinite else ""
+        if nonfinite:
+            raw_l = raw_l if math.isfinite(raw_l) else 0.0
+            raw_r = raw_r if math.isfinite(raw_r) else 0.0
         law_l.applied(ul)
         law_r.applied(ur)
         self._u_last, self._u_active = self._u_active, (ul, ur)

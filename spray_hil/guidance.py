@@ -39,16 +39,43 @@ class Guidance:
 
     def navigation(self, ref: ReferenceSample, pose: Pose) -> tuple[float, float, float, float, float]:
         """(e_left, e_right) motor angles to go, and the pose error (x_e, y_e, θ_e)."""
-        xe, ye, the = tracking_error_of(ref.x_m, ref.y_m, ref.theta_rad, pose.x_m, pose.y_m, pose.theta_rad)
-        nav = the + math.atan(ye / self._lookahead)
-        nav = min(max(nav, -self._max_nav), self._max_nav)
-        arc = xe / sinc(0.5 * nav)
-        left, right = arc_wheel_displacements(arc, nav, self._b)
-        return self._k * left, self._k * right, xe, ye, the
+        return navigation_of(
+            ref.x_m, ref.y_m, ref.theta_rad, pose.x_m, pose.y_m, pose.theta_rad, self._k, self._b, self._lookahead, self._max_nav
+        )
 
     def motor_feedforward(self, ref: ReferenceSample) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """((θ′, θ″, θ‴) left, (θ′, θ″, θ‴) right) of the motors for the reference twist."""
-        k, b = self._k, self._b
-        left = (k * (ref.v_m_s - b * ref.omega_rad_s), k * (ref.dv_m_s2 - b * ref.domega_rad_s2), k * (ref.ddv_m_s3 - b * ref.ddomega_rad_s3))
-        right = (k * (ref.v_m_s + b * ref.omega_rad_s), k * (ref.dv_m_s2 + b * ref.domega_rad_s2), k * (ref.ddv_m_s3 + b * ref.ddomega_rad_s3))
-        return left, right
+        rl, al, jl, rr, ar, jr = feedforward_of(
+            ref.v_m_s, ref.omega_rad_s, ref.dv_m_s2, ref.domega_rad_s2, ref.ddv_m_s3, ref.ddomega_rad_s3, self._k, self._b
+        )
+        return (rl, al, jl), (rr, ar, jr)
+
+    @property
+    def parameters(self) -> tuple[float, float, float, float]:
+        """(motor rad per metre, half track, look-ahead, max navigation angle): the arguments of the float functions."""
+        return self._k, self._b, self._lookahead, self._max_nav
+
+
+# Plain-float forms of the two methods: Guidance and the compiled offline loop
+# (spray_hil/offline_kernel.py) call the same code.
+
+
+def navigation_of(
+    ref_x_m: float, ref_y_m: float, ref_theta_rad: float, x_m: float, y_m: float, theta_rad: float,
+    motor_rad_per_m: float, half_track_m: float, lookahead_m: float, max_navigation_rad: float,
+) -> tuple[float, float, float, float, float]:
+    """(e_left, e_right, x_e, y_e, θ_e) of :meth:`Guidance.navigation`."""
+    xe, ye, the = tracking_error_of(ref_x_m, ref_y_m, ref_theta_rad, x_m, y_m, theta_rad)
+    nav = the + math.atan(ye / lookahead_m)
+    nav = min(max(nav, -max_navigation_rad), max_navigation_rad)
+    arc = xe / sinc(0.5 * nav)
+    left, right = arc_wheel_displacements(arc, nav, half_track_m)
+    return motor_rad_per_m * left, motor_rad_per_m * right, xe, ye, the
+
+
+def feedforward_of(
+    v: float, w: float, dv: float, dw: float, ddv: float, ddw: float, motor_rad_per_m: float, half_track_m: float
+) -> tuple[float, float, float, float, float, float]:
+    """(θ′, θ″, θ‴) of the left motor, then of the right one, for the reference twist and its derivatives."""
+    k, b = motor_rad_per_m, half_track_m
+    return k * (v - b * w), k * (dv - b * dw), k * (ddv - b * ddw), k * (v + b * w), k * (dv + b * dw), k * (ddv + b * ddw)

@@ -102,6 +102,36 @@ def augmented(model: WheelModel) -> tuple[NDArray[np.float64], NDArray[np.float6
     return f, g
 
 
+# The observer's per-cycle arithmetic on plain floats: WheelObserver and the compiled offline loop
+# (spray_hil/offline_kernel.py) call the same two functions. ``fg`` is rows 0..2 of [F | G], flat
+# (f00, f01, f02, f03, g0, f10, ...); ``gain`` the Kalman gain.
+
+
+def observer_propagate(
+    fg: tuple[float, ...], z0: float, z1: float, z2: float, z3: float, u: float
+) -> tuple[float, float, float, float]:
+    """F·z + G·u; the disturbance row of F is [0, 0, 0, 1] and that of G is 0, so d carries over."""
+    f00, f01, f02, f03, g0, f10, f11, f12, f13, g1, f20, f21, f22, f23, g2 = fg
+    return (
+        f00 * z0 + f01 * z1 + f02 * z2 + f03 * z3 + g0 * u,
+        f10 * z0 + f11 * z1 + f12 * z2 + f13 * z3 + g1 * u,
+        f20 * z0 + f21 * z1 + f22 * z2 + f23 * z3 + g2 * u,
+        z3,
+    )
+
+
+def observer_update(
+    fg: tuple[float, ...], gain: tuple[float, ...], z0: float, z1: float, z2: float, z3: float,
+    counts: int, rad_per_count: float, applied_v: float,
+) -> tuple[float, float, float, float]:
+    """Predict with the voltage applied over the last period, correct with the new count."""
+    p0, p1, p2, p3 = observer_propagate(fg, z0, z1, z2, z3, applied_v)
+    # bin centre: the encoder floors the angle
+    innovation = (counts + 0.5) * rad_per_count - p0
+    k0, k1, k2, k3 = gain
+    return p0 + k0 * innovation, p1 + k1 * innovation, p2 + k2 * innovation, p3 + k3 * innovation
+
+
 class WheelObserver:
     """Steady-state Kalman observer for one wheel (all arithmetic on plain floats).
 
@@ -121,22 +151,13 @@ class WheelObserver:
         self._z = ((counts + 0.5) * self._rad_per_count, 0.0, 0.0, 0.0)
 
     def _propagate(self, u: float) -> tuple[float, float, float, float]:
-        f00, f01, f02, f03, g0, f10, f11, f12, f13, g1, f20, f21, f22, f23, g2 = self._fg
         z0, z1, z2, z3 = self._z
-        return (
-            f00 * z0 + f01 * z1 + f02 * z2 + f03 * z3 + g0 * u,
-            f10 * z0 + f11 * z1 + f12 * z2 + f13 * z3 + g1 * u,
-            f20 * z0 + f21 * z1 + f22 * z2 + f23 * z3 + g2 * u,
-            z3,
-        )
+        return observer_propagate(self._fg, z0, z1, z2, z3, u)
 
     def update(self, counts: int, applied_v: float) -> WheelEstimate:
         """Predict with the voltage applied over the last period, correct with the new count."""
-        z0, z1, z2, z3 = self._propagate(applied_v)
-        # bin centre: the encoder floors the angle
-        innovation = (counts + 0.5) * self._rad_per_count - z0
-        k0, k1, k2, k3 = self._k
-        z = self._z = (z0 + k0 * innovation, z1 + k1 * innovation, z2 + k2 * innovation, z3 + k3 * innovation)
+        z0, z1, z2, z3 = self._z
+        z = self._z = observer_update(self._fg, self._k, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def coast(self, applied_v: float) -> WheelEstimate:

@@ -132,6 +132,11 @@ def drive_command_v(command_v: float, resolution_v: float, supply_v: float) -> f
     """A voltage command as the drive takes it: whole steps of the frame's resolution, clamped to the supply."""
     if not math.isfinite(command_v):
         raise SprayHilError(f"drive voltage command must be finite, got {command_v!r}")
+    return command_quantized(command_v, resolution_v, supply_v)
+
+
+def command_quantized(command_v: float, resolution_v: float, supply_v: float) -> float:
+    """:func:`drive_command_v` of a finite command, on plain floats (the compiled offline loop calls it)."""
     # the command frame carries whole steps (1 mV); the same rounding as the codec
     u = round(command_v / resolution_v) * resolution_v if resolution_v > 0 else command_v
     return min(max(u, -supply_v), supply_v)
@@ -407,14 +412,46 @@ class RobotPlant:
             j = self._advance(x, aux, self._par_k, self._soil, self._white, j, n)
             if j >= n:
                 break
-            if self._tank_cfg is not None and abs(float(aux[_LIQUID]) - self._par[_DISCRETIZED_L]) > _REDISCRETIZE_LITRES:
-                self._rediscretize()
-            else:
-                block = white_slot(float(aux[_TIME]), self._dist.white_period_s)[0]
-                self._white = self._store(self._dist.white_block(block))
-                aux[_WHITE_BLOCK] = block
+            self.refresh()
         self.x = x if self.jit else np.array(x)
         self._pose = None
+
+    def refresh(self) -> None:
+        """What :func:`_advance` stopped for: a new Φ, Γ for the liquid now in the tank, or the next noise block."""
+        aux = self._aux
+        if self._tank_cfg is not None and abs(float(aux[_LIQUID]) - self._par[_DISCRETIZED_L]) > _REDISCRETIZE_LITRES:
+            self._rediscretize()
+        else:
+            block = white_slot(float(aux[_TIME]), self._dist.white_period_s)[0]
+            self._white = self._store(self._dist.white_block(block))
+            aux[_WHITE_BLOCK] = block
+
+    def kernel_state(self) -> tuple[Any, Any]:
+        """(x, aux) as the inner loop takes them (float64 arrays compiled, lists in pure Python).
+
+        The offline loop (spray_hil/offline_kernel.py) advances them in place, calls
+        :meth:`refresh` where :meth:`step` would (then :meth:`kernel_tables` again) and
+        hands x back through :meth:`kernel_done`.
+        """
+        return (np.ascontiguousarray(self.x, np.float64) if self.jit else self.x.tolist()), self._aux
+
+    def kernel_tables(self) -> tuple[Any, Any, Any]:
+        """(par, soil, white) of the inner loop; valid until the next :meth:`refresh`."""
+        return self._par_k, self._soil, self._white
+
+    def kernel_done(self, x: Any) -> None:
+        """The state of :meth:`kernel_state` was advanced outside :meth:`step`."""
+        self.x = x if self.jit else np.array(x)
+        self._pose = None
+
+    @property
+    def substeps(self) -> int:
+        return self._substeps
+
+    @property
+    def command_limits(self) -> tuple[float, float, float]:
+        """(command resolution [V], supply [V], encoder counts per motor radian)."""
+        return self._resolution_v, self._vmax, self._counts_per_rad
 
     # ---------------------------------------------------------------- outputs
 

@@ -18,7 +18,9 @@ import numpy as np
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import TrackingController
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
-from spray_hil.plant import RobotPlant
+from spray_hil import offline_kernel
+from spray_hil.errors import ConfigError
+from spray_hil.plant import RobotPlant, jit_available
 from spray_hil.trajectories import make_trajectory
 
 ProgressFn = Callable[[int, int], None]
@@ -63,14 +65,31 @@ def cycles_for(cfg: Config, duration_s: float | None = None) -> int:
 
 
 def simulate(
-    cfg: Config, scenario: ScenarioName, duration_s: float | None = None, progress: ProgressFn | None = None
+    cfg: Config, scenario: ScenarioName, duration_s: float | None = None, progress: ProgressFn | None = None,
+    kernel: bool | None = None,
 ) -> SimResult:
+    """One offline closed loop.
+
+    ``kernel``: run the loop as one compiled kernel (:mod:`spray_hil.offline_kernel`, the same
+    functions, the same bits); None: when numba is installed and the kernel covers the
+    controller kind; False: the Python loop below.
+    """
     traj = make_trajectory(scenario, cfg.scenario)
     period_ns = cfg.controller.period_ns
-    plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9)
+    use_kernel = offline_kernel.supports(cfg.controller.kind, traj) and kernel is not False and jit_available()
+    if kernel and not use_kernel:
+        raise ConfigError(f"simulate(kernel=True): no compiled kernel for controller {cfg.controller.kind!r} (or numba missing)")
+    plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9, jit=True if use_kernel else None)
     ctrl = TrackingController(cfg, traj, traj.initial_pose)
     ctrl.reset(plant.encoder_counts())
     n = cycles_for(cfg, duration_s)
+    if use_kernel:
+        a = offline_kernel.run_offline(ctrl, plant, traj, n, progress)
+        if progress is not None:
+            progress(n, n)
+        raw = RunTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], a[:, 8:10], a[:, 10:12], a[:, 12:14], a[:, 14:16])
+        trace = path_errors(raw, traj)
+        return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))
     rec = TraceRecorder(n)
     u_active = (0.0, 0.0)
     every = max(1, n // 100)

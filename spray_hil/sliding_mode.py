@@ -89,23 +89,46 @@ class _DiscreteSurfaceLaw(WheelLaw):
 
     def discrete_equivalent(self, ref: WheelReference, est: WheelEstimate) -> tuple[float, float]:
         """(u_eq, s): the voltage that keeps s(k+1) = s(k) on the nominal model, and s(k)."""
-        c1, c2, t = self.c1, self.c2, self._t
-        th, w, acc, j = ref.angle_rad, ref.rate_rad_s, ref.accel_rad_s2, ref.jerk_rad_s3
-        x0, x1, x2 = est.angle_rad, est.speed_rad_s, est.accel_rad_s2
-        # eq. 14 on e = θd − θ (errors() and sliding_surface(), written out: this runs every period)
-        s = (acc - x2) + c1 * (w - x1) + c2 * (th - x0)
-        # desired state one period ahead, from the reference's Taylor expansion
-        h2 = 0.5 * t * t
-        xd0 = th + t * w + h2 * acc + t * t * t * j / 6.0
-        xd1 = w + t * acc + h2 * j
-        xd2 = acc + t * j
-        s_xd1 = c2 * xd0 + c1 * xd1 + xd2
         sp0, sp1, sp2 = self._sphi
-        s_phi_x = sp0 * x0 + sp1 * x1 + sp2 * x2
-        u_eq = (s_xd1 - s_phi_x - s) / self._sgamma
-        if self.compensate:
-            u_eq -= est.disturbance_v
-        return u_eq, s
+        return discrete_equivalent_of(
+            ref.angle_rad, ref.rate_rad_s, ref.accel_rad_s2, ref.jerk_rad_s3,
+            est.angle_rad, est.speed_rad_s, est.accel_rad_s2, est.disturbance_v,
+            self.c1, self.c2, self._t, sp0, sp1, sp2, self._sgamma, self.compensate,
+        )
+
+
+# The laws' per-cycle arithmetic on plain floats: the classes below and the compiled offline loop
+# (spray_hil/offline_kernel.py) call the same code.
+
+
+def discrete_equivalent_of(
+    th: float, w: float, acc: float, j: float, x0: float, x1: float, x2: float, d: float,
+    c1: float, c2: float, t: float, sp0: float, sp1: float, sp2: float, sgamma: float, compensate: bool,
+) -> tuple[float, float]:
+    """(u_eq, s) of :meth:`_DiscreteSurfaceLaw.discrete_equivalent`: reference (θd, θd′, θd″, θd‴), estimate (θ, θ′, θ″, d)."""
+    # eq. 14 on e = θd − θ (errors() and sliding_surface(), written out: this runs every period)
+    s = (acc - x2) + c1 * (w - x1) + c2 * (th - x0)
+    # desired state one period ahead, from the reference's Taylor expansion
+    h2 = 0.5 * t * t
+    xd0 = th + t * w + h2 * acc + t * t * t * j / 6.0
+    xd1 = w + t * acc + h2 * j
+    xd2 = acc + t * j
+    s_xd1 = c2 * xd0 + c1 * xd1 + xd2
+    s_phi_x = sp0 * x0 + sp1 * x1 + sp2 * x2
+    u_eq = (s_xd1 - s_phi_x - s) / sgamma
+    if compensate:
+        u_eq -= d
+    return u_eq, s
+
+
+def ssmc_voltage(u_eq: float, s: float, gamma_d: float) -> float:
+    """Eq. 13 as the discrete reaching law s(k+1) = λ·s(k)."""
+    return u_eq + gamma_d * s
+
+
+def smc_voltage(u_eq: float, s: float, beta_v: float) -> float:
+    """Eq. 12: u_eq + β·sgn(s), sgn(0) = 0."""
+    return u_eq + beta_v * math.copysign(1.0, s) if s != 0.0 else u_eq
 
 
 class SmoothSlidingMode(_DiscreteSurfaceLaw):
@@ -122,7 +145,7 @@ class SmoothSlidingMode(_DiscreteSurfaceLaw):
 
     def voltage(self, ref: WheelReference, est: WheelEstimate) -> LawOutput:
         u_eq, s = self.discrete_equivalent(ref, est)
-        return LawOutput(u_eq + self.gamma_d * s, s)
+        return LawOutput(ssmc_voltage(u_eq, s, self.gamma_d), s)
 
 
 class ConventionalSlidingMode(_DiscreteSurfaceLaw):
@@ -137,7 +160,7 @@ class ConventionalSlidingMode(_DiscreteSurfaceLaw):
 
     def voltage(self, ref: WheelReference, est: WheelEstimate) -> LawOutput:
         u_eq, s = self.discrete_equivalent(ref, est)
-        return LawOutput(u_eq + self.beta * math.copysign(1.0, s) if s != 0.0 else u_eq, s)
+        return LawOutput(smc_voltage(u_eq, s, self.beta), s)
 
 
 class LiteralSmoothSlidingMode(WheelLaw):

@@ -25,10 +25,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Protocol
 
 from spray_hil.config import ScenarioConfig, ScenarioName
 from spray_hil.kinematics import Pose
+
+
+# (t, x, y, θ, v, ω, v̇, ω̇, v̈, ω̈): the fields of ReferenceSample as a plain tuple
+Sample = tuple[float, float, float, float, float, float, float, float, float, float]
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,10 +71,13 @@ def from_planar_derivatives(
     d3: tuple[float, float], d4: tuple[float, float],
 ) -> ReferenceSample:
     """Twist and its derivatives of a curve given by (x, y) and four time derivatives."""
-    x1, y1 = d1
-    x2, y2 = d2
-    x3, y3 = d3
-    x4, y4 = d4
+    return ReferenceSample(*planar_sample(t_s, p[0], p[1], d1[0], d1[1], d2[0], d2[1], d3[0], d3[1], d4[0], d4[1]))
+
+
+def planar_sample(
+    t_s: float, px: float, py: float, x1: float, y1: float, x2: float, y2: float, x3: float, y3: float, x4: float, y4: float
+) -> Sample:
+    """:func:`from_planar_derivatives` on plain floats, as a :data:`Sample` tuple."""
     d = x1 * x1 + y1 * y1  # v²
     v = math.sqrt(d)
     dv = (x1 * x2 + y1 * y2) / v
@@ -82,7 +90,78 @@ def from_planar_derivatives(
     w = n / d
     dw = n1 / d - n * d1_ / (d * d)
     ddw = n2 / d - 2.0 * n1 * d1_ / (d * d) - n * d2_ / (d * d) + 2.0 * n * d1_ * d1_ / (d * d * d)
-    return ReferenceSample(t_s, p[0], p[1], math.atan2(y1, x1), v, w, dv, dw, ddv, ddw)
+    return (t_s, px, py, math.atan2(y1, x1), v, w, dv, dw, ddv, ddw)
+
+
+# Per-scenario sample functions on plain floats: the classes below and the compiled offline loop
+# (spray_hil/offline_kernel.py) call the same code. Powers are math.pow, which is what float ** int
+# evaluates in CPython; numba would expand ** into repeated products with other rounding.
+
+
+def square(x: float) -> float:
+    """x ** 2 as CPython evaluates it, libm pow(x, 2.0), also when compiled.
+
+    LLVM rewrites pow(x, 2.0) with a constant exponent into x·x, which differs from
+    libm's pow by one ulp now and then; the exponent 2 + 0·x (x finite) is the same
+    number but not a constant it may fold.
+    """
+    return math.pow(x, 2.0 + 0.0 * x)
+
+
+def straight_sample(t_s: float, x0_m: float, y_m: float, speed_m_s: float) -> Sample:
+    return (t_s, x0_m + speed_m_s * t_s, y_m, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def circle_sample(t_s: float, radius_m: float, speed_m_s: float) -> Sample:
+    w = speed_m_s / radius_m
+    a = w * t_s
+    return (t_s, radius_m * math.cos(a), radius_m * math.sin(a), a + math.pi / 2, speed_m_s, w, 0.0, 0.0, 0.0, 0.0)
+
+
+def curve_sample(t_s: float, time_scale: float) -> Sample:
+    k = time_scale
+    u = k * t_s
+    a = 0.5 * math.pi
+    s, c = math.sin(a * u), math.cos(a * u)
+    px, py = 2.0 + u, -(2.0 * u + 2.5 * math.sin(0.5 * math.pi * u))
+    return planar_sample(
+        t_s, px, py, k, -k * (2.0 + 2.5 * a * c), 0.0, square(k) * 2.5 * a * a * s,
+        0.0, math.pow(k, 3.0) * 2.5 * math.pow(a, 3.0) * c, 0.0, -math.pow(k, 4.0) * 2.5 * math.pow(a, 4.0) * s,
+    )
+
+
+SEGMENT_FIELDS = 7  # (t0, duration, length, curvature, start x, start y, start θ) per rows segment
+
+
+def pose_along(x_m: float, y_m: float, theta_rad: float, s_m: float, kappa_per_m: float) -> tuple[float, float, float]:
+    """The pose after ``s_m`` along an arc of curvature ``kappa_per_m`` from (x, y, θ)."""
+    if kappa_per_m == 0.0:
+        return x_m + s_m * math.cos(theta_rad), y_m + s_m * math.sin(theta_rad), theta_rad
+    th = theta_rad + kappa_per_m * s_m
+    return (
+        x_m + (math.sin(th) - math.sin(theta_rad)) / kappa_per_m,
+        y_m - (math.cos(th) - math.cos(theta_rad)) / kappa_per_m,
+        th,
+    )
+
+
+def rows_sample(t_s: float, segments: Sequence[float]) -> Sample:
+    """The rows reference at t from its flat segment table (SEGMENT_FIELDS per segment)."""
+    n = len(segments) // SEGMENT_FIELDS
+    base = (n - 1) * SEGMENT_FIELDS
+    for i in range(n):
+        if t_s < segments[i * SEGMENT_FIELDS] + segments[i * SEGMENT_FIELDS + 1]:
+            base = i * SEGMENT_FIELDS
+            break
+    t0, big_t, length, k = segments[base], segments[base + 1], segments[base + 2], segments[base + 3]
+    tau = min(max((t_s - t0) / big_t, 0.0), 1.0)
+    h, h1, h2, h3 = _smoothstep5(tau)
+    s = length * h
+    v = length * h1 / big_t
+    dv = length * h2 / square(big_t)
+    ddv = length * h3 / math.pow(big_t, 3.0) if 0.0 < tau < 1.0 else 0.0
+    x, y, th = pose_along(segments[base + 4], segments[base + 5], segments[base + 6], s, k)
+    return (t_s, x, y, th, v, k * v, dv, k * dv, ddv, k * ddv)
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,7 +173,7 @@ class StraightLine:
     initial_pose: Pose = Pose(0.0, 0.0, math.pi / 3)
 
     def sample(self, t_s: float) -> ReferenceSample:
-        return ReferenceSample(t_s, self.x0_m + self.speed_m_s * t_s, self.y_m, 0.0, self.speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return ReferenceSample(*straight_sample(t_s, self.x0_m, self.y_m, self.speed_m_s))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         return abs(y_m - self.y_m)
@@ -108,12 +187,7 @@ class Circle:
     initial_pose: Pose = Pose(0.5, 0.0, math.pi / 12)
 
     def sample(self, t_s: float) -> ReferenceSample:
-        w = self.speed_m_s / self.radius_m
-        a = w * t_s
-        return ReferenceSample(
-            t_s, self.radius_m * math.cos(a), self.radius_m * math.sin(a), a + math.pi / 2,
-            self.speed_m_s, w, 0.0, 0.0, 0.0, 0.0,
-        )
+        return ReferenceSample(*circle_sample(t_s, self.radius_m, self.speed_m_s))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         return abs(math.hypot(x_m, y_m) - self.radius_m)
@@ -129,16 +203,7 @@ class ComparisonCurve:
         return 2.0 + u, -(2.0 * u + 2.5 * math.sin(0.5 * math.pi * u))
 
     def sample(self, t_s: float) -> ReferenceSample:
-        k = self.time_scale
-        u = k * t_s
-        a = 0.5 * math.pi
-        s, c = math.sin(a * u), math.cos(a * u)
-        p = self._xy(u)
-        d1 = (k, -k * (2.0 + 2.5 * a * c))
-        d2 = (0.0, k**2 * 2.5 * a * a * s)
-        d3 = (0.0, k**3 * 2.5 * a**3 * c)
-        d4 = (0.0, -(k**4) * 2.5 * a**4 * s)
-        return from_planar_derivatives(t_s, p, d1, d2, d3, d4)
+        return ReferenceSample(*curve_sample(t_s, self.time_scale))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         # the curve is a graph over x: minimise over a bracket around u = x − 2 (golden section)
@@ -161,7 +226,7 @@ def _smoothstep5(tau: float) -> tuple[float, float, float, float]:
     """Quintic smooth step h(τ) and its first three derivatives on [0, 1]."""
     t2 = tau * tau
     h = t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2)
-    h1 = 30.0 * t2 * (1.0 - tau) ** 2
+    h1 = 30.0 * t2 * square(1.0 - tau)
     h2 = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau)
     h3 = 60.0 * (1.0 - 6.0 * tau + 6.0 * t2)
     return h, h1, h2, h3
@@ -196,6 +261,7 @@ class GreenhouseRows:
         self._length_m = length_m
         self._radius_m = radius
         self.duration_s = t
+        self._table = self.segments
 
     def _add(self, t0: float, start: Pose, length: float, kappa: float, vmax: float) -> tuple[float, Pose]:
         duration = 1.875 * length / vmax  # peak of the quintic step's speed is 1.875·L/T
@@ -204,31 +270,18 @@ class GreenhouseRows:
 
     @staticmethod
     def _pose_along(start: Pose, s: float, kappa: float) -> Pose:
-        if kappa == 0.0:
-            return Pose(start.x_m + s * math.cos(start.theta_rad), start.y_m + s * math.sin(start.theta_rad), start.theta_rad)
-        th = start.theta_rad + kappa * s
-        return Pose(
-            start.x_m + (math.sin(th) - math.sin(start.theta_rad)) / kappa,
-            start.y_m - (math.cos(th) - math.cos(start.theta_rad)) / kappa,
-            th,
+        return Pose(*pose_along(start.x_m, start.y_m, start.theta_rad, s, kappa))
+
+    @property
+    def segments(self) -> tuple[float, ...]:
+        """The flat segment table :func:`rows_sample` reads (SEGMENT_FIELDS per segment)."""
+        return tuple(
+            v for g in self._segments
+            for v in (g.t0_s, g.duration_s, g.length_m, g.curvature_per_m, g.start.x_m, g.start.y_m, g.start.theta_rad)
         )
 
     def sample(self, t_s: float) -> ReferenceSample:
-        seg = self._segments[-1]
-        for candidate in self._segments:
-            if t_s < candidate.t0_s + candidate.duration_s:
-                seg = candidate
-                break
-        tau = min(max((t_s - seg.t0_s) / seg.duration_s, 0.0), 1.0)
-        h, h1, h2, h3 = _smoothstep5(tau)
-        big_t = seg.duration_s
-        s = seg.length_m * h
-        v = seg.length_m * h1 / big_t
-        dv = seg.length_m * h2 / big_t**2
-        ddv = seg.length_m * h3 / big_t**3 if 0.0 < tau < 1.0 else 0.0
-        k = seg.curvature_per_m
-        p = self._pose_along(seg.start, s, k)
-        return ReferenceSample(t_s, p.x_m, p.y_m, p.theta_rad, v, k * v, dv, k * dv, ddv, k * ddv)
+        return ReferenceSample(*rows_sample(t_s, self._table))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         best = math.inf
