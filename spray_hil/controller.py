@@ -22,6 +22,7 @@ saturation that scales both wheels together to keep the commanded curvature.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import math
 from dataclasses import dataclass
@@ -155,7 +156,9 @@ class TrackingController:
         self.model = nominal_wheel_model(cfg)
         cls = law_class(self.kind)
         self.laws = (cls(self.model, cfg.controller), cls(self.model, cfg.controller))
-        self.observers = (WheelObserver(self.model, cfg.controller.observer), WheelObserver(self.model, cfg.controller.observer))
+        # one Riccati solution for both wheels (same model, same tuning); the copy has its own state
+        observer = WheelObserver(self.model, cfg.controller.observer)
+        self.observers = (observer, copy.copy(observer))
         self.guidance = Guidance(cfg)
         self.trajectory = trajectory
         self._initial_pose = initial_pose

@@ -10,7 +10,7 @@ drive semantics). A lockstep HIL run therefore reproduces this loop.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -88,7 +88,11 @@ def simulate(
         if progress is not None:
             progress(n, n)
         raw = RunTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7], a[:, 8:10], a[:, 10:12], a[:, 12:14], a[:, 14:16])
-        trace = path_errors(raw, traj)
+        vectorized = getattr(traj, "path_distances", None)
+        if vectorized is not None:
+            trace = replace(raw, path_error_m=vectorized(raw.pose[:, 0], raw.pose[:, 1]))
+        else:
+            trace = path_errors(raw, traj)
         return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))
     rec = TraceRecorder(n)
     u_active = (0.0, 0.0)

@@ -28,6 +28,9 @@ from dataclasses import dataclass
 from collections.abc import Sequence
 from typing import Protocol
 
+import numpy as np
+from numpy.typing import NDArray
+
 from spray_hil.config import ScenarioConfig, ScenarioName
 from spray_hil.kinematics import Pose
 
@@ -177,6 +180,10 @@ class StraightLine:
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         return abs(y_m - self.y_m)
+
+    def path_distances(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`path_distance` of many points at once (the same float operations)."""
+        return np.abs(y_m - self.y_m)
 
 
 @dataclass(frozen=True, slots=True)

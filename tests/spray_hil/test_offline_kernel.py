@@ -98,3 +98,10 @@ def test_laws_outside_the_kernel_run_in_the_python_loop() -> None:
     with pytest.raises(ConfigError, match="no compiled kernel for controller 'pid'"):
         simulate(cfg, "straight", 0.1, kernel=True)
     assert simulate(cfg, "straight", 0.1).trace.t_s.size == 50
+
+
+def test_vectorized_straight_path_distance_is_the_scalar_one() -> None:
+    traj = make_trajectory("straight", load_builtin_config("asr").scenario)
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(0.0, 2.0, 500), rng.normal(1.0, 0.5, 500)
+    assert np.array_equal(traj.path_distances(x, y), [traj.path_distance(float(a), float(b)) for a, b in zip(x, y)])
