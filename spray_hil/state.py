@@ -5,9 +5,12 @@ telemetry (Zenoh) and the flight recorder (MCAP) carry it as compact JSON with
 the envelope ``{"schema": "spray_hil.LoopState", "schema_version": 1, ...}``.
 
 JSON cannot carry NaN or infinities; a non-finite float (a diverging
-controller is exactly when telemetry matters) is written as ``null`` and read
-back as NaN. The field tables below are the single source of truth for the
-JSON Schemas shipped in :mod:`spray_hil.schemas`.
+controller is exactly when telemetry matters) is left out of the object and
+read back as NaN (``null``, which older files hold, is read as NaN too). Leaving
+it out keeps every float field a plain ``"type": "number"``, the one form that
+both strict validators and Foxglove's schema reader accept. The field tables
+below and :data:`FIELD_DOCS` are the single source of truth for the JSON Schemas
+shipped in :mod:`spray_hil.schemas`; docs/records.md explains the clocks.
 """
 
 from __future__ import annotations
@@ -140,6 +143,21 @@ class FaultEvent:
     reason: str
 
 
+#: What each time field means: unit and clock (docs/records.md "Time").
+FIELD_DOCS: Final[dict[str, str]] = {
+    "LoopState.t_ns": "loop time, ns: cycle x period_ns since the run's first cycle (simulated "
+                      "time in lockstep); the record's MCAP log time places it on the file's clock",
+    "LoopState.period_ns": "control period, ns",
+    "LoopState.jitter_ns": "cycle start minus its deadline, ns, CLOCK_MONOTONIC (0 in lockstep)",
+    "LoopState.latency_ns": "SYNC sent to both feedbacks received, ns, CLOCK_MONOTONIC "
+                            "(-1 when feedback was missing)",
+    "LoopState.compute_ns": "CPU time of the cycle's control computation, ns",
+    "FaultEvent.t_ns": "CLOCK_MONOTONIC of the controller process when the fault was detected, ns "
+                       "(intervals only; the record's MCAP log time places it on the file's clock)",
+    "CanFrame.t_ns": "frame timestamp given by the bus driver, ns (python-can's clock: Unix time "
+                     "on the shipped interfaces)",
+}
+
 _WHEEL_NAMES: Final = tuple(n for n, _ in WHEEL_FIELDS)
 _LOOP_NAMES: Final = tuple(n for n, _ in LOOP_FIELDS)
 _FAULT_NAMES: Final = tuple(n for n, _ in FAULT_FIELDS)
@@ -165,23 +183,24 @@ def to_json_dict(state: LoopState) -> dict[str, Any]:
     return d
 
 
-def _finite_or_none(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
+def _without_non_finite(value: Any) -> Any:
     if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
+        return {k: _without_non_finite(v) for k, v in value.items()
+                if not (isinstance(v, float) and not math.isfinite(v))}
     if isinstance(value, (list, tuple)):
-        return [_finite_or_none(v) for v in value]
+        # a list has no key to leave out; no spray-hil schema has a list of floats
+        return [None if isinstance(v, float) and not math.isfinite(v) else _without_non_finite(v)
+                for v in value]
     return value
 
 
 def dumps_compact(obj: Any) -> bytes:
-    """Compact JSON bytes; non-finite floats become ``null`` so the output is valid JSON."""
+    """Compact JSON bytes; a non-finite float member is left out so the output is valid JSON."""
     text = _FAST_ENCODER.encode(obj)
     # The C encoder is fast but writes NaN/Infinity tokens; re-encode only in
     # that rare case (a string field containing "NaN" merely takes the slow path).
     if "NaN" in text or "Infinity" in text:
-        text = _STRICT_ENCODER.encode(_finite_or_none(obj))
+        text = _STRICT_ENCODER.encode(_without_non_finite(obj))
     return text.encode()
 
 
@@ -228,13 +247,15 @@ def _fields_from(
     expected = {n for n, _ in fields}
     present = d.keys() - ignore
     if present != expected:
-        missing = sorted(expected - present)
+        missing = sorted(n for n, k in fields if n not in present and k != "float")
         if missing:
             raise FrameError(f"{where}: missing field(s) {', '.join(missing)}")
-        raise FrameError(f"{where}: unknown field(s) {', '.join(sorted(present - expected))}")
+        unknown = sorted(present - expected)
+        if unknown:
+            raise FrameError(f"{where}: unknown field(s) {', '.join(unknown)}")
     out: dict[str, Any] = {}
     for name, kind in fields:
-        value = d[name]
+        value = d.get(name)  # only a float may be absent (= not finite), checked above
         # Fast path on the exact JSON type (reading a log parses every state);
         # anything else goes through the full check with its error message.
         if type(value) is _EXACT_TYPE.get(kind) and (kind != "uint" or value >= 0):

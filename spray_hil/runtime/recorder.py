@@ -1,9 +1,12 @@
 """MCAP flight recorder: every CAN frame, state sample, fault and event of a run.
 
 The ``log_*`` methods are called from the control loop and never block: they
-append a tuple to a bounded queue (when it is full the new record is dropped and
-counted). One writer thread encodes JSON and writes an MCAP file that Foxglove
-opens directly:
+pack a compact struct record (:mod:`spray_hil.runtime.record_wire`) into the
+cycle's batch, and :meth:`FlightRecorder.log_state` (the end of a cycle) hands
+the batch to the recorder process in one non-blocking pipe write. When the pipe
+is full (the recorder process fell behind) the batch is dropped and counted.
+The recorder process (:mod:`spray_hil.runtime.recorder_proc`) encodes JSON and
+writes an MCAP file that Foxglove opens directly:
 
 =====================  ==========================  ===================================
 topic                  schema (jsonschema)         content
@@ -22,153 +25,64 @@ topic                  schema (jsonschema)         content
 
 Metadata ``spray_hil.config`` (key ``json``) and attachment ``config.json`` hold
 the run configuration, attachment ``can.dbc`` the DBC, metadata
-``spray_hil.stats`` the final counts. Log time of every message is the
-record's own ``t_ns`` (the caller's clock; a frame stamped 0 gets ``clock_ns()``).
+``spray_hil.time`` the time base, ``spray_hil.stats`` the final counts.
 
-Durability: chunks are small and the file is flushed every
-``flush_interval_s``, so a SIGKILL loses at most the last fraction of a second;
-:func:`spray_hil.runtime.logread.read_log` reads such a truncated file.
-An OSError (disk full, I/O error) stops the recorder and sets
-:attr:`FlightRecorder.failed_reason`; the loop's ``log_*`` calls then do nothing.
+One time base per file (docs/records.md): with ``time_mode="realtime"`` every
+log_time and publish_time is wall-clock Unix ns taken when the record was
+logged; with ``time_mode="lockstep"`` every record, frames included, is stamped
+``start_unix_ns`` plus the loop time (``LoopState.t_ns``) of the cycle it
+belongs to (the state logged at the end of that cycle). Payload times keep their
+own clocks, named in each schema.
+
+Durability: chunks are small and the file is flushed every ``flush_interval_s``.
+The recorder process ends at EOF of its pipe, so when the controller's process
+dies (even by SIGKILL) it still finishes the file; if both die at once, at most
+the last fraction of a second is lost and :func:`spray_hil.runtime.recover.recover`
+rewrites the rest into an indexed file. An OSError (disk full, I/O error) stops
+the recorder and sets :attr:`FlightRecorder.failed_reason`; the loop's ``log_*``
+calls then do nothing. A file object as target (tests, in-memory logs) is written
+by the same code in a thread of this process instead.
 """
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
-import math
+import os
+import subprocess
+import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
-from mcap.writer import CompressionType, Writer
-
-from spray_hil import __version__
 from spray_hil.errors import ConfigError, FrameError
 from spray_hil.frames import CanFrame
-from spray_hil.schemas import generate_schemas
-from spray_hil.state import FaultEvent, LoopState, dumps_compact, fault_to_json_dict, to_json_bytes
+from spray_hil.runtime import record_wire as wire
+from spray_hil.runtime.recorder_proc import (  # noqa: F401 - re-exported: the file layout's names
+    BASE_FRAME,
+    COMPRESSION,
+    ODOM_FRAME,
+    TOPICS,
+    can_frame_json,
+    foxglove_schemas,
+    pose_json,
+    recorder_schemas,
+    serve,
+    transform_json,
+)
+from spray_hil.state import LoopState, dumps_compact
 
-KINDS: Final = ("frames", "states", "faults", "events")
+KINDS: Final = wire.KINDS
 _FRAME, _STATE, _FAULT, _EVENT = range(4)
-_COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                       "none": CompressionType.NONE}
-ODOM_FRAME: Final = "odom"
-BASE_FRAME: Final = "base_link"
-
-
-# ------------------------------------------------------------------ schemas
-
-def _time(description: str) -> dict[str, Any]:
-    return {"type": "object", "title": "time", "description": description, "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}}
-
-
-def _numbers(title: str, description: str, names: str) -> dict[str, Any]:
-    return {"title": title, "description": description, "type": "object",
-            "properties": {n: {"type": "number"} for n in names}}
-
-
-def foxglove_schemas() -> dict[str, dict[str, Any]]:
-    """foxglove.PoseInFrame and foxglove.FrameTransform as Foxglove publishes them (JSON Schema)."""
-    position = _numbers("foxglove.Vector3", "Point denoting position in 3D space", "xyz")
-    orientation = _numbers("foxglove.Quaternion", "Quaternion denoting orientation in 3D space",
-                           "xyzw")
-    pose_in_frame = {
-        "title": "foxglove.PoseInFrame",
-        "description": "A timestamped pose for an object or reference frame in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _time("Timestamp of pose"),
-            "frame_id": {"type": "string",
-                         "description": "Frame of reference for pose position and orientation"},
-            "pose": {"title": "foxglove.Pose", "description": "Pose in 3D space", "type": "object",
-                     "properties": {"position": position, "orientation": orientation}},
-        },
-    }
-    frame_transform = {
-        "title": "foxglove.FrameTransform",
-        "description": "A transform between two reference frames in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _time("Timestamp of transform"),
-            "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-            "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-            "translation": {**position, "description": "Translation component of the transform"},
-            "rotation": {**orientation, "description": "Rotation component of the transform"},
-        },
-    }
-    return {"foxglove.PoseInFrame": pose_in_frame, "foxglove.FrameTransform": frame_transform}
-
-
-def _counts_schema() -> dict[str, Any]:
-    return {"type": "object", "properties": {k: {"type": "integer", "minimum": 0} for k in KINDS}}
-
-
-def recorder_schemas() -> dict[str, dict[str, Any]]:
-    """Every schema the recorder registers, by schema name (Foxglove-readable dialect)."""
-    ours = generate_schemas(foxglove=True)
-    schemas = {s["title"]: s for s in ours.values()}
-    schemas.update(foxglove_schemas())
-    schemas["spray_hil.Event"] = {"title": "spray_hil.Event", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "name": {"type": "string"},
-        "data": {"type": "object", "properties": {}}}}
-    schemas["spray_hil.RecorderStats"] = {"title": "spray_hil.RecorderStats", "type": "object",
-                                          "properties": {
-        "t_ns": {"type": "integer"}, "final": {"type": "boolean"},
-        "written": _counts_schema(), "dropped": _counts_schema(),
-        "encode_errors": {"type": "integer", "minimum": 0}}}
-    return schemas
-
-
-TOPICS: Final = {
-    "/can/frames": "spray_hil.CanFrame", "/state": "spray_hil.LoopState",
-    "/pose": "foxglove.PoseInFrame", "/reference_pose": "foxglove.PoseInFrame",
-    "/tf": "foxglove.FrameTransform", "/faults": "spray_hil.FaultEvent",
-    "/events": "spray_hil.Event", "/recorder/stats": "spray_hil.RecorderStats",
-}
-
-
-# ----------------------------------------------------------------- encoders
-
-def can_frame_json(direction: str, t_ns: int, frame: CanFrame) -> bytes:
-    """The ``spray_hil.CanFrame`` JSON of one frame (hand-formatted: it is the hottest record)."""
-    return (
-        '{"schema":"spray_hil.CanFrame","schema_version":1,'
-        f'"t_ns":{t_ns},"direction":"{direction}","id":{frame.arbitration_id},'
-        f'"extended":{"true" if frame.is_extended_id else "false"},'
-        f'"rtr":{"true" if frame.is_remote_frame else "false"},'
-        f'"error":{"true" if frame.is_error_frame else "false"},'
-        f'"dlc":{len(frame.data)},"data":"{frame.data.hex()}"}}'
-    ).encode()
-
-
-def _stamp(t_ns: int) -> dict[str, int]:
-    sec, nsec = divmod(max(0, t_ns), 1_000_000_000)
-    return {"sec": sec, "nsec": nsec}
-
-
-def _quaternion(yaw_rad: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
-
-
-def pose_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
-    """A foxglove.PoseInFrame in ``odom`` (planar: z = 0, rotation about z)."""
-    return dumps_compact({"timestamp": _stamp(t_ns), "frame_id": ODOM_FRAME, "pose": {
-        "position": {"x": x_m, "y": y_m, "z": 0.0}, "orientation": _quaternion(yaw_rad)}})
-
-
-def transform_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
-    """A foxglove.FrameTransform ``odom`` -> ``base_link``."""
-    return dumps_compact({"timestamp": _stamp(t_ns), "parent_frame_id": ODOM_FRAME,
-                          "child_frame_id": BASE_FRAME,
-                          "translation": {"x": x_m, "y": y_m, "z": 0.0},
-                          "rotation": _quaternion(yaw_rad)})
+_F_SETPIPE_SZ: Final = 1031  # Linux fcntl: resize a pipe's buffer
+#: pipe bytes per record of ``queue_size`` (a cycle is ~600 bytes: a state and 5 frames)
+_BYTES_PER_RECORD: Final = 64
+#: records in one batch at most: a loop that logs frames without states still writes
+_MAX_BATCH: Final = 256
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,14 +97,17 @@ class RecorderStats:
 
 
 class FlightRecorder:
-    """Writes one MCAP flight log; see the module docstring for its layout.
+    """Writes one MCAP flight log; see the module docstring for its layout and clocks.
 
     A :class:`~spray_hil.sinks.LoopSink`: the ``log_*`` methods are the protocol's.
 
     ``path`` may also be a binary file object (it is flushed, not closed).
-    Drop counts are exact with one producer thread per record kind.
-    ``on_full="wait"`` makes ``log_*`` wait for room instead of dropping: for
-    offline bursts (simulator, replay), never for the real-time loop.
+    ``queue_size`` bounds what may wait for the recorder process (in records,
+    ~64 bytes each, up to the pipe's maximum size). ``on_full="wait"`` makes
+    ``log_*`` wait for room instead of dropping: for offline bursts (simulator,
+    replay), never for the real-time loop. ``time_mode`` and ``start_unix_ns``
+    choose the time base (default: real time, the run starting now).
+    ``clock_ns`` stamps a frame whose own ``timestamp_ns`` is 0.
     """
 
     def __init__(
@@ -207,6 +124,8 @@ class FlightRecorder:
         compression: Literal["zstd", "lz4", "none"] = "zstd",
         on_full: Literal["drop", "wait"] = "drop",
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        time_mode: Literal["realtime", "lockstep"] = "realtime",
+        start_unix_ns: int | None = None,
     ) -> None:
         if queue_size < 1 or chunk_size < 1024 or pose_every < 1:
             raise ConfigError(f"recorder: need queue_size >= 1, chunk_size >= 1024, pose_every >= 1 "
@@ -215,48 +134,80 @@ class FlightRecorder:
             raise ConfigError("recorder: flush_interval_s and stats_interval_s must be > 0")
         if on_full not in ("drop", "wait"):
             raise ConfigError(f"recorder: on_full must be 'drop' or 'wait', got {on_full!r}")
-        if compression not in _COMPRESSION:
+        if compression not in COMPRESSION:
             raise ConfigError(f"recorder: compression {compression!r} not one of "
-                              f"{', '.join(_COMPRESSION)}")
+                              f"{', '.join(COMPRESSION)}")
+        if time_mode not in ("realtime", "lockstep"):
+            raise ConfigError(f"recorder: time_mode must be 'realtime' or 'lockstep', got {time_mode!r}")
+        if start_unix_ns is not None and (isinstance(start_unix_ns, bool) or not isinstance(start_unix_ns, int)
+                                          or start_unix_ns < 0):
+            raise ConfigError(f"recorder: start_unix_ns must be a non-negative int, got {start_unix_ns!r}")
         try:
-            self._config_text = json.dumps(config_json, allow_nan=False, indent=2, sort_keys=True)
+            config_text = json.dumps(config_json, allow_nan=False, indent=2, sort_keys=True)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"recorder: config_json is not JSON-serialisable: {exc}") from exc
-        self._dbc_text = dbc_text
-        self._maxlen = queue_size
-        self._wait_when_full = on_full == "wait"
-        self._pose_every = pose_every
-        self._flush_interval_s = flush_interval_s
-        self._stats_interval_s = stats_interval_s
+        self.time_mode = time_mode
+        self.start_unix_ns = time.time_ns() if start_unix_ns is None else start_unix_ns
+        self._stamp: Callable[[], int] = time.time_ns if time_mode == "realtime" else _by_cycle
         self._clock_ns = clock_ns
-        self._queue: deque[tuple[Any, ...]] = deque()
+        self._wait_when_full = on_full == "wait"
+        self._batch: list[bytes] = []
+        self._batch_counts = [0, 0, 0, 0]
+        self._batch_limit = min(queue_size, _MAX_BATCH)
+        self._tail = b""  # the rest of a batch the pipe took only in part
         self._written = [0, 0, 0, 0]
         self._dropped = [0, 0, 0, 0]
-        self._encode_errors = 0
+        self._encode_errors = 0  # loop side; the recorder process reports its own
+        self._proc_encode_errors = 0
+        self._counts_sent = True
         self._bytes_written = 0
         self._failed_reason: str | None = None
         self._stopped = False  # checked by log_*: set on close or failure
-        self._stopping = False
         self._closed = False
-        self._states_seen = 0
+        self._final = threading.Event()
+        settings = {"config_text": config_text, "dbc_text": dbc_text, "chunk_size": chunk_size,
+                    "flush_interval_s": flush_interval_s, "stats_interval_s": stats_interval_s,
+                    "pose_every": pose_every, "compression": compression, "time_mode": time_mode,
+                    "start_unix_ns": self.start_unix_ns}
+        target: IO[bytes] | None = None
         if isinstance(path, (str, Path)):
             self.path: Path | None = Path(path)
             try:
-                self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in _run
+                target = open(self.path, "wb")  # noqa: SIM115 - its fd goes to the recorder process
             except OSError as exc:
                 raise ConfigError(f"recorder: cannot create {self.path}: {exc}") from exc
-            self._owns_stream = True
         else:
             self.path = None
+        read_fd, self._fd = os.pipe()
+        try:
+            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, _pipe_size(queue_size))
+        except OSError:
+            pass  # the default size (64 KiB) still works, it only drops sooner
+        self._proc: subprocess.Popen[bytes] | None = None
+        if target is not None:
+            status_r, status_w = os.pipe()
+            try:
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-m", "spray_hil.runtime.recorder_proc", str(read_fd),
+                     str(target.fileno()), str(status_w), str(os.getpid())],
+                    pass_fds=(read_fd, target.fileno(), status_w), stdin=subprocess.DEVNULL)
+            except OSError as exc:
+                raise ConfigError(f"recorder: cannot start the recorder process: {exc}") from exc
+            finally:
+                target.close()
+                os.close(read_fd)
+                os.close(status_w)
+            self._status_thread = threading.Thread(target=self._read_status, args=(status_r,),
+                                                   name="flight-recorder-status", daemon=True)
+        else:
             # mcap wraps a raw stream in a BufferedWriter it never flushes at
             # finish(); wrapping it here keeps that buffer ours to flush.
-            self._stream = io.BufferedWriter(path) if isinstance(path, io.RawIOBase) else path
-            self._owns_stream = False
-        self._writer = Writer(self._stream, chunk_size=chunk_size,
-                              compression=_COMPRESSION[compression])
-        self._channels: dict[str, int] = {}
-        self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
-        self._thread.start()
+            stream = io.BufferedWriter(path) if isinstance(path, io.RawIOBase) else path  # type: ignore[arg-type]
+            self._status_thread = threading.Thread(
+                target=self._serve_in_thread, args=(read_fd, stream), name="flight-recorder", daemon=True)
+        self._status_thread.start()
+        self._write_all(wire.pack_hello(settings))  # before the pipe is non-blocking
+        os.set_blocking(self._fd, self._wait_when_full)
 
     # ------------------------------------------------------------ loop side
 
@@ -266,41 +217,123 @@ class FlightRecorder:
             return
         if direction != "tx" and direction != "rx":
             raise FrameError(f"recorder: frame direction must be 'tx' or 'rx', got {direction!r}")
-        if len(self._queue) >= self._maxlen and not self._room(_FRAME):
+        try:
+            record = wire.pack_frame(self._stamp(), direction, frame,
+                                     frame.timestamp_ns or self._clock_ns())
+        except Exception:  # noqa: BLE001 - counted; the loop goes on
+            self._encode_errors += 1
+            self._counts_sent = False
             return
-        self._queue.append((_FRAME, direction, frame))
+        self._batch.append(record)
+        self._batch_counts[_FRAME] += 1
+        if len(self._batch) >= self._batch_limit:
+            self._send()
 
     def log_state(self, state: LoopState) -> None:
+        """Record the cycle's state and hand the cycle's batch to the recorder process."""
         if self._stopped:
             return
-        if len(self._queue) >= self._maxlen and not self._room(_STATE):
-            return
-        self._queue.append((_STATE, state))
+        try:
+            self._batch.append(wire.pack_state(self._stamp(), state))
+            self._batch_counts[_STATE] += 1
+        except Exception:  # noqa: BLE001 - counted; the loop goes on
+            self._encode_errors += 1
+            self._counts_sent = False
+        self._send()
 
     def log_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
         if self._stopped:
             return
-        if len(self._queue) >= self._maxlen and not self._room(_FAULT):
-            return
-        self._queue.append((_FAULT, t_ns, source, code, reason))
+        self._append(_FAULT, lambda: wire.pack_fault(self._stamp(), t_ns, source, code, reason))
+        self._send()  # a fault must not wait for the next state
 
     def log_event(self, t_ns: int, name: str, data: Mapping[str, Any]) -> None:
         """Record a named event; ``data`` must be JSON-serialisable (else counted as encode error)."""
         if self._stopped:
             return
-        if len(self._queue) >= self._maxlen and not self._room(_EVENT):
-            return
-        self._queue.append((_EVENT, t_ns, name, dict(data)))
+        self._append(_EVENT, lambda: wire.pack_event(
+            self._stamp(), t_ns, name, dumps_compact(dict(data)).decode()))
+        self._send()
 
-    def _room(self, kind: int) -> bool:
-        """The queue is full: drop (counted) or, with on_full="wait", wait for the writer."""
+    def _append(self, kind: int, pack: Callable[[], bytes]) -> None:
+        try:
+            self._batch.append(pack())
+            self._batch_counts[kind] += 1
+        except Exception:  # noqa: BLE001 - counted; the loop goes on
+            self._encode_errors += 1
+            self._counts_sent = False
+
+    def _send(self) -> None:
+        """One pipe write for the batch; drop it (counted) if the recorder process is behind."""
+        if not self._batch:
+            return
+        counts = self._batch_counts
+        data = b"".join(self._batch)
+        self._batch.clear()
+        self._batch_counts = [0, 0, 0, 0]
         if self._wait_when_full:
-            while len(self._queue) >= self._maxlen and not self._stopped:
-                time.sleep(0.001)
-            if not self._stopped:
-                return True
-        self._dropped[kind] += 1
-        return False
+            self._write_all(self._counts_record() + data)
+            return
+        try:
+            if self._tail:
+                self._tail = self._tail[os.write(self._fd, self._tail):]
+                if self._tail:
+                    raise BlockingIOError
+            head = b"" if self._counts_sent else self._counts_record()
+            n = os.write(self._fd, head + data)
+            self._counts_sent = True
+            self._tail = (head + data)[n:]
+        except BlockingIOError:
+            for kind, n in enumerate(counts):
+                self._dropped[kind] += n
+            self._counts_sent = False
+        except OSError:
+            self._stopped = True  # the recorder process is gone; its status says why
+
+    def _counts_record(self) -> bytes:
+        return wire.pack_counts(self._dropped, self._encode_errors)
+
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        try:
+            while view:
+                try:
+                    view = view[os.write(self._fd, view):]
+                except BlockingIOError:
+                    time.sleep(0.001)  # only at close: the recorder process drains the pipe
+        except OSError:
+            self._stopped = True
+
+    # ------------------------------------------------------- status from writer
+
+    def _read_status(self, fd: int) -> None:
+        with open(fd, "rb") as f:
+            for line in f:
+                try:
+                    self._update(json.loads(line))
+                except ValueError:
+                    continue
+        if not self._final.is_set() and self._failed_reason is None and not self._closed:
+            self._failed_reason = "the recorder process ended unexpectedly"
+            self._stopped = True
+        self._final.set()
+
+    def _serve_in_thread(self, read_fd: int, stream: IO[bytes]) -> None:
+        try:
+            serve(read_fd, stream, self._update, close_stream=False)
+        finally:
+            os.close(read_fd)
+            self._final.set()
+
+    def _update(self, status: dict[str, Any]) -> None:
+        self._written = list(status["written"])
+        self._proc_encode_errors = int(status["encode_errors"])
+        self._bytes_written = int(status["bytes"])
+        if status.get("failed"):
+            self._failed_reason = status["failed"]
+            self._stopped = True
+        if status.get("final"):
+            self._final.set()
 
     @property
     def failed(self) -> bool:
@@ -315,161 +348,32 @@ class FlightRecorder:
         return RecorderStats(
             written=dict(zip(KINDS, self._written)),
             dropped=dict(zip(KINDS, self._dropped)),
-            encode_errors=self._encode_errors,
+            encode_errors=self._encode_errors + self._proc_encode_errors,
             bytes_written=self._bytes_written,
             failed_reason=self._failed_reason,
         )
 
-    # --------------------------------------------------------- writer thread
-
-    def _run(self) -> None:
-        try:
-            self._begin()
-            now = time.monotonic()
-            next_flush = now + self._flush_interval_s
-            next_stats = now + self._stats_interval_s
-            while True:
-                n = self._drain(256)
-                now = time.monotonic()
-                if now >= next_stats:
-                    self._write_stats(final=False)
-                    next_stats = now + self._stats_interval_s
-                if now >= next_flush:
-                    self._flush()
-                    next_flush = now + self._flush_interval_s
-                if n == 0:
-                    if self._stopping and not self._queue:
-                        break
-                    time.sleep(0.002)
-                else:
-                    # Hand the GIL back between batches so a backlog never
-                    # holds the control loop off for a whole switch interval.
-                    time.sleep(0)
-            self._end()
-        except OSError as exc:
-            self._fail(f"write error: {exc}")
-        except Exception as exc:  # noqa: BLE001 - the loop must keep controlling
-            self._fail(f"recorder internal error: {type(exc).__name__}: {exc}")
-
-    def _begin(self) -> None:
-        w = self._writer
-        w.start(profile="", library=f"spray-hil {__version__}")
-        schema_ids = {
-            name: w.register_schema(name=name, encoding="jsonschema",
-                                    data=json.dumps(schema, separators=(",", ":")).encode())
-            for name, schema in recorder_schemas().items()
-        }
-        for topic, schema_name in TOPICS.items():
-            self._channels[topic] = w.register_channel(topic=topic, message_encoding="json",
-                                                       schema_id=schema_ids[schema_name])
-        now_unix = time.time_ns()
-        log_now = max(0, self._clock_ns())
-        w.add_metadata("spray_hil.config", {"json": self._config_text})
-        w.add_metadata("spray_hil.recording", {
-            "writer": f"spray-hil {__version__}", "created_unix_ns": str(now_unix),
-            "log_clock_at_start_ns": str(log_now), "pose_every": str(self._pose_every)})
-        w.add_attachment(create_time=now_unix, log_time=log_now, name="config.json",
-                         media_type="application/json", data=self._config_text.encode())
-        if self._dbc_text is not None:
-            w.add_attachment(create_time=now_unix, log_time=log_now, name="can.dbc",
-                             media_type="text/x-dbc", data=self._dbc_text.encode())
-        self._stream.flush()
-
-    def _drain(self, limit: int) -> int:
-        q = self._queue
-        add = self._writer.add_message
-        ch = self._channels
-        n = 0
-        while q and n < limit:
-            item = q.popleft()
-            n += 1
-            kind = item[0]
-            try:
-                records = self._encode(kind, item)
-            except Exception:  # noqa: BLE001 - a bad record is skipped; nothing was written yet
-                self._encode_errors += 1
-                continue
-            for topic, t_ns, payload in records:
-                t = max(0, t_ns)
-                add(channel_id=ch[topic], log_time=t, publish_time=t, data=payload)
-            self._written[kind] += 1
-        return n
-
-    def _encode(self, kind: int, item: tuple[Any, ...]) -> list[tuple[str, int, bytes]]:
-        if kind == _FRAME:
-            _, direction, frame = item
-            t_ns = frame.timestamp_ns or self._clock_ns()
-            return [("/can/frames", t_ns, can_frame_json(direction, t_ns, frame))]
-        if kind == _STATE:
-            state: LoopState = item[1]
-            t = state.t_ns
-            records = [("/state", t, to_json_bytes(state))]
-            self._states_seen += 1
-            if self._states_seen % self._pose_every == 1 or self._pose_every == 1:
-                records += [
-                    ("/pose", t, pose_json(t, state.x_m, state.y_m, state.theta_rad)),
-                    ("/reference_pose", t,
-                     pose_json(t, state.ref_x_m, state.ref_y_m, state.ref_theta_rad)),
-                    ("/tf", t, transform_json(t, state.x_m, state.y_m, state.theta_rad)),
-                ]
-            return records
-        if kind == _FAULT:
-            _, t_ns, source, code, reason = item
-            event = FaultEvent(t_ns, str(source), str(code), str(reason))
-            return [("/faults", t_ns, dumps_compact(fault_to_json_dict(event)))]
-        _, t_ns, name, data = item
-        return [("/events", t_ns, dumps_compact({"t_ns": t_ns, "name": str(name), "data": data}))]
-
-    def _stats_json(self, final: bool) -> tuple[int, bytes]:
-        t_ns = max(0, self._clock_ns())
-        return t_ns, dumps_compact({
-            "t_ns": t_ns, "final": final,
-            "written": dict(zip(KINDS, self._written)),
-            "dropped": dict(zip(KINDS, self._dropped)),
-            "encode_errors": self._encode_errors})
-
-    def _write_stats(self, final: bool) -> None:
-        t_ns, payload = self._stats_json(final)
-        self._writer.add_message(channel_id=self._channels["/recorder/stats"], log_time=t_ns,
-                                 publish_time=t_ns, data=payload)
-
-    def _flush(self) -> None:
-        self._writer.flush()
-        self._bytes_written = self._stream.tell()
-
-    def _end(self) -> None:
-        self._write_stats(final=True)
-        self._writer.add_metadata("spray_hil.stats", {
-            **{f"written_{k}": str(v) for k, v in zip(KINDS, self._written)},
-            **{f"dropped_{k}": str(v) for k, v in zip(KINDS, self._dropped)},
-            "encode_errors": str(self._encode_errors)})
-        self._writer.finish()
-        self._stream.flush()
-        self._bytes_written = self._stream.tell()
-        if self._owns_stream:
-            self._stream.close()
-
-    def _fail(self, reason: str) -> None:
-        self._failed_reason = reason
-        self._stopped = True
-        self._queue.clear()
-        if self._owns_stream:
-            try:
-                self._stream.close()
-            except OSError:
-                pass  # the buffered tail cannot be written either; the reason is recorded
-
     # ------------------------------------------------------------ lifecycle
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Write what is queued, finish the file (summary, stats); safe to call twice."""
+        """Write what is batched, let the recorder process finish the file; safe to call twice."""
         if self._closed:
             return
+        if not self._stopped:
+            os.set_blocking(self._fd, True)
+            self._write_all(self._tail + b"".join(self._batch) + self._counts_record())
+        self._batch.clear()
         self._closed = True
         self._stopped = True
-        self._stopping = True
-        self._thread.join(timeout_s)
-        if self._thread.is_alive() and self._failed_reason is None:
+        os.close(self._fd)
+        done = self._final.wait(timeout_s)
+        if self._proc is not None:
+            try:
+                self._proc.wait(max(0.1, timeout_s if done else 0.1))
+            except subprocess.TimeoutExpired:
+                done = False
+        self._status_thread.join(1.0 if done else 0.1)
+        if not done and self._failed_reason is None:
             self._failed_reason = f"writer did not finish within {timeout_s} s"
 
     def __enter__(self) -> FlightRecorder:
@@ -477,3 +381,15 @@ class FlightRecorder:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
+
+
+def _by_cycle() -> int:
+    return wire.STAMP_BY_CYCLE
+
+
+def _pipe_size(queue_size: int) -> int:
+    try:
+        limit = int(Path("/proc/sys/fs/pipe-max-size").read_text())
+    except (OSError, ValueError):
+        limit = 1 << 20
+    return max(4096, min(limit, queue_size * _BYTES_PER_RECORD))

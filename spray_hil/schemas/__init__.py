@@ -1,16 +1,18 @@
-"""JSON Schemas (draft 2020-12) of every message spray-hil publishes or records.
+"""JSON Schemas (draft-07) of every message spray-hil publishes or records.
 
 The files in this package are generated from the field tables in
 :mod:`spray_hil.state` by :func:`generate_schemas`; run
 ``python -m spray_hil.schemas`` after changing a table (a test fails while the
 shipped files and the tables disagree). Subscribers get the same files at
-``<prefix>/<robot>/schema/<name>`` from the telemetry queryable.
+``<prefix>/<robot>/schema/<name>`` from the telemetry queryable, and every MCAP
+flight record embeds the same bytes: one definition per name and version.
 
-Two dialects come from the same tables. The shipped *strict* schemas type a
-float as ``["number", "null"]`` (JSON cannot carry NaN; spray-hil writes
-``null``). Foxglove's JSON-Schema reader accepts only a single ``type`` string
-per property and no ``$ref``, so the schemas embedded in MCAP files use the
-*foxglove* dialect (``"number"``); nested objects are inlined in both.
+Ids are URNs ``urn:spray-hil:<Name>:v<version>`` (a URN namespace id may hold
+only letters, digits and hyphens). The dialect is the intersection of strict
+validators (ajv, jsonschema) and Foxglove's schema reader: one ``type`` string
+per property, nested objects inlined, no ``$ref``. JSON cannot carry NaN, so a
+non-finite float is left out of the message (floats are not ``required``).
+Every time field's description says its unit and clock (docs/records.md).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import Any, Final
 from spray_hil.errors import ConfigError
 from spray_hil.state import (
     FAULT_EVENT_SCHEMA,
+    FIELD_DOCS,
     FAULT_FIELDS,
     LOOP_FIELDS,
     LOOP_STATE_SCHEMA,
@@ -29,7 +32,8 @@ from spray_hil.state import (
     WHEEL_FIELDS,
 )
 
-DRAFT: Final = "https://json-schema.org/draft/2020-12/schema"
+DRAFT: Final = "http://json-schema.org/draft-07/schema#"
+URN_NAMESPACE: Final = "spray-hil"
 CAN_FRAME_SCHEMA: Final = "spray_hil.CanFrame"
 
 #: short name (used in key expressions and file names) -> (schema title, file name)
@@ -52,36 +56,44 @@ def _unit(name: str) -> str:
     return ""
 
 
-def _property(name: str, kind: str, foxglove: bool) -> dict[str, Any]:
+def schema_id(title: str, version: int = SCHEMA_VERSION) -> str:
+    """The URN of schema ``title`` ("spray_hil.LoopState" -> "urn:spray-hil:LoopState:v1")."""
+    return f"urn:{URN_NAMESPACE}:{title.removeprefix('spray_hil.')}:v{version}"
+
+
+def _property(owner: str, name: str, kind: str) -> dict[str, Any]:
+    doc = FIELD_DOCS.get(f"{owner}.{name}")
     if kind == "float":
-        prop: dict[str, Any] = {"type": "number" if foxglove else ["number", "null"]}
         unit = _unit(name)
-        prop["description"] = f"{unit}; null when not finite" if unit else "null when not finite"
+        return {"type": "number",
+                "description": f"{unit}; left out when not finite" if unit else "left out when not finite"}
+    if kind in ("int", "uint"):
+        prop: dict[str, Any] = {"type": "integer"}
+        if kind == "uint":
+            prop["minimum"] = 0
+        if doc:
+            prop["description"] = doc
         return prop
-    if kind == "int":
-        return {"type": "integer"}
-    if kind == "uint":
-        return {"type": "integer", "minimum": 0}
     if kind == "str":
         return {"type": "string"}
     if kind == "bool":
         return {"type": "boolean"}
     if kind == "wheel":
-        return {"title": "spray_hil.WheelState", **_object(WHEEL_FIELDS, foxglove)}
+        return {"title": "spray_hil.WheelState", **_object("WheelState", WHEEL_FIELDS)}
     raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - table bug
 
 
-def _object(fields: tuple[tuple[str, str], ...], foxglove: bool) -> dict[str, Any]:
+def _object(owner: str, fields: tuple[tuple[str, str], ...]) -> dict[str, Any]:
     return {
         "type": "object",
-        "properties": {n: _property(n, k, foxglove) for n, k in fields},
-        "required": [n for n, _ in fields],
+        "properties": {n: _property(owner, n, k) for n, k in fields},
+        "required": [n for n, k in fields if k != "float"],
         "additionalProperties": False,
     }
 
 
 def _envelope(title: str, description: str, body: dict[str, Any]) -> dict[str, Any]:
-    schema: dict[str, Any] = {"$schema": DRAFT, "$id": f"urn:{title}:v{SCHEMA_VERSION}",
+    schema: dict[str, Any] = {"$schema": DRAFT, "$id": schema_id(title),
                               "title": title, "description": description}
     schema.update(body)
     schema["properties"] = {
@@ -95,16 +107,16 @@ def _envelope(title: str, description: str, body: dict[str, Any]) -> dict[str, A
     return schema
 
 
-def generate_schemas(*, foxglove: bool = False) -> dict[str, dict[str, Any]]:
-    """The schemas keyed by short name, built from the field tables (see module doc: dialects)."""
+def generate_schemas() -> dict[str, dict[str, Any]]:
+    """The schemas keyed by short name, built from the field tables (see the module doc)."""
     loop = _envelope(LOOP_STATE_SCHEMA, "One control-loop cycle of spray-hil.",
-                     _object(LOOP_FIELDS, foxglove))
+                     _object("LoopState", LOOP_FIELDS))
     fault = _envelope(FAULT_EVENT_SCHEMA, "A fault declared by a drive, watchdog or controller.",
-                      _object(FAULT_FIELDS, foxglove))
+                      _object("FaultEvent", FAULT_FIELDS))
     can = _envelope(CAN_FRAME_SCHEMA, "One classical CAN frame seen on the bus.", {
         "type": "object",
         "properties": {
-            "t_ns": {"type": "integer", "minimum": 0, "description": "frame timestamp, ns"},
+            "t_ns": {"type": "integer", "minimum": 0, "description": FIELD_DOCS["CanFrame.t_ns"]},
             "direction": {"type": "string", "enum": ["tx", "rx"]},
             "id": {"type": "integer", "minimum": 0, "maximum": 0x1FFFFFFF},
             "extended": {"type": "boolean"},
@@ -118,6 +130,33 @@ def generate_schemas(*, foxglove: bool = False) -> dict[str, dict[str, Any]]:
         "additionalProperties": False,
     })
     return {"loop_state": loop, "fault_event": fault, "can_frame": can}
+
+
+def _counts() -> dict[str, Any]:
+    return {"type": "object", "properties": {k: {"type": "integer", "minimum": 0} for k in
+                                             ("frames", "states", "faults", "events")}}
+
+
+def record_only_schemas() -> dict[str, dict[str, Any]]:
+    """Schemas of the topics only the flight record has (``/events``, ``/recorder/stats``)."""
+    def head(title: str, description: str) -> dict[str, Any]:
+        return {"$schema": DRAFT, "$id": schema_id(title), "title": title,
+                "description": description, "type": "object"}
+
+    event = head("spray_hil.Event", "A named event (e.g. from the supervisor) with a JSON object.")
+    event["properties"] = {
+        "t_ns": {"type": "integer", "description": "CLOCK_MONOTONIC of the process that logged "
+                 "the event, ns (intervals only; the MCAP log time places it on the file's clock)"},
+        "name": {"type": "string"}, "data": {"type": "object", "properties": {}}}
+    event["required"] = ["t_ns", "name", "data"]
+    stats = head("spray_hil.RecorderStats", "Records written and dropped so far by the recorder.")
+    stats["properties"] = {
+        "t_ns": {"type": "integer", "description": "the message's own MCAP log time, ns "
+                 "(the file's clock, see metadata spray_hil.time)"},
+        "final": {"type": "boolean"}, "written": _counts(), "dropped": _counts(),
+        "encode_errors": {"type": "integer", "minimum": 0}}
+    stats["required"] = ["t_ns", "final", "written", "dropped", "encode_errors"]
+    return {"event": event, "recorder_stats": stats}
 
 
 def schema_bytes(name: str) -> bytes:

@@ -9,6 +9,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -26,12 +27,32 @@ from spray_hil.errors import ConfigError, FrameError, SprayHilError
 from spray_hil.frames import CanFrame, parse_candump
 from spray_hil.runtime.logread import read_log, iter_candump
 from spray_hil.runtime.recorder import TOPICS, FlightRecorder, can_frame_json, recorder_schemas
-from spray_hil.schemas import load_schema
+from spray_hil.runtime.recover import recover
+from spray_hil.schemas import SCHEMA_FILES, load_schema
 from spray_hil.state import example_state
 
 CONFIG = {"robot": {"name": "asr-01"}, "loop": {"rate_hz": 1000}}
 DBC = 'VERSION ""\n\nBO_ 256 LeftCmd: 8 Controller\n'
-CAN_VALIDATOR = jsonschema.Draft202012Validator(load_schema("can_frame"))
+CAN_VALIDATOR = jsonschema.Draft7Validator(load_schema("can_frame"))
+
+
+def strictly_validate(path: Path) -> int:
+    """Every message of ``path`` against the schema embedded in the file: strict draft-07, formats on."""
+    validators: dict[int, Any] = {}
+    n = 0
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            if schema.id not in validators:
+                raw = json.loads(schema.data)
+                jsonschema.Draft7Validator.check_schema(raw)
+                if "$id" in raw:  # ours; Foxglove's own schemas carry none
+                    assert re.fullmatch(r"urn:[A-Za-z0-9][A-Za-z0-9-]{0,31}:\S+", raw["$id"])
+                validators[schema.id] = jsonschema.Draft7Validator(
+                    raw, format_checker=jsonschema.Draft7Validator.FORMAT_CHECKER)
+            validators[schema.id].validate(json.loads(message.data))
+            n += 1
+    return n
 
 
 def random_frames(n: int, seed: int = 1) -> list[tuple[str, CanFrame]]:
@@ -135,17 +156,19 @@ def test_every_channel_has_a_foxglove_readable_schema_and_messages_validate(
         topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
         assert set(topics) == set(TOPICS)
         seen: dict[str, list[dict[str, Any]]] = {}
-        validators: dict[int, jsonschema.protocols.Validator] = {}
+        log_times: dict[str, list[int]] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             assert schema is not None and schema.encoding == "jsonschema"
             assert channel.message_encoding == "json"
             body = json.loads(message.data)
-            if schema.id not in validators:
-                raw = json.loads(schema.data)
-                jsonschema.Draft202012Validator.check_schema(raw)
-                validators[schema.id] = jsonschema.Draft202012Validator(raw)
-            validators[schema.id].validate(body)
+            assert message.publish_time == message.log_time
             seen.setdefault(channel.topic, []).append(body)
+            log_times.setdefault(channel.topic, []).append(message.log_time)
+    assert strictly_validate(path) > 100
+    # one definition per name and version: the file embeds the shipped (and Zenoh-served) schemas
+    for short, (title, _) in SCHEMA_FILES.items():
+        embedded = next(v for v in topics.values() if v.name == title)
+        assert json.loads(embedded.data) == load_schema(short)
     for topic, schema in topics.items():
         assert schema.name == TOPICS[topic]
         _assert_foxglove_parseable(json.loads(schema.data), schema.name)
@@ -156,7 +179,10 @@ def test_every_channel_has_a_foxglove_readable_schema_and_messages_validate(
     assert set(pose_schema["pose"]["properties"]["orientation"]["properties"]) == set("xyzw")
     for s, pose, ref, tf in zip(states, seen["/pose"], seen["/reference_pose"], seen["/tf"]):
         assert pose["frame_id"] == ref["frame_id"] == tf["parent_frame_id"] == "odom"
-        assert pose["timestamp"]["sec"] * 10**9 + pose["timestamp"]["nsec"] == s.t_ns
+    for pose, t in zip(seen["/pose"], log_times["/pose"]):  # Foxglove's stamp = the file's clock
+        assert pose["timestamp"]["sec"] * 10**9 + pose["timestamp"]["nsec"] == t
+    for s, pose, ref, tf in zip(states, seen["/pose"], seen["/reference_pose"], seen["/tf"]):
+        assert pose["frame_id"] == ref["frame_id"] == tf["parent_frame_id"] == "odom"
         q = pose["pose"]["orientation"]
         assert (q["x"], q["y"]) == (0.0, 0.0) and math.isclose(math.hypot(q["z"], q["w"]), 1.0)
         assert math.isclose(2 * math.atan2(q["z"], q["w"]), s.theta_rad, abs_tol=1e-12)
@@ -247,25 +273,167 @@ while True:  # a 1 kHz loop with 5 frames per cycle, until SIGKILLed
 """
 
 
-def test_sigkilled_writer_leaves_a_readable_prefix(tmp_path: Path) -> None:
-    path = tmp_path / "killed.mcap"
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)])
-    try:
-        # Behavioural, not timed: wait until the live file already holds 3000
-        # frames on disk, then kill; all of them must survive.
-        wait_for(lambda: path.exists() and len(read_log(path).frames) >= 3000, 120,
-                 "the child to flush 3000 frames")
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait(10)
-    assert child.returncode == -signal.SIGKILL
-    log = read_log(path)
-    assert log.truncated
-    assert len(log.frames) >= 3000
+def _start_killable(path: Path) -> subprocess.Popen[bytes]:
+    # its own session: killpg reaches the controller and its recorder process together
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(path)], start_new_session=True)
+
+
+def _consecutive(log: Any) -> None:
     assert [int.from_bytes(f.frame.data, "little") for f in log.frames] == list(
         range(len(log.frames)))
     assert log.config == {"child": True}
     assert log.states and all(s.cycle % 5 == 0 for s in log.states)
+
+
+def test_sigkilled_controller_still_gets_a_complete_file(tmp_path: Path) -> None:
+    """The recorder process sees its pipe's EOF when the controller dies and finishes the file."""
+    path = tmp_path / "killed.mcap"
+    child = _start_killable(path)
+    try:
+        # Behavioural, not timed: wait until the live file already holds 3000 frames on disk.
+        wait_for(lambda: path.exists() and len(read_log(path).frames) >= 3000, 120,
+                 "the child to flush 3000 frames")
+    finally:
+        child.send_signal(signal.SIGKILL)  # the controller only, not its recorder process
+        child.wait(10)
+    assert child.returncode == -signal.SIGKILL
+    wait_for(lambda: not read_log(path).truncated, 60, "the recorder process to finish the file")
+    log = read_log(path)
+    assert len(log.frames) >= 3000 and log.stats is not None and log.stats["final"] is True
+    _consecutive(log)
+    with path.open("rb") as f:  # the stock indexed reader: summary and indexes are there
+        assert sum(1 for _ in make_reader(f).iter_messages()) > 3000
+
+
+def test_sigkilled_process_group_leaves_a_prefix_that_recovers(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    child = _start_killable(path)
+    try:
+        wait_for(lambda: path.exists() and len(read_log(path).frames) >= 3000, 120,
+                 "the child to flush 3000 frames")
+    finally:
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait(10)
+    log = read_log(path)
+    assert log.truncated and len(log.frames) >= 3000
+    _consecutive(log)
+    with path.open("rb") as f:  # no summary: the stock indexed reader finds nothing (or fails)
+        try:
+            indexed = sum(1 for _ in make_reader(f).iter_messages())
+        except Exception:  # noqa: BLE001 - which error depends on where the file tore
+            indexed = 0
+    assert indexed == 0
+    fixed = tmp_path / "fixed.mcap"
+    result = recover(path, fixed)
+    assert result.truncated and result.messages >= len(log.frames) + len(log.states)
+    with fixed.open("rb") as f:
+        frames = [m for _, c, m in make_reader(f).iter_messages() if c.topic == "/can/frames"]
+    assert [int.from_bytes(bytes.fromhex(json.loads(m.data)["data"]), "little") for m in frames] == \
+        list(range(len(frames)))
+    assert len(frames) >= len(log.frames)
+    again = read_log(fixed)
+    assert not again.truncated and again.config == {"child": True}
+    assert again.metadata["spray_hil.recovered"]["truncated"] == "true"
+
+
+def test_recover_reads_every_prefix_to_its_last_complete_message(tmp_path: Path) -> None:
+    frames = random_frames(4000, seed=5)
+    full = tmp_path / "full.mcap"
+    write_log(full, frames, n_states=200, chunk_size=8 * 1024)
+    data = full.read_bytes()
+    cut, fixed = tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
+    previous = -1
+    for length in [8, 100, *range(500, len(data), len(data) // 17), len(data) - 1, len(data)]:
+        cut.write_bytes(data[:length])
+        result = recover(cut, fixed)
+        with fixed.open("rb") as f:
+            got = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+        assert len(got) == result.messages >= previous
+        # at least what the stream reader gets from complete chunks, and a torn chunk adds more
+        assert sum(1 for t, _ in got if t == "/can/frames") >= len(read_log(cut).frames)
+        kept = [json.loads(d) for t, d in got if t == "/can/frames"]
+        assert [bytes.fromhex(k["data"]) for k in kept] == [f.data for _, f in frames[:len(kept)]]
+        previous = result.messages
+    assert not recover(full, fixed).truncated
+    with pytest.raises(SprayHilError, match="not an MCAP file"):
+        (tmp_path / "x").write_bytes(b"nope")
+        recover(tmp_path / "x", fixed)
+
+
+def _log_times(path: Path) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    with path.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            assert message.publish_time == message.log_time
+            out.setdefault(channel.topic, []).append(message.log_time)
+    return out
+
+
+def _chunks_disjoint(path: Path) -> int:
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    spans = sorted((c.message_start_time, c.message_end_time) for c in summary.chunk_indexes)
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:])), spans
+    return len(spans)
+
+
+def test_lockstep_stamps_every_topic_with_start_plus_cycle_time(tmp_path: Path) -> None:
+    path = tmp_path / "lock.mcap"
+    start = 1_700_000_000_000_000_000
+    with FlightRecorder(path, config_json=CONFIG, dbc_text=DBC, time_mode="lockstep",
+                        start_unix_ns=start, chunk_size=4096, pose_every=1) as rec:
+        for k in range(300):
+            rec.log_frame("tx", CanFrame(0x80, b"", timestamp_ns=123 + k))  # the bus's own clock
+            rec.log_frame("rx", CanFrame(0x181, bytes([k % 256]), timestamp_ns=456 + k))
+            if k == 150:
+                rec.log_fault(999, "controller", "x", "y")  # a monotonic payload time
+            rec.log_state(example_state(cycle=k, t_ns=k * 2_000_000))
+    times = _log_times(path)
+    assert times["/can/frames"] == [start + k * 2_000_000 for k in range(300) for _ in (0, 1)]
+    assert times["/state"] == times["/pose"] == times["/tf"] == [start + k * 2_000_000 for k in range(300)]
+    assert times["/faults"] == [start + 150 * 2_000_000]
+    assert all(start <= t <= start + 299 * 2_000_000 for t in times["/recorder/stats"])
+    meta = read_log(path).metadata["spray_hil.time"]
+    assert meta["time_mode"] == "lockstep" and int(meta["start_unix_ns"]) == start
+    assert [f.frame.timestamp_ns for f in read_log(path).frames][:2] == [123, 456]  # payload kept
+    assert _chunks_disjoint(path) > 3
+    assert strictly_validate(path) > 1000
+
+
+def test_realtime_stamps_every_topic_with_wall_clock(tmp_path: Path) -> None:
+    path = tmp_path / "rt.mcap"
+    before = time.time_ns()
+    with FlightRecorder(path, config_json=CONFIG, dbc_text=DBC, chunk_size=4096) as rec:
+        for k in range(300):
+            rec.log_frame("rx", CanFrame(0x181, b"\x01", timestamp_ns=5 + k))
+            rec.log_state(example_state(cycle=k, t_ns=k * 1_000_000))  # loop time from 0
+            if k == 7:
+                rec.log_event(42, "note", {})
+    after = time.time_ns()
+    times = _log_times(path)
+    every = sorted(t for ts in times.values() for t in ts)
+    assert before <= every[0] and every[-1] <= after
+    assert set(times) >= {"/can/frames", "/state", "/events", "/recorder/stats"}
+    assert read_log(path).metadata["spray_hil.time"]["time_mode"] == "realtime"
+    assert [s.t_ns for s in read_log(path).states] == [k * 1_000_000 for k in range(300)]
+    assert _chunks_disjoint(path) > 3
+
+
+def test_recorder_process_is_a_separate_process_and_drops_are_counted_when_it_lags(
+        tmp_path: Path) -> None:
+    path = tmp_path / "proc.mcap"
+    with FlightRecorder(path, config_json=CONFIG, dbc_text=None, queue_size=16) as rec:
+        assert rec._proc is not None and rec._proc.pid != os.getpid()
+        for k in range(5000):  # a burst far faster than any JSON encoder: the pipe fills
+            for d, f in random_frames(5, seed=k):
+                rec.log_frame(d, f)
+            rec.log_state(example_state(cycle=k, t_ns=k))
+    st_ = rec.stats()
+    assert st_.dropped["states"] > 0 and st_.written["states"] + st_.dropped["states"] == 5000
+    log = read_log(path)
+    assert len(log.states) == st_.written["states"]
+    assert log.stats is not None and log.stats["dropped"] == st_.dropped
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="/dev/full not available")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from typing import Any
 
 import jsonschema
@@ -66,7 +67,7 @@ def test_round_trip_is_exact_and_validates(state: LoopState) -> None:
 
 @settings(max_examples=100, deadline=None)
 @given(states(any_float))
-def test_non_finite_floats_become_null_and_nan(state: LoopState) -> None:
+def test_non_finite_floats_are_left_out_and_read_as_nan(state: LoopState) -> None:
     data = to_json_bytes(state)
     decoded = json.loads(data, parse_constant=_no_constants)  # strict JSON: no NaN/Infinity
     LOOP_VALIDATOR.validate(decoded)
@@ -95,7 +96,14 @@ def _floats(state: LoopState) -> list[tuple[str, float]]:
 def test_json_has_no_nan_tokens_even_when_strings_say_nan() -> None:
     state = dataclasses.replace(example_state(), scenario="NaN Infinity", x_m=math.inf)
     decoded = json.loads(to_json_bytes(state), parse_constant=_no_constants)
-    assert decoded["x_m"] is None and decoded["scenario"] == "NaN Infinity"
+    assert "x_m" not in decoded and decoded["scenario"] == "NaN Infinity"
+    assert math.isnan(from_json_dict(decoded).x_m)
+
+
+def test_null_floats_of_older_files_read_as_nan() -> None:
+    d = to_json_dict(example_state())
+    d["x_m"] = None
+    assert math.isnan(from_json_dict(d).x_m)
 
 
 def test_compact_output() -> None:
@@ -117,7 +125,7 @@ def _mutated(path: tuple[str, ...], value: Any = None, delete: bool = False) -> 
 
 
 @pytest.mark.parametrize(("path", "value", "delete", "message"), [
-    (("x_m",), None, True, "missing field(s) x_m"),
+    (("robot",), None, True, "missing field(s) robot"),
     (("bogus",), 1, False, "unknown field(s) bogus"),
     (("x_m",), "1.0", False, "LoopState.x_m: expected a number"),
     (("cycle",), True, False, "LoopState.cycle: expected an integer"),
@@ -164,9 +172,33 @@ def test_shipped_schema_files_are_current_and_valid(name: str) -> None:
     assert schema_bytes(name).decode() == render(generate_schemas()[name]), (
         "stale schema file: run python -m spray_hil.schemas")
     schema = load_schema(name)
-    jsonschema.Draft202012Validator.check_schema(schema)
-    assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    jsonschema.Draft7Validator.check_schema(schema)
+    assert schema["$schema"] == "http://json-schema.org/draft-07/schema#"
     assert schema["title"] == SCHEMA_FILES[name][0]
+    # a URN's namespace id holds only letters, digits and hyphens (ajv refuses anything else)
+    assert re.fullmatch(r"urn:[A-Za-z0-9][A-Za-z0-9-]{0,31}:[A-Za-z0-9]+:v1", schema["$id"]), schema["$id"]
+    assert schema["$id"] == f"urn:spray-hil:{schema['title'].removeprefix('spray_hil.')}:v1"
+
+
+def _time_fields(schema: dict[str, Any], where: str) -> list[tuple[str, dict[str, Any]]]:
+    out = []
+    for key, prop in schema.get("properties", {}).items():
+        if key.endswith("_ns"):
+            out.append((f"{where}.{key}", prop))
+        out += _time_fields(prop, f"{where}.{key}")
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMA_FILES))
+def test_every_time_field_says_its_unit_and_clock(name: str) -> None:
+    fields = _time_fields(load_schema(name), name)
+    assert fields
+    for where, prop in fields:
+        text = prop.get("description", "")
+        assert "ns" in text, f"{where}: no unit in {text!r}"
+        if where.split(".")[-1] in ("t_ns", "jitter_ns", "latency_ns"):
+            assert any(c in text for c in ("CLOCK_MONOTONIC", "loop time", "Unix")), (
+                f"{where}: no clock in {text!r}")
 
 
 def test_value_types_are_frozen() -> None:

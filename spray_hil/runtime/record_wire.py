@@ -1,0 +1,168 @@
+"""The record stream from the control loop to the recorder process: compact struct records.
+
+Pure: packing on the loop side costs a few struct calls per record (no JSON);
+the recorder process (:mod:`spray_hil.runtime.recorder_proc`) unpacks and
+encodes. Every record is a 13-byte header ``<BIq`` (kind, body length,
+log time in ns) and its body. The log time is wall-clock Unix ns in real time,
+or :data:`STAMP_BY_CYCLE` in lockstep, where the recorder process stamps the
+record with the run's start plus the loop time of the cycle it belongs to
+(docs/records.md "Time").
+
+=========  ==================================================================
+kind       body
+=========  ==================================================================
+FRAME      ``<BQIBB8s``: direction (0 tx, 1 rx), timestamp_ns, id, flags
+           (1 extended, 2 rtr, 4 error), dlc, data padded to 8 bytes
+STATE      every number of a LoopState in field-table order (wheels inlined),
+           then the lengths and UTF-8 bytes of its strings
+FAULT      ``<q`` t_ns, then source, code, reason (``<I`` length + UTF-8 each)
+EVENT      ``<q`` t_ns, then name and the JSON of ``data`` (length + bytes)
+COUNTS     ``<5Q``: records dropped on the loop side per kind, encode errors
+HELLO      the recorder settings as JSON (first record of a stream)
+=========  ==================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from operator import attrgetter
+from typing import Any, Final
+
+from spray_hil.frames import CanFrame
+from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, FaultEvent, LoopState, WheelState
+
+FRAME, STATE, FAULT, EVENT, COUNTS, HELLO = range(6)
+KINDS: Final = ("frames", "states", "faults", "events")
+#: log time of a record the recorder process stamps by cycle (lockstep)
+STAMP_BY_CYCLE: Final = -1
+
+HEADER: Final = struct.Struct("<BIq")
+_FRAME_BODY: Final = struct.Struct("<BQIBB8s")
+_FRAME_RECORD: Final = struct.Struct("<BIqBQIBB8s")
+FRAME_RECORD_SIZE: Final = _FRAME_RECORD.size
+_COUNTS_BODY: Final = struct.Struct("<5Q")
+_T: Final = struct.Struct("<q")
+_LEN: Final = struct.Struct("<I")
+_DIRECTION: Final = {"tx": 0, "rx": 1}
+_DIRECTION_NAME: Final = ("tx", "rx")
+
+_CODES: Final = {"float": "d", "int": "q", "uint": "Q", "bool": "?"}
+_LOOP_NUM: Final = tuple(i for i, (_, k) in enumerate(LOOP_FIELDS) if k in _CODES)
+_LOOP_STR: Final = tuple(i for i, (_, k) in enumerate(LOOP_FIELDS) if k == "str")
+_WHEEL_NUM: Final = tuple(i for i, (_, k) in enumerate(WHEEL_FIELDS) if k in _CODES)
+_WHEEL_STR: Final = tuple(i for i, (_, k) in enumerate(WHEEL_FIELDS) if k == "str")
+_N_STR: Final = len(_LOOP_STR) + 2 * len(_WHEEL_STR)
+_STATE_NUMS: Final = struct.Struct(
+    "<" + "".join(_CODES[LOOP_FIELDS[i][1]] for i in _LOOP_NUM)
+    + 2 * "".join(_CODES[WHEEL_FIELDS[i][1]] for i in _WHEEL_NUM) + "I" * _N_STR)
+_get_loop_num: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_NUM))
+_get_loop_str: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_STR))
+_get_wheel_num: Final = attrgetter(*(WHEEL_FIELDS[i][0] for i in _WHEEL_NUM))
+_get_wheel_str: Final = attrgetter(*(WHEEL_FIELDS[i][0] for i in _WHEEL_STR))
+
+
+def pack_frame(log_time_ns: int, direction: str, frame: CanFrame, timestamp_ns: int) -> bytes:
+    """One FRAME record; ``direction`` must already be "tx" or "rx"."""
+    flags = (frame.is_extended_id and 1) | (frame.is_remote_frame and 2) | (frame.is_error_frame and 4)
+    return _FRAME_RECORD.pack(FRAME, _FRAME_BODY.size, log_time_ns, _DIRECTION[direction],
+                              timestamp_ns, frame.arbitration_id, flags, len(frame.data), frame.data)
+
+
+def pack_state(log_time_ns: int, state: LoopState) -> bytes:
+    """One STATE record (struct.error or AttributeError for something that is not a LoopState)."""
+    left, right = state.left, state.right
+    strings = [*_as_tuple(_get_loop_str(state)), *_as_tuple(_get_wheel_str(left)),
+               *_as_tuple(_get_wheel_str(right))]
+    encoded = [s.encode() for s in strings]
+    body = _STATE_NUMS.pack(*_get_loop_num(state), *_get_wheel_num(left), *_get_wheel_num(right),
+                            *map(len, encoded)) + b"".join(encoded)
+    return HEADER.pack(STATE, len(body), log_time_ns) + body
+
+
+def _as_tuple(v: Any) -> tuple[Any, ...]:
+    return v if isinstance(v, tuple) else (v,)
+
+
+def _strings(*texts: str) -> bytes:
+    return b"".join(_LEN.pack(len(b)) + b for b in (t.encode() for t in texts))
+
+
+def pack_fault(log_time_ns: int, t_ns: int, source: str, code: str, reason: str) -> bytes:
+    body = _T.pack(t_ns) + _strings(str(source), str(code), str(reason))
+    return HEADER.pack(FAULT, len(body), log_time_ns) + body
+
+
+def pack_event(log_time_ns: int, t_ns: int, name: str, data_json: str) -> bytes:
+    body = _T.pack(t_ns) + _strings(str(name), data_json)
+    return HEADER.pack(EVENT, len(body), log_time_ns) + body
+
+
+def pack_counts(dropped: list[int], encode_errors: int) -> bytes:
+    return HEADER.pack(COUNTS, _COUNTS_BODY.size, 0) + _COUNTS_BODY.pack(*dropped, encode_errors)
+
+
+def pack_hello(settings: dict[str, Any]) -> bytes:
+    body = json.dumps(settings).encode()
+    return HEADER.pack(HELLO, len(body), 0) + body
+
+
+# ------------------------------------------------------------------ reading
+
+def unpack_frame(body: bytes) -> tuple[str, CanFrame]:
+    direction, ts, can_id, flags, dlc, data = _FRAME_BODY.unpack(body)
+    return _DIRECTION_NAME[direction], CanFrame(
+        arbitration_id=can_id, data=data[:dlc], is_extended_id=bool(flags & 1),
+        is_remote_frame=bool(flags & 2), is_error_frame=bool(flags & 4), timestamp_ns=ts)
+
+
+def _read_strings(body: bytes, offset: int, n: int) -> list[str]:
+    out = []
+    for _ in range(n):
+        (length,) = _LEN.unpack_from(body, offset)
+        offset += 4
+        out.append(body[offset:offset + length].decode())
+        offset += length
+    return out
+
+
+def unpack_state(body: bytes) -> LoopState:
+    values = _STATE_NUMS.unpack_from(body)
+    lengths = values[-_N_STR:]
+    offset = _STATE_NUMS.size
+    strings = []
+    for length in lengths:
+        strings.append(body[offset:offset + length].decode())
+        offset += length
+    nums = iter(values[:-_N_STR])
+    texts = iter(strings)
+    loop_names = [n for n, _ in LOOP_FIELDS]
+    fields: dict[str, Any] = {}
+    for i in _LOOP_NUM:
+        fields[loop_names[i]] = next(nums)
+    left = {WHEEL_FIELDS[i][0]: next(nums) for i in _WHEEL_NUM}
+    right = {WHEEL_FIELDS[i][0]: next(nums) for i in _WHEEL_NUM}
+    for i in _LOOP_STR:
+        fields[loop_names[i]] = next(texts)
+    for wheel in (left, right):
+        for i in _WHEEL_STR:
+            wheel[WHEEL_FIELDS[i][0]] = next(texts)
+    return LoopState(**fields, left=WheelState(**left), right=WheelState(**right))
+
+
+def unpack_fault(body: bytes) -> FaultEvent:
+    (t_ns,) = _T.unpack_from(body)
+    source, code, reason = _read_strings(body, _T.size, 3)
+    return FaultEvent(t_ns, source, code, reason)
+
+
+def unpack_event(body: bytes) -> tuple[int, str, str]:
+    """(t_ns, name, the JSON text of data)."""
+    (t_ns,) = _T.unpack_from(body)
+    name, data_json = _read_strings(body, _T.size, 2)
+    return t_ns, name, data_json
+
+
+def unpack_counts(body: bytes) -> tuple[list[int], int]:
+    *dropped, encode_errors = _COUNTS_BODY.unpack(body)
+    return dropped, encode_errors

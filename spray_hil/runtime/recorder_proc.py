@@ -1,0 +1,381 @@
+"""The recorder process: reads the loop's struct records from a pipe, writes the MCAP file.
+
+Started by :class:`spray_hil.runtime.recorder.FlightRecorder` as
+``python -m spray_hil.runtime.recorder_proc RECORDS_FD FILE_FD STATUS_FD PARENT_PID``
+(the same :func:`serve` runs in a thread when the target is a file object).
+All JSON encoding and MCAP framing happen here, off the control loop's process
+and its GIL. The file layout is in :mod:`spray_hil.runtime.recorder`; the
+clocks are in docs/records.md.
+
+It ends when the record pipe reports EOF (the loop closed it, or the loop's
+process died: the kernel closes its end) or when its parent is gone, and then
+finishes the file (summary, indexes): a SIGKILLed controller leaves a complete
+file. SIGINT and SIGTERM are ignored: a Ctrl-C reaches the whole process group,
+and the loop must be the one to decide when recording ends. A status line (JSON)
+goes to STATUS_FD after every flush and at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import sys
+import time
+from collections.abc import Callable
+from typing import IO, Any, Final
+
+from mcap.writer import CompressionType, Writer
+
+from spray_hil import __version__
+from spray_hil.frames import CanFrame
+from spray_hil.runtime import record_wire as wire
+from spray_hil.schemas import generate_schemas, record_only_schemas
+from spray_hil.state import dumps_compact, fault_to_json_dict, to_json_bytes
+
+COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                      "none": CompressionType.NONE}
+ODOM_FRAME: Final = "odom"
+BASE_FRAME: Final = "base_link"
+TOPICS: Final = {
+    "/can/frames": "spray_hil.CanFrame", "/state": "spray_hil.LoopState",
+    "/pose": "foxglove.PoseInFrame", "/reference_pose": "foxglove.PoseInFrame",
+    "/tf": "foxglove.FrameTransform", "/faults": "spray_hil.FaultEvent",
+    "/events": "spray_hil.Event", "/recorder/stats": "spray_hil.RecorderStats",
+}
+TIME_BASES: Final = {
+    "realtime": "unix_ns: every log_time and publish_time is wall-clock Unix time (ns) when the "
+                "record was logged",
+    "lockstep": "lockstep_unix_ns: every log_time and publish_time is start_unix_ns plus the loop "
+                "time (simulated, ns) of the cycle the record belongs to",
+}
+
+
+# ------------------------------------------------------------------ schemas
+
+def _time(description: str) -> dict[str, Any]:
+    return {"type": "object", "title": "time", "description": description, "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}}
+
+
+def _numbers(title: str, description: str, names: str) -> dict[str, Any]:
+    return {"title": title, "description": description, "type": "object",
+            "properties": {n: {"type": "number"} for n in names}}
+
+
+def foxglove_schemas() -> dict[str, dict[str, Any]]:
+    """foxglove.PoseInFrame and foxglove.FrameTransform as Foxglove publishes them (JSON Schema)."""
+    position = _numbers("foxglove.Vector3", "Point denoting position in 3D space", "xyz")
+    orientation = _numbers("foxglove.Quaternion", "Quaternion denoting orientation in 3D space",
+                           "xyzw")
+    pose_in_frame = {
+        "title": "foxglove.PoseInFrame",
+        "description": "A timestamped pose for an object or reference frame in 3D space",
+        "type": "object",
+        "properties": {
+            "timestamp": _time("Timestamp of pose"),
+            "frame_id": {"type": "string",
+                         "description": "Frame of reference for pose position and orientation"},
+            "pose": {"title": "foxglove.Pose", "description": "Pose in 3D space", "type": "object",
+                     "properties": {"position": position, "orientation": orientation}},
+        },
+    }
+    frame_transform = {
+        "title": "foxglove.FrameTransform",
+        "description": "A transform between two reference frames in 3D space",
+        "type": "object",
+        "properties": {
+            "timestamp": _time("Timestamp of transform"),
+            "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+            "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+            "translation": {**position, "description": "Translation component of the transform"},
+            "rotation": {**orientation, "description": "Rotation component of the transform"},
+        },
+    }
+    return {"foxglove.PoseInFrame": pose_in_frame, "foxglove.FrameTransform": frame_transform}
+
+
+def recorder_schemas() -> dict[str, dict[str, Any]]:
+    """Every schema the recorder registers, by schema name: the shipped ones, byte for byte."""
+    schemas = {s["title"]: s for s in generate_schemas().values()}
+    schemas.update({s["title"]: s for s in record_only_schemas().values()})
+    schemas.update(foxglove_schemas())
+    return schemas
+
+
+# ----------------------------------------------------------------- encoders
+
+def can_frame_json(direction: str, t_ns: int, frame: CanFrame) -> bytes:
+    """The ``spray_hil.CanFrame`` JSON of one frame (hand-formatted: it is the hottest record)."""
+    return (
+        '{"schema":"spray_hil.CanFrame","schema_version":1,'
+        f'"t_ns":{t_ns},"direction":"{direction}","id":{frame.arbitration_id},'
+        f'"extended":{"true" if frame.is_extended_id else "false"},'
+        f'"rtr":{"true" if frame.is_remote_frame else "false"},'
+        f'"error":{"true" if frame.is_error_frame else "false"},'
+        f'"dlc":{len(frame.data)},"data":"{frame.data.hex()}"}}'
+    ).encode()
+
+
+def _stamp(t_ns: int) -> dict[str, int]:
+    sec, nsec = divmod(max(0, t_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _quaternion(yaw_rad: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
+
+
+def pose_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
+    """A foxglove.PoseInFrame in ``odom`` (planar: z = 0, rotation about z); ``t_ns`` Unix ns."""
+    return dumps_compact({"timestamp": _stamp(t_ns), "frame_id": ODOM_FRAME, "pose": {
+        "position": {"x": x_m, "y": y_m, "z": 0.0}, "orientation": _quaternion(yaw_rad)}})
+
+
+def transform_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
+    """A foxglove.FrameTransform ``odom`` -> ``base_link``; ``t_ns`` Unix ns."""
+    return dumps_compact({"timestamp": _stamp(t_ns), "parent_frame_id": ODOM_FRAME,
+                          "child_frame_id": BASE_FRAME,
+                          "translation": {"x": x_m, "y": y_m, "z": 0.0},
+                          "rotation": _quaternion(yaw_rad)})
+
+
+class McapRecordWriter:
+    """Turns struct records into MCAP messages on one time base; raises OSError on write errors."""
+
+    def __init__(self, stream: IO[bytes], settings: dict[str, Any]) -> None:
+        self._stream = stream
+        self._pose_every = int(settings["pose_every"])
+        self._lockstep = settings["time_mode"] == "lockstep"
+        self._start_unix_ns = int(settings["start_unix_ns"])
+        self._settings = settings
+        self._writer = Writer(stream, chunk_size=int(settings["chunk_size"]),
+                              compression=COMPRESSION[settings["compression"]])
+        self._channels: dict[str, int] = {}
+        self.written = [0, 0, 0, 0]
+        self.loop_dropped = [0, 0, 0, 0]
+        self.loop_encode_errors = 0
+        self.encode_errors = 0
+        self._states_seen = 0
+        self._last_t = self._start_unix_ns
+        # lockstep: records of the current cycle wait for its state, which carries the time
+        self._pending: list[tuple[int, bytes]] = []
+
+    def begin(self) -> None:
+        w, s = self._writer, self._settings
+        w.start(profile="", library=f"spray-hil {__version__}")
+        schema_ids = {
+            name: w.register_schema(name=name, encoding="jsonschema",
+                                    data=json.dumps(schema, separators=(",", ":")).encode())
+            for name, schema in recorder_schemas().items()
+        }
+        for topic, schema_name in TOPICS.items():
+            self._channels[topic] = w.register_channel(topic=topic, message_encoding="json",
+                                                       schema_id=schema_ids[schema_name])
+        now_unix = time.time_ns()
+        w.add_metadata("spray_hil.config", {"json": s["config_text"]})
+        w.add_metadata("spray_hil.recording", {
+            "writer": f"spray-hil {__version__}", "created_unix_ns": str(now_unix),
+            "pose_every": str(self._pose_every)})
+        w.add_metadata("spray_hil.time", {
+            "time_mode": s["time_mode"], "time_base": TIME_BASES[s["time_mode"]],
+            "start_unix_ns": str(self._start_unix_ns),
+            "payload_times": "LoopState.t_ns is loop time; FaultEvent.t_ns, Event.t_ns are "
+                             "CLOCK_MONOTONIC of the controller; CanFrame.t_ns is the bus "
+                             "driver's timestamp; see docs/records.md"})
+        w.add_attachment(create_time=now_unix, log_time=self._start_unix_ns, name="config.json",
+                         media_type="application/json", data=s["config_text"].encode())
+        if s.get("dbc_text") is not None:
+            w.add_attachment(create_time=now_unix, log_time=self._start_unix_ns, name="can.dbc",
+                             media_type="text/x-dbc", data=s["dbc_text"].encode())
+        self._stream.flush()
+
+    def _add(self, topic: str, t_ns: int, payload: bytes) -> None:
+        t = max(0, t_ns)
+        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
+                                 data=payload)
+
+    def record(self, kind: int, log_time_ns: int, body: bytes) -> None:
+        """One record from the loop; a record that does not decode is counted, not fatal."""
+        if kind == wire.COUNTS:
+            self.loop_dropped, self.loop_encode_errors = wire.unpack_counts(body)
+            return
+        if kind == wire.HELLO:
+            return
+        if kind == wire.STATE:
+            self._state(log_time_ns, body)
+        elif log_time_ns == wire.STAMP_BY_CYCLE:
+            self._pending.append((kind, body))
+        else:
+            self._other(kind, log_time_ns, body)
+
+    def _state(self, log_time_ns: int, body: bytes) -> None:
+        try:
+            state = wire.unpack_state(body)
+            t = self._start_unix_ns + state.t_ns if log_time_ns == wire.STAMP_BY_CYCLE else log_time_ns
+            payload = to_json_bytes(state)
+        except Exception:  # noqa: BLE001 - a bad record is skipped; nothing was written yet
+            self.encode_errors += 1
+            return
+        self._release_pending(t)
+        self._last_t = t
+        self._add("/state", t, payload)
+        self._states_seen += 1
+        if self._states_seen % self._pose_every == 1 or self._pose_every == 1:
+            self._add("/pose", t, pose_json(t, state.x_m, state.y_m, state.theta_rad))
+            self._add("/reference_pose", t,
+                      pose_json(t, state.ref_x_m, state.ref_y_m, state.ref_theta_rad))
+            self._add("/tf", t, transform_json(t, state.x_m, state.y_m, state.theta_rad))
+        self.written[wire.STATE] += 1
+
+    def _release_pending(self, t_ns: int) -> None:
+        pending, self._pending = self._pending, []
+        for kind, body in pending:
+            self._other(kind, t_ns, body)
+
+    def _other(self, kind: int, t_ns: int, body: bytes) -> None:
+        try:
+            if kind == wire.FRAME:
+                direction, frame = wire.unpack_frame(body)
+                topic, payload = "/can/frames", can_frame_json(direction, frame.timestamp_ns, frame)
+            elif kind == wire.FAULT:
+                topic, payload = "/faults", dumps_compact(fault_to_json_dict(wire.unpack_fault(body)))
+            elif kind == wire.EVENT:
+                ev_t, name, data_json = wire.unpack_event(body)
+                topic, payload = "/events", dumps_compact(
+                    {"t_ns": ev_t, "name": name, "data": json.loads(data_json)})
+            else:
+                raise ValueError(f"unknown record kind {kind}")
+        except Exception:  # noqa: BLE001 - a bad record is skipped; nothing was written yet
+            self.encode_errors += 1
+            return
+        self._last_t = max(self._last_t, t_ns)
+        self._add(topic, t_ns, payload)
+        self.written[kind] += 1
+
+    def _now(self) -> int:
+        # lockstep files hold no wall-clock time: the stats sit at the latest cycle's time
+        return self._last_t if self._lockstep else time.time_ns()
+
+    def stats_message(self, final: bool) -> None:
+        t = self._now()
+        self._add("/recorder/stats", t, dumps_compact({
+            "t_ns": t, "final": final,
+            "written": dict(zip(wire.KINDS, self.written)),
+            "dropped": dict(zip(wire.KINDS, self.loop_dropped)),
+            "encode_errors": self.encode_errors + self.loop_encode_errors}))
+
+    def flush(self) -> None:
+        self._writer.flush()
+        self._stream.flush()
+
+    def end(self) -> None:
+        self._release_pending(self._last_t)
+        self.stats_message(final=True)
+        self._writer.add_metadata("spray_hil.stats", {
+            **{f"written_{k}": str(v) for k, v in zip(wire.KINDS, self.written)},
+            **{f"dropped_{k}": str(v) for k, v in zip(wire.KINDS, self.loop_dropped)},
+            "encode_errors": str(self.encode_errors + self.loop_encode_errors)})
+        self._writer.finish()
+        self._stream.flush()
+
+    def status(self, final: bool, failed: str | None = None) -> dict[str, Any]:
+        return {"written": self.written, "encode_errors": self.encode_errors,
+                "bytes": self._stream.tell(), "failed": failed, "final": final}
+
+
+def serve(records_fd: int, stream: IO[bytes], report: Callable[[dict[str, Any]], None],
+          parent_pid: int | None = None, close_stream: bool = True) -> None:
+    """Read records from ``records_fd`` until EOF, write them to ``stream``; report status."""
+    buf = bytearray()
+    writer: McapRecordWriter | None = None
+    failed: str | None = None
+    try:
+        flush_s = stats_s = 1.0
+        next_flush = next_stats = 0.0
+        eof = False
+        while not eof:
+            ready, _, _ = select.select([records_fd], [], [], 0.05)
+            if ready:
+                chunk = os.read(records_fd, 1 << 20)
+                eof = not chunk
+                buf += chunk
+            elif parent_pid is not None and os.getppid() != parent_pid:
+                eof = True  # a child of the parent's (forked) may hold the pipe open; the parent is gone
+            offset = 0
+            while len(buf) - offset >= wire.HEADER.size:
+                kind, length, log_time = wire.HEADER.unpack_from(buf, offset)
+                end = offset + wire.HEADER.size + length
+                if end > len(buf):
+                    break
+                body = bytes(buf[offset + wire.HEADER.size:end])
+                offset = end
+                if writer is None:
+                    if kind != wire.HELLO:
+                        raise ValueError("record stream does not start with HELLO")
+                    settings = json.loads(body)
+                    writer = McapRecordWriter(stream, settings)
+                    writer.begin()
+                    flush_s, stats_s = settings["flush_interval_s"], settings["stats_interval_s"]
+                    next_flush = time.monotonic() + flush_s
+                    next_stats = time.monotonic() + stats_s
+                else:
+                    writer.record(kind, log_time, body)
+            del buf[:offset]
+            if writer is not None:
+                now = time.monotonic()
+                if now >= next_stats:
+                    writer.stats_message(final=False)
+                    next_stats = now + stats_s
+                if now >= next_flush:
+                    writer.flush()
+                    next_flush = now + flush_s
+                    report(writer.status(final=False))
+        if writer is not None:
+            writer.end()
+    except OSError as exc:
+        failed = f"write error: {exc}"
+    except Exception as exc:  # noqa: BLE001 - the loop must keep controlling; say why
+        failed = f"recorder internal error: {type(exc).__name__}: {exc}"
+    finally:
+        status = {"written": writer.written if writer else [0, 0, 0, 0],
+                  "encode_errors": writer.encode_errors if writer else 0,
+                  "bytes": 0, "failed": failed, "final": True}
+        try:
+            status["bytes"] = stream.tell()
+        except (OSError, ValueError):
+            pass  # a failed stream may not know its position; the count is informative only
+        if close_stream:
+            try:
+                stream.close()
+            except OSError:
+                pass  # the buffered tail cannot be written either; the reason is reported
+        else:
+            try:
+                stream.flush()
+            except OSError:
+                pass
+        report(status)
+
+
+def main(argv: list[str]) -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    records_fd, file_fd, status_fd, parent_pid = (int(a) for a in argv)
+    stream = open(file_fd, "wb", buffering=1 << 20)  # noqa: SIM115 - closed by serve
+
+    def report(status: dict[str, Any]) -> None:
+        try:
+            os.write(status_fd, (json.dumps(status) + "\n").encode())
+        except OSError:
+            pass  # the parent is gone: nobody to tell
+
+    serve(records_fd, stream, report, parent_pid)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
