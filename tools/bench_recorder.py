@@ -60,8 +60,9 @@ def main() -> int:
                 a = time.perf_counter_ns()
                 rec.log_frame("tx" if i < 3 else "rx", f)
                 frame_ns.append(time.perf_counter_ns() - a)
+            state = example_state(cycle=k, t_ns=k * period_ns)
             a = time.perf_counter_ns()
-            rec.log_state(example_state(cycle=k, t_ns=k * period_ns))
+            rec.log_state(state)
             state_ns.append(time.perf_counter_ns() - a)
             left = t0 + (k + 1) * period_ns - time.monotonic_ns()
             if left > 0:
