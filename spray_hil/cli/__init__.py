@@ -30,6 +30,7 @@ _MODULES = (
     "spray_hil.cli.hil",
     "spray_hil.cli.telemetry",
     "spray_hil.cli.replay",
+    "spray_hil.cli.recover",
     "spray_hil.cli.bench",
 )
 

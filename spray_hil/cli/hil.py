@@ -185,7 +185,8 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             from spray_hil.resources import dbc_text
 
             dbc = dbc_text()
-            recorder = FlightRecorder(log_path, config_json=_config_json(cfg, hil, scenario), dbc_text=dbc, queue_size=hil.recorder.queue_size)
+            recorder = FlightRecorder(log_path, config_json=_config_json(cfg, hil, scenario), dbc_text=dbc,
+                                      queue_size=hil.recorder.queue_size, time_mode=hil.loop.time_mode)
         if hil.telemetry.enabled:
             from spray_hil.runtime.telemetry import TelemetryPublisher
 

@@ -94,7 +94,8 @@ def write_sim_log(path: Path, res: Any, cfg: Config) -> None:
 
     dbc = dbc_text()
     # the whole run is logged at once: wait for the writer rather than drop
-    with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc, on_full="wait") as rec:
+    with FlightRecorder(path, config_json={"scenario": res.scenario, "config": cfg.model_dump(mode="json")}, dbc_text=dbc, on_full="wait",
+                        time_mode="lockstep") as rec:
         for k in range(tr.t_s.size):
             wheels = [
                 WheelState(

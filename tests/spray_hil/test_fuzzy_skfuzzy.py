@@ -23,6 +23,10 @@ import pytest
 
 from spray_hil.fuzzy import CENTRES, GRID_POINTS, LABELS, infer, lookup, rule_output, surface
 
+# scikit-fuzzy 0.5 calls np.maximum with a positional out argument (deprecated in numpy 2),
+# thousands of times per grid: its warning is theirs, not ours
+pytestmark = pytest.mark.filterwarnings("ignore:Passing more than 2 positional arguments:DeprecationWarning")
+
 skfuzzy = pytest.importorskip("skfuzzy")
 control = pytest.importorskip("skfuzzy.control")
 
