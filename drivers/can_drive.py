@@ -1,4 +1,14 @@
-"""The drive pair over any python-can bus (SocketCAN, socketcand, virtual)."""
+"""The drive pair over any python-can bus (SocketCAN, socketcand, virtual).
+
+Sessions (docs/protocol.md, "Freshness"): every command and addressed NMT
+frame carries the target drive's current session, which the driver learns
+from the drive's heartbeats. An accepted NMT frame makes the drive open the
+next session and announce it at once in a heartbeat, which is also this
+driver's acknowledgement: ``enable()``/``disable()``/``clear_fault()`` return
+when both drives have announced a new session, resend once the drive's own
+heartbeats show the frame was lost, and raise ``TimeoutError_`` for a drive
+that stays silent. E-stop needs no session and never waits.
+"""
 
 from __future__ import annotations
 
@@ -24,8 +34,10 @@ from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
     ALIVE_MODULUS,
+    HEARTBEAT_COUNTER_MODULUS,
     SYNC_MODULUS,
     BROADCAST_NODE,
+    DriveState,
     Feedback,
     FrameRejected,
     Heartbeat,
@@ -53,6 +65,8 @@ _NMT_FOR_ACTION = {
 
 
 _LATE_READS = 32  # frames read after the deadline before a feedback counts as missing
+_NMT_ATTEMPTS = 3  # sends of one NMT frame before a drive that keeps its session counts as not answering
+_HB_REORDER_WINDOW = 3  # a heartbeat this many counts behind the newest is an old one delivered late
 
 
 class CanDrivePair(DrivePair):
@@ -61,6 +75,11 @@ class CanDrivePair(DrivePair):
     ``bus`` is any python-can bus; with ``owns_bus`` (default) :meth:`close`
     shuts it down. ``clock_ns`` stamps frames and measures timeouts.
     ``on_frame`` sees every frame sent ("tx") and received ("rx").
+
+    ``heartbeat_period_ns`` is the drives' configured heartbeat period
+    (``hil.drive_logic.heartbeat_period_ns``); a drive counts as silent, and an
+    NMT frame as unanswered, after ``heartbeat_timeout_ns``, by default 1.5
+    periods, so this driver alone notices a silent drive within that bound.
 
     ``poll_slice_ns`` bounds each blocking receive: python-can's ``BusABC.recv``
     re-polls internally until its timeout, and the socketcand client's poll
@@ -76,13 +95,18 @@ class CanDrivePair(DrivePair):
         *,
         on_frame: FrameTap | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
-        heartbeat_timeout_ns: int = 500_000_000,
+        heartbeat_period_ns: int = 100_000_000,
+        heartbeat_timeout_ns: int | None = None,
         owns_bus: bool = True,
         poll_slice_ns: int = 20_000_000,
     ) -> None:
         super().__init__(protocol.counts_width_bits)
-        if heartbeat_timeout_ns <= 0 or poll_slice_ns <= 0:
-            raise ValueError(f"heartbeat_timeout_ns ({heartbeat_timeout_ns}) and poll_slice_ns ({poll_slice_ns}) must be > 0")
+        if heartbeat_timeout_ns is None:
+            heartbeat_timeout_ns = int(1.5 * heartbeat_period_ns)
+        for name, value in (("heartbeat_period_ns", heartbeat_period_ns), ("heartbeat_timeout_ns", heartbeat_timeout_ns),
+                            ("poll_slice_ns", poll_slice_ns)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"CanDrivePair: {name} must be a positive int of nanoseconds, got {value!r}")
         self._bus = bus
         self._protocol = protocol
         self._tap = on_frame
@@ -114,24 +138,91 @@ class CanDrivePair(DrivePair):
     def protocol(self) -> ProtocolConfig:
         return self._protocol
 
+    @property
+    def heartbeat_timeout_ns(self) -> int:
+        return self._hb_timeout_ns
+
+    def session(self, node_id: int) -> int | None:
+        """The session ``node_id`` announced last (None before its first heartbeat)."""
+        with self._lock:
+            hb = self._heartbeats.get(node_id)
+        return None if hb is None else hb[0].session
+
     # ----------------------------------------------------------- backend
     def _control(self, action: DriveAction) -> None:
         code = _NMT_FOR_ACTION[action]
-        # e-stop is one broadcast frame (fastest, reaches every node); the rest address our two nodes only
-        targets = (BROADCAST_NODE,) if action is DriveAction.ESTOP else self._nodes
-        for node in targets:
-            self._send(encode_nmt(NmtCommand(code, node), self._protocol, self._clock()))
+        if action is DriveAction.ESTOP:
+            # one broadcast frame (fastest, reaches every node) that needs no session: it must always work
+            self._send(encode_nmt(NmtCommand(code, BROADCAST_NODE), self._protocol, self._clock()))
+            return
+        self._raise_if_link_down()
+        self._await_sessions(self._nodes, self._clock() + self._hb_timeout_ns, f"{code.name} not sent")
+        pending: tuple[int, ...] = self._nodes
+        for attempt in range(1, _NMT_ATTEMPTS + 1):
+            sent = {node: self.session(node) for node in pending}
+            for node, session in sent.items():
+                assert session is not None
+                self._send(encode_nmt(NmtCommand(code, node, session), self._protocol, self._clock()))
+            pending = tuple(self._await_acks(sent, self._clock() + self._hb_timeout_ns))
+            pending = self._await_acks(pending, self._clock() + self._hb_timeout_ns)
+            if not pending:
+                return
+            if attempt == _NMT_ATTEMPTS:
+                raise TimeoutError_(
+                    f"{self._names(pending)} did not acknowledge {code.name} after {_NMT_ATTEMPTS} attempts "
+                    f"(no new session announced within {self._hb_timeout_ns / 1e6:.0f} ms each)"
+                )
+
+    def _await_acks(self, sent: dict[int, int | None], deadline_ns: int) -> dict[int, int | None]:
+        """Read until each node announces a session other than the one its NMT frame carried.
+
+        Returns the nodes still unanswered (to resend to). A heartbeat that still shows the old session after the
+        frame went out does not end the wait: it may have been sent just before
+        the frame arrived; the drive's acknowledgement follows it.
+        """
+        waiting = dict(sent)
+        while waiting and self._clock() < deadline_ns:
+            frame = self._recv(deadline_ns - self._clock())
+            if frame is not None:
+                self._absorb(frame, -1, {})
+            for node in list(waiting):
+                now = self.session(node)
+                if now is not None and now != sent[node]:
+                    del waiting[node]
+        return waiting
+
+    def _await_sessions(self, nodes: tuple[int, ...], deadline_ns: int, what: str) -> None:
+        """Block until every node in ``nodes`` has announced a session (one heartbeat)."""
+        while True:
+            unknown = tuple(node for node in nodes if self.session(node) is None)
+            if not unknown:
+                return
+            remaining = deadline_ns - self._clock()
+            if remaining <= 0:
+                raise TimeoutError_(
+                    f"no heartbeat from {self._names(unknown)} within {self._hb_timeout_ns / 1e6:.0f} ms: "
+                    f"its session is unknown, {what}"
+                )
+            frame = self._recv(remaining)
+            if frame is not None:
+                self._absorb(frame, -1, {})
+
+    def _names(self, nodes: Any) -> str:
+        return ", ".join(f"{side} drive (node {n})" for side, n in zip(("left", "right"), self._nodes) if n in nodes)
 
     def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
         start_ns = self._clock()
         deadline_ns = start_ns + timeout_ns
         self._raise_if_link_down()
         if command is not None:
+            self._await_sessions(self._nodes, deadline_ns, f"cycle {cycle_index}: no command sent")
             frames = []
             alive = dict(self._alive)
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
                 alive[node] = (alive[node] + 1) % ALIVE_MODULUS
-                msg = VoltageCommand(node, volts, command.enable, alive[node])
+                session = self.session(node)
+                assert session is not None
+                msg = VoltageCommand(node, volts, command.enable, alive[node], session)
                 frames.append(encode_command(msg, self._protocol, self._clock()))
             self._alive = alive  # only after both encoded: a rejected voltage sends nothing
             for frame in frames:
@@ -157,6 +248,15 @@ class CanDrivePair(DrivePair):
                 frame = self._recv(remaining_ns)
             if frame is not None and self._absorb(frame, echo, got):
                 received_ns = frame.timestamp_ns
+        # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
+        # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
+        # reported with the FAULT say why
+        while self._clock() < deadline_ns and any(
+            fb.state is DriveState.FAULT and not self._fault_announced(node) for node, fb in got.items()
+        ):
+            frame = self._recv(deadline_ns - self._clock())
+            if frame is not None:
+                self._absorb(frame, echo, got)
 
         missing = [node for node in self._nodes if node not in got]
         if missing:
@@ -217,6 +317,11 @@ class CanDrivePair(DrivePair):
             raise BusError(f"shutting down {self._bus.channel_info}: {exc}") from exc
 
     # ----------------------------------------------------------- helpers
+    def _fault_announced(self, node: int) -> bool:
+        with self._lock:
+            hb = self._heartbeats.get(node)
+        return hb is not None and hb[0].state is DriveState.FAULT and bool(hb[0].faults)
+
     def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback]) -> bool:
         """Book one received frame; True if it is a new feedback for this cycle."""
         try:
@@ -227,7 +332,15 @@ class CanDrivePair(DrivePair):
             return False
         if isinstance(msg, Heartbeat):
             with self._lock:
-                self._heartbeats[msg.node_id] = (msg, frame.timestamp_ns)
+                last = self._heartbeats.get(msg.node_id)
+                step = None if last is None else (msg.counter - last[0].counter) % HEARTBEAT_COUNTER_MODULUS
+                if step == 0:
+                    self._rejected["duplicate_heartbeat"] += 1
+                elif step is not None and step >= HEARTBEAT_COUNTER_MODULUS - _HB_REORDER_WINDOW:
+                    # an older heartbeat overtaken on the bus: its session may already be spent
+                    self._rejected["stale_heartbeat"] += 1
+                else:
+                    self._heartbeats[msg.node_id] = (msg, frame.timestamp_ns)
         elif isinstance(msg, Feedback):
             if msg.cycle_echo != echo:
                 reason = "stale_feedback"

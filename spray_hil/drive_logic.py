@@ -21,7 +21,18 @@ Safety rules implemented here:
   *bad command frame*; ``bad_frame_trip_count`` of them in a row latch
   ``BAD_FRAMES``; every rejection is counted by reason;
 * the first command after ENABLE sets the alive-counter reference, each later
-  one must step it forward by 1..``alive_window`` (mod 16).
+  one must step it forward by 1..``alive_window`` (mod 4096);
+* freshness across sessions (docs/protocol.md, "Freshness"): the node holds a
+  16-bit session, chosen by the caller at power-up (random on a real drive) and
+  advanced by one with every addressed NMT frame it accepts. Commands and
+  ENABLE/DISABLE/CLEAR_FAULT must carry the current session, anything else is
+  rejected as ``STALE_SESSION`` and has no effect; ESTOP is accepted with any
+  session. A stale-session frame is intact, so it does not count towards the
+  bad-frame trip (a replay must not be able to fault a drive; a sender stuck on
+  an old session is caught by the watchdog);
+* a heartbeat is due at once whenever state, fault flags or session change, so
+  the controller learns a new session (and why a drive faulted) before the
+  drive's next feedback.
 """
 
 from __future__ import annotations
@@ -35,6 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
     CURRENT_SCALE_A,
+    SESSION_MODULUS,
     SYNC_MODULUS,
     DriveState,
     FaultFlags,
@@ -52,6 +64,7 @@ from spray_hil.protocol import (
     classify,
     current_to_raw,
     decode,
+    next_session,
 )
 
 
@@ -75,9 +88,14 @@ def _check_ns(now_ns: int) -> int:
 class DriveNode:
     """State of one drive's firmware; every method takes the current time in ns."""
 
-    def __init__(self, node_id: int, protocol: ProtocolConfig, config: DriveLogicConfig | None = None) -> None:
+    def __init__(
+        self, node_id: int, protocol: ProtocolConfig, config: DriveLogicConfig | None = None, *, boot_session: int = 0,
+    ) -> None:
         if node_id not in protocol.node_ids:
             raise ValueError(f"node id {node_id} is not one of the protocol's nodes {protocol.node_ids}")
+        if isinstance(boot_session, bool) or not isinstance(boot_session, int) or not 0 <= boot_session < SESSION_MODULUS:
+            raise ValueError(f"boot_session must be an int in 0..{SESSION_MODULUS - 1}, got {boot_session!r}")
+        self._session = boot_session
         self._node_id = node_id
         self._protocol = protocol
         self._config = config or DriveLogicConfig()
@@ -96,6 +114,7 @@ class DriveNode:
         self._ignored = 0
         self._hb_counter = 0
         self._last_hb_ns: int | None = None
+        self._announced: tuple[DriveState, FaultFlags, int] | None = None  # what the last heartbeat said
         # frames on these id numbers (whatever their flags) count as aimed at this node's control path
         self._control_ids = {protocol.command_id(node_id), protocol.nmt_id}
 
@@ -111,6 +130,11 @@ class DriveNode:
     @property
     def faults(self) -> FaultFlags:
         return self._faults
+
+    @property
+    def session(self) -> int:
+        """The session commands and addressed NMT frames must carry now."""
+        return self._session
 
     @property
     def output_voltage_v(self) -> float:
@@ -154,8 +178,7 @@ class DriveNode:
         if isinstance(msg, VoltageCommand) and msg.node_id == self._node_id:
             return msg if self._on_command(msg, now_ns) else None
         if isinstance(msg, NmtCommand) and msg.targets(self._node_id):
-            self._on_nmt(msg, now_ns)
-            return msg
+            return msg if self._on_nmt(msg, now_ns) else None
         if isinstance(msg, Sync):
             return msg
         return None
@@ -213,14 +236,21 @@ class DriveNode:
             rejected_total=min(self.rejected_total, 0xFFFF),
             last_reject=self._last_reject,
             counter=self._hb_counter,
+            session=self._session,
         )
         self._hb_counter = (self._hb_counter + 1) % 256
         self._last_hb_ns = now_ns
+        self._announced = (self._state, self._faults, self._session)
         return hb
 
     def heartbeat_due(self, now_ns: int) -> bool:
+        """Periodic, or at once after a change of state, fault flags or session."""
         _check_ns(now_ns)
-        return self._last_hb_ns is None or now_ns - self._last_hb_ns >= self._config.heartbeat_period_ns
+        return (
+            self._last_hb_ns is None
+            or now_ns - self._last_hb_ns >= self._config.heartbeat_period_ns
+            or self._announced != (self._state, self._faults, self._session)
+        )
 
     # ------------------------------------------------------------ internals
     def _reject(self, reason: RejectReason, *, aimed_at_control: bool) -> None:
@@ -233,6 +263,9 @@ class DriveNode:
             self._fault(FaultFlags.BAD_FRAMES)
 
     def _on_command(self, cmd: VoltageCommand, now_ns: int) -> bool:
+        if cmd.session != self._session:
+            self._reject(RejectReason.STALE_SESSION, aimed_at_control=False)
+            return False
         if self._state is DriveState.FAULT:
             self._ignored += 1
             return False
@@ -249,11 +282,19 @@ class DriveNode:
             self._watchdog_ref_ns = now_ns
         return True
 
-    def _on_nmt(self, msg: NmtCommand, now_ns: int) -> None:
+    def _on_nmt(self, msg: NmtCommand, now_ns: int) -> bool:
+        """Act on an NMT frame for this node; False if it was refused (stale session)."""
         code = msg.command
         if code is NmtCommandCode.ESTOP:
+            # any session: stopping must work for a controller that knows none
             self._fault(FaultFlags.ESTOP)
-        elif code is NmtCommandCode.CLEAR_FAULT:
+            return True
+        if msg.session != self._session:
+            self._reject(RejectReason.STALE_SESSION, aimed_at_control=False)
+            return False
+        # every accepted frame spends its session, so a copy of it (or of anything before it) is refused
+        self._session = next_session(self._session)
+        if code is NmtCommandCode.CLEAR_FAULT:
             if self._state is DriveState.FAULT:
                 self._state = DriveState.DISABLED
                 self._faults = FaultFlags.NONE
@@ -270,6 +311,7 @@ class DriveNode:
                 self._state = DriveState.ENABLED
                 self._forget_commands()
                 self._watchdog_ref_ns = now_ns
+        return True
 
     def _forget_commands(self) -> None:
         # fresh commands (and a fresh alive reference) are required after every transition
@@ -280,6 +322,8 @@ class DriveNode:
         self._active_v = 0.0
 
     def _fault(self, flags: FaultFlags) -> None:
+        if not flags:
+            raise ValueError("a fault latches with at least one flag (it says why)")
         self._state = DriveState.FAULT
         self._faults |= flags
         self._forget_commands()

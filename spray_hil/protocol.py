@@ -7,8 +7,10 @@ Default ids for node n: NMT 0x000, SYNC 0x080, Feedback 0x180+n, Command
 0x200+n, Heartbeat 0x700+n; 11-bit ids, little-endian, every frame ending in a
 CRC-8/AUTOSAR byte over ``[id & 0xFF, id >> 8] + payload[:-1]`` (the id is
 folded in so a frame replayed under another node's id fails the check).
-Stateful checks (alive-counter window, watchdog) live in
-:mod:`spray_hil.drive_logic`.
+Commands and addressed NMT frames also carry the target drive's *session*
+(announced in its heartbeat), so a frame recorded in one session is refused in
+any later one (docs/protocol.md, "Freshness"). Stateful checks (session,
+alive-counter window, watchdog) live in :mod:`spray_hil.drive_logic`.
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ VOLTAGE_SCALE_V = 0.001  # one raw unit of CmdVoltage
 CURRENT_SCALE_A = 0.01  # one raw unit of FbCurrent
 CURRENT_RAW_MIN, CURRENT_RAW_MAX = -2048, 2047  # signed 12-bit
 CURRENT_MIN_A, CURRENT_MAX_A = CURRENT_RAW_MIN * CURRENT_SCALE_A, CURRENT_RAW_MAX * CURRENT_SCALE_A
-ALIVE_MODULUS = 16
+ALIVE_MODULUS = 4096  # 12-bit command alive counter
 SYNC_MODULUS = 256
+SESSION_MODULUS = 1 << 16
+HEARTBEAT_COUNTER_MODULUS = 256
 
-DLC_NMT, DLC_SYNC, DLC_FEEDBACK, DLC_COMMAND, DLC_HEARTBEAT = 3, 2, 8, 4, 7
+DLC_NMT, DLC_SYNC, DLC_FEEDBACK, DLC_COMMAND, DLC_HEARTBEAT = 5, 2, 8, 7, 8
 
 
 class RejectReason(IntEnum):
@@ -49,6 +53,7 @@ class RejectReason(IntEnum):
     REPEATED_COUNTER = 10  # alive counter equal to the last accepted one
     STALE_COUNTER = 11  # alive counter outside the forward window (replay / stale)
     INVALID_FRAME = 12  # not even a classical CAN frame (FD, > 8 bytes)
+    STALE_SESSION = 13  # intact, but carries another session than the drive's current one (replay, or a stale sender)
 
     def __str__(self) -> str:
         return self.name.lower()
@@ -82,6 +87,15 @@ class FaultFlags(IntFlag):
     OVERTEMP = 0x20
     ENCODER = 0x40
     INTERNAL = 0x80
+
+
+def describe_faults(flags: int) -> str:
+    """Fault flags by name for messages, e.g. ``"WATCHDOG, BAD_FRAMES (flags 0x05)"``."""
+    value = int(flags)
+    names = [f.name for f in FaultFlags if f and value & f and f.name]
+    if not names:
+        return f"no fault flag reported (flags 0x{value:02X})"
+    return f"{', '.join(names)} (flags 0x{value:02X})"
 
 
 class NmtCommandCode(IntEnum):
@@ -147,7 +161,8 @@ class VoltageCommand:
     node_id: int
     voltage_v: float
     enable: bool
-    alive: int  # 0..15
+    alive: int  # 0..4095
+    session: int = 0  # the target drive's current session, 0..65535
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,12 +184,14 @@ class Heartbeat:
     rejected_total: int = 0  # saturates at 65535
     last_reject: RejectReason | None = None
     counter: int = 0  # 0..255
+    session: int = 0  # the session commands and NMT frames must now carry, 0..65535
 
 
 @dataclass(frozen=True, slots=True)
 class NmtCommand:
     command: NmtCommandCode
     node_id: int = BROADCAST_NODE  # 0 = every node
+    session: int = 0  # the target's current session; ignored for ESTOP, which must always work
 
     def targets(self, node_id: int) -> bool:
         return self.node_id in (BROADCAST_NODE, node_id)
@@ -224,6 +241,10 @@ def _seal(arbitration_id: int, body: bytes, timestamp_ns: int) -> CanFrame:
 
 
 # ------------------------------------------------------------------ encode
+_CMD_ENABLE = 0x1000  # bit 12 of command bytes 2-3, above the 12-bit alive counter
+_CMD_RESERVED = 0xE000
+
+
 def _check_node(node_id: int, cfg: ProtocolConfig, *, allow_broadcast: bool = False) -> None:
     allowed = cfg.node_ids + ((BROADCAST_NODE,) if allow_broadcast else ())
     if node_id not in allowed:
@@ -245,11 +266,13 @@ def _finite(name: str, value: float) -> float:
 def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
     _check_node(msg.node_id, cfg)
     _check_uint("alive", msg.alive, ALIVE_MODULUS)
+    _check_uint("session", msg.session, SESSION_MODULUS)
     volts = _finite("voltage_v", msg.voltage_v)
     raw = round(volts / VOLTAGE_SCALE_V)
     if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
-    body = raw.to_bytes(2, "little", signed=True) + bytes((msg.alive | (0x10 if msg.enable else 0),))
+    word = msg.alive | (_CMD_ENABLE if msg.enable else 0)
+    body = raw.to_bytes(2, "little", signed=True) + word.to_bytes(2, "little") + msg.session.to_bytes(2, "little")
     return _seal(cfg.command_id(msg.node_id), body, timestamp_ns)
 
 
@@ -278,21 +301,25 @@ def encode_feedback(msg: Feedback, cfg: ProtocolConfig, timestamp_ns: int = 0) -
 
 def encode_heartbeat(msg: Heartbeat, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
     _check_node(msg.node_id, cfg)
-    _check_uint("counter", msg.counter, 256)
+    _check_uint("counter", msg.counter, HEARTBEAT_COUNTER_MODULUS)
     _check_uint("faults", int(msg.faults), 256)
+    _check_uint("session", msg.session, SESSION_MODULUS)
     rejected = min(max(int(msg.rejected_total), 0), 0xFFFF)
     last = 0 if msg.last_reject is None else int(RejectReason(msg.last_reject))
     body = (
-        bytes((int(DriveState(msg.state)), int(msg.faults)))
+        bytes((int(DriveState(msg.state)) | last << 2, int(msg.faults)))
         + rejected.to_bytes(2, "little")
-        + bytes((last, msg.counter))
+        + bytes((msg.counter,))
+        + msg.session.to_bytes(2, "little")
     )
     return _seal(cfg.heartbeat_id(msg.node_id), body, timestamp_ns)
 
 
 def encode_nmt(msg: NmtCommand, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
     _check_node(msg.node_id, cfg, allow_broadcast=True)
-    return _seal(cfg.nmt_id, bytes((int(NmtCommandCode(msg.command)), msg.node_id)), timestamp_ns)
+    _check_uint("session", msg.session, SESSION_MODULUS)
+    body = bytes((int(NmtCommandCode(msg.command)), msg.node_id)) + msg.session.to_bytes(2, "little")
+    return _seal(cfg.nmt_id, body, timestamp_ns)
 
 
 def encode_sync(msg: Sync, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
@@ -363,14 +390,16 @@ def decode(frame: CanFrame, cfg: ProtocolConfig) -> Message:
 
 def _decode_command(frame: CanFrame, node: int, cfg: ProtocolConfig) -> VoltageCommand:
     data = frame.data
-    if data[2] & 0xE0:
-        raise FrameRejected(RejectReason.RESERVED_BITS, f"byte 2 = 0x{data[2]:02X} has reserved bits 5..7 set", frame)
+    word = int.from_bytes(data[2:4], "little")
+    if word & _CMD_RESERVED:
+        raise FrameRejected(RejectReason.RESERVED_BITS, f"bytes 2-3 = 0x{word:04X} have reserved bits 13..15 set", frame)
     raw = int.from_bytes(data[0:2], "little", signed=True)
     if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
         raise FrameRejected(
             RejectReason.OUT_OF_RANGE, f"voltage {raw * VOLTAGE_SCALE_V:.3f} V beyond ±{cfg.voltage_limit_v} V", frame
         )
-    return VoltageCommand(node, raw * VOLTAGE_SCALE_V, bool(data[2] & 0x10), data[2] & 0x0F)
+    session = int.from_bytes(data[4:6], "little")
+    return VoltageCommand(node, raw * VOLTAGE_SCALE_V, bool(word & _CMD_ENABLE), word & (ALIVE_MODULUS - 1), session)
 
 
 def _decode_feedback(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Feedback:
@@ -393,16 +422,18 @@ def _decode_feedback(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Feedbac
 
 def _decode_heartbeat(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Heartbeat:
     data = frame.data
-    if data[0] > DriveState.FAULT:
-        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"drive state code {data[0]}", frame)
+    state, code = data[0] & 0x3, data[0] >> 2
+    if state > DriveState.FAULT:
+        raise FrameRejected(RejectReason.OUT_OF_RANGE, f"drive state code {state}", frame)
     last: RejectReason | None = None
-    if data[4]:
+    if code:
         try:
-            last = RejectReason(data[4])
+            last = RejectReason(code)
         except ValueError:
-            raise FrameRejected(RejectReason.OUT_OF_RANGE, f"reject reason code {data[4]}", frame) from None
+            raise FrameRejected(RejectReason.OUT_OF_RANGE, f"reject reason code {code}", frame) from None
     return Heartbeat(
-        node, DriveState(data[0]), FaultFlags(data[1]), int.from_bytes(data[2:4], "little"), last, data[5]
+        node, DriveState(state), FaultFlags(data[1]), int.from_bytes(data[2:4], "little"), last, data[4],
+        int.from_bytes(data[5:7], "little"),
     )
 
 
@@ -412,7 +443,7 @@ def _decode_nmt(frame: CanFrame, node: int, cfg: ProtocolConfig) -> NmtCommand:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"NMT command code {code}", frame)
     if target > 127:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"NMT node id {target} > 127", frame)
-    return NmtCommand(NmtCommandCode(code), target)
+    return NmtCommand(NmtCommandCode(code), target, int.from_bytes(frame.data[2:4], "little"))
 
 
 def _decode_sync(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Sync:
@@ -438,7 +469,7 @@ def _frame_text(frame: CanFrame) -> str:
 def alive_step(last: int | None, new: int, window: int) -> RejectReason | None:
     """Judge an alive counter against the last accepted one (None = no reference yet).
 
-    Accepted iff ``(new - last) mod 16`` is in ``1..window``: 0 is a repeat,
+    Accepted iff ``(new - last) mod 4096`` is in ``1..window``: 0 is a repeat,
     anything larger a stale or replayed frame (a backwards step shows up as a
     large forward one). Returns None when acceptable, else the reason.
     """
@@ -504,6 +535,15 @@ def cycle_bits(n_drives: int = 2) -> int:
     return n_drives * (frame_bits_worst_case(DLC_COMMAND) + frame_bits_worst_case(DLC_FEEDBACK)) + (
         frame_bits_worst_case(DLC_SYNC)
     )
+
+
+def next_session(session: int) -> int:
+    """The session a drive opens after accepting an addressed NMT frame in ``session``.
+
+    A step of one: no session value recurs until 65 536 NMT frames later, so a
+    recording can never match a later session of the same power-up.
+    """
+    return (session + 1) % SESSION_MODULUS
 
 
 def heartbeat_bits_per_s(n_drives: int = 2, heartbeat_period_ns: int = 100_000_000) -> float:

@@ -37,6 +37,7 @@ the watchdog trips, the plant coasts) and re-attaches when it comes back.
 from __future__ import annotations
 
 import copy
+import secrets
 import threading
 import time
 from collections import deque
@@ -113,7 +114,11 @@ class VirtualDrives:
         self.plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, self.period_ns * 1e-9)
         # the plant's first step may JIT-compile (hundreds of ms): a drive is ready before it talks
         copy.deepcopy(self.plant).step(0.0, 0.0)
-        self.nodes = (DriveNode(protocol.left_node_id, protocol, logic), DriveNode(protocol.right_node_id, protocol, logic))
+        # a fresh random session at every power-up (docs/protocol.md, "Freshness"): nothing recorded
+        # before this start matches, except by a 1-in-65536 chance
+        self.nodes = tuple(
+            DriveNode(node, protocol, logic, boot_session=secrets.randbits(16)) for node in protocol.node_ids
+        )
         self.stats = DriveSimStats()
         self._first_sync = True
         self._t0_ns: int | None = None  # realtime: when the last SYNC came
@@ -210,6 +215,7 @@ class VirtualDrives:
             node.on_sync(msg.counter, now_ns)
             if self._silent(i, now_ns):
                 continue
+            self._heartbeat_if_due(i, now_ns)  # a change is announced before the feedback that shows it
             fb = node.feedback(msg.counter, counts[i] + self._glitch_offset[i], currents[i])
             self._send(encode_feedback(fb, self._protocol, now_ns))
 
@@ -224,16 +230,23 @@ class VirtualDrives:
             self._note(i, msg, now_ns)
             if isinstance(msg, Sync):
                 sync = msg
+            elif not self._silent(i, now_ns):
+                self._heartbeat_if_due(i, now_ns)  # e.g. the new session after an NMT frame, at once
         if sync is not None:
             self._on_sync(sync, now_ns)
+
+    def _heartbeat_if_due(self, i: int, now_ns: int) -> None:
+        node = self.nodes[i]
+        if node.heartbeat_due(now_ns):
+            self._send(encode_heartbeat(node.heartbeat(now_ns), self._protocol, now_ns))
 
     def housekeeping(self, now_ns: int) -> None:
         """Watchdogs, heartbeats, real-time physics."""
         for i, node in enumerate(self.nodes):
             node.tick(now_ns)
             self._note(i, None, now_ns)
-            if node.heartbeat_due(now_ns) and not self._silent(i, now_ns):
-                self._send(encode_heartbeat(node.heartbeat(now_ns), self._protocol, now_ns))
+            if not self._silent(i, now_ns):
+                self._heartbeat_if_due(i, now_ns)
         if self._time_mode == "realtime" and self._t0_ns is not None:
             self._free_run(now_ns)
 
@@ -331,6 +344,7 @@ class VirtualDrives:
                 "state": node.state.name,
                 "faults": _flag_names(node.faults),
                 "output_voltage_v": node.output_voltage_v,
+                "session": node.session,
                 "accepted_commands": node.accepted_commands,
                 "ignored_frames": node.ignored_frames,
                 "rejected": {str(k): v for k, v in sorted(node.rejected.items())},

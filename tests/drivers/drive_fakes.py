@@ -82,6 +82,9 @@ class FakeDrives:
             for node_id, node in self.nodes.items():
                 now = time.monotonic_ns()
                 result = node.on_frame(frame, now)
+                if node.heartbeat_due(now) and node_id not in self.faults.silent:
+                    # a new session or state is announced at once, before any feedback showing it
+                    self._send(encode_heartbeat(node.heartbeat(now), self.protocol, now))
                 if not isinstance(result, Sync):
                     continue
                 sync = result

@@ -8,12 +8,16 @@ from drive_fakes import Rig, unique_channel, wait_for
 
 from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
-from spray_hil.drivers.transport import TransportConfig
+from spray_hil.drivers.transport import TransportConfig, frame_to_message
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
     DriveState,
+    Heartbeat,
+    NmtCommand,
+    RejectReason,
+    encode_heartbeat,
     FaultFlags,
     ProtocolConfig,
     VoltageCommand,
@@ -55,14 +59,14 @@ def test_cycle_returns_both_feedbacks_and_latches_commands(make_rig, protocol) -
 def test_commands_carry_increasing_alive_counters_and_valid_crcs(make_rig, protocol) -> None:
     rig: Rig = make_rig()
     rig.driver.enable()
-    n = 40  # more than one wrap of the 4-bit counter
+    n = 40
     for k in range(n):
         rig.driver.cycle(WheelCommand(0.5, -0.5), k, TIMEOUT_NS)
     assert wait_for(lambda: len(_commands(rig.drives.received_frames(), protocol)) == 2 * n)
     cmds = _commands(rig.drives.received_frames(), protocol)
     for node in (1, 2):
         alive = [c.alive for c in cmds if c.node_id == node]
-        assert alive == [k % 16 for k in range(n)]
+        assert alive == list(range(n))  # 12 bits: no wrap here
     for frame in rig.drives.received_frames():
         assert frame.data[-1] == frame_crc(frame.arbitration_id, frame.data[:-1])
     assert rig.drives.nodes[1].rejected_total == 0
@@ -220,3 +224,74 @@ def test_open_from_transport_config(protocol) -> None:
         assert driver.protocol is protocol
         with pytest.raises(TimeoutError_):
             driver.cycle(None, 0, 20_000_000)  # nobody answers on a fresh channel
+
+
+def test_heartbeat_timeout_follows_the_configured_period(protocol) -> None:
+    now, ticking = [0], [True]
+
+    def clock() -> int:  # the driver's clock: 1 ms per reading while the exchange runs, then held
+        now[0] += 1_000_000 if ticking[0] else 0
+        return now[0]
+
+    channel = unique_channel()
+    bus = can.Bus(interface="virtual", channel=channel)
+    drive = can.Bus(interface="virtual", channel=channel)
+    try:
+        with CanDrivePair(can.Bus(interface="virtual", channel=unique_channel()), protocol) as default:
+            assert default.heartbeat_timeout_ns == 150_000_000  # 1.5 x the default 100 ms period
+        driver = CanDrivePair(bus, protocol, clock_ns=clock, heartbeat_period_ns=40_000_000)
+        assert driver.heartbeat_timeout_ns == 60_000_000  # 1.5 periods
+        for node in protocol.node_ids:
+            drive.send(frame_to_message(encode_heartbeat(Heartbeat(node, DriveState.DISABLED, FaultFlags.NONE), protocol)))
+        with pytest.raises(TimeoutError_):
+            driver.cycle(None, 0, 200_000_000)  # drains the heartbeats (nobody answers SYNC)
+        ticking[0] = False
+        stamped = [now[0] - n.heartbeat_age_ns for n in driver.health().nodes]
+        now[0] = max(stamped) + 60_000_000
+        assert driver.health().nodes[stamped.index(max(stamped))].heartbeat_alive
+        now[0] = max(stamped) + 60_000_001
+        assert not any(n.heartbeat_alive for n in driver.health().nodes)
+        driver.close()
+    finally:
+        drive.shutdown()
+
+
+def test_a_recorded_sequence_replayed_in_a_later_session_neither_clears_enables_nor_moves(make_rig, protocol) -> None:
+    rig: Rig = make_rig()
+    rig.driver.estop()
+    assert wait_for(lambda: all(n.state is DriveState.FAULT for n in rig.drives.nodes.values()))
+    start = len(rig.taps)
+    rig.driver.clear_fault()
+    rig.driver.enable()
+    for k in range(5):
+        rig.driver.cycle(WheelCommand(3.0, -3.0), k, TIMEOUT_NS)
+    recorded = [f for d, f in rig.taps[start:] if d == "tx"]
+    kinds = {type(decode(f, protocol)).__name__ for f in recorded}
+    assert {"NmtCommand", "VoltageCommand", "Sync"} <= kinds
+    assert rig.drives.latched[-1][1:] == (3.0, -3.0)  # the original sequence moved the drives
+    # a later session: the run ends, the drives are stopped again
+    rig.driver.disable()
+    rig.driver.estop()
+    assert wait_for(lambda: all(n.state is DriveState.FAULT for n in rig.drives.nodes.values()))
+    for state in (DriveState.FAULT, DriveState.DISABLED):
+        if state is DriveState.DISABLED:
+            rig.driver.clear_fault()  # from a legitimately cleared drive, the replay must not enable either
+        before = len(rig.drives.latched)
+        for frame in recorded:  # replayed on the bus by another node, byte for byte
+            _replay(rig, frame)
+        assert wait_for(lambda: len(rig.drives.latched) >= before + 5)
+        assert all(n.state is state for n in rig.drives.nodes.values())
+        assert all(lv == 0.0 and rv == 0.0 for _, lv, rv in rig.drives.latched[before:])
+    for node in rig.drives.nodes.values():
+        assert node.rejected[RejectReason.STALE_SESSION] == 2 * len([f for f in recorded if _targets(f, node.node_id, protocol)])
+
+
+def _targets(frame: CanFrame, node_id: int, protocol: ProtocolConfig) -> bool:
+    msg = decode(frame, protocol)
+    return (isinstance(msg, VoltageCommand) and msg.node_id == node_id) or (
+        isinstance(msg, NmtCommand) and msg.node_id in (0, node_id))
+
+
+def _replay(rig: Rig, frame: CanFrame) -> None:
+    """Put a recorded frame on the bus again, unchanged (through the driver's bus: the fakes receive it)."""
+    rig.driver._bus.send(frame_to_message(frame))

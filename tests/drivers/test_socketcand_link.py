@@ -18,7 +18,18 @@ from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig, open_bus
 from spray_hil.errors import BusError
 from spray_hil.frames import CanFrame
-from spray_hil.protocol import DriveState, Feedback, ProtocolConfig, Sync, VoltageCommand, decode, encode_feedback
+from spray_hil.protocol import (
+    DriveState,
+    FaultFlags,
+    Feedback,
+    Heartbeat,
+    ProtocolConfig,
+    Sync,
+    VoltageCommand,
+    decode,
+    encode_feedback,
+    encode_heartbeat,
+)
 
 
 class MiniSocketcand:
@@ -50,6 +61,9 @@ class MiniSocketcand:
             conn.sendall(b"< ok >")
             assert conn.recv(256) == b"< rawmode >"
             conn.sendall(b"< ok >")
+            for node in self.protocol.node_ids:  # the drives announce their sessions (here: 0)
+                hb = encode_heartbeat(Heartbeat(node, DriveState.DISABLED, FaultFlags.NONE), self.protocol)
+                conn.sendall(f"< frame {hb.arbitration_id:03X} 0.000000 {hb.data.hex().upper()} >".encode())
             self.conn = conn
             self.connected.set()
             self._relay(conn)

@@ -30,16 +30,30 @@ MS = 1_000_000
 WD = 50 * MS
 
 
-def node(**kw) -> DriveNode:
-    return DriveNode(1, P, DriveLogicConfig(watchdog_timeout_ns=WD, **kw))
+#: the node under test, by id: frames built by cmd()/nmt() carry its session at the time they are built,
+#: as a controller that has seen the node's latest heartbeat would send them
+_LIVE: dict[int, DriveNode] = {}
 
 
-def cmd(volts: float, alive: int, node_id: int = 1, enable: bool = True) -> CanFrame:
-    return encode(VoltageCommand(node_id, volts, enable, alive), P)
+def node(boot_session: int = 0, **kw) -> DriveNode:
+    n = DriveNode(1, P, DriveLogicConfig(watchdog_timeout_ns=WD, **kw), boot_session=boot_session)
+    _LIVE[1] = n
+    return n
 
 
-def nmt(code: NmtCommandCode, node_id: int = 1) -> CanFrame:
-    return encode(NmtCommand(code, node_id), P)
+def _session(node_id: int, session: int | None) -> int:
+    if session is not None:
+        return session
+    live = _LIVE.get(node_id or 1)
+    return 0 if live is None else live.session
+
+
+def cmd(volts: float, alive: int, node_id: int = 1, enable: bool = True, session: int | None = None) -> CanFrame:
+    return encode(VoltageCommand(node_id, volts, enable, alive, _session(node_id, session)), P)
+
+
+def nmt(code: NmtCommandCode, node_id: int = 1, session: int | None = None) -> CanFrame:
+    return encode(NmtCommand(code, node_id, _session(node_id, session)), P)
 
 
 def sealed(ident: int, body: bytes, **flags: bool) -> CanFrame:
@@ -55,7 +69,7 @@ def enabled(**kw) -> DriveNode:
 
 def test_disabled_drive_outputs_zero_even_with_commands() -> None:
     n = node()
-    assert n.on_frame(cmd(5.0, 0), 1 * MS) == VoltageCommand(1, 5.0, True, 0)
+    assert n.on_frame(cmd(5.0, 0), 1 * MS) == VoltageCommand(1, 5.0, True, 0, 0)
     assert n.on_sync(0, 2 * MS) == 0.0
     assert n.output_voltage_v == 0.0 and n.accepted_commands == 1
     assert n.feedback(0, 0, 0.0).state is DriveState.DISABLED
@@ -125,12 +139,13 @@ def _invalid_frames() -> list[tuple[CanFrame, RejectReason | None]]:
         (CanFrame(0x201, good.data, is_extended_id=True), RejectReason.EXTENDED_ID),
         (CanFrame(0x201, good.data[:-1] + b"\x00"), RejectReason.BAD_CRC),
         (CanFrame(0x201, good.data + b"\x00"), RejectReason.WRONG_DLC),
-        (sealed(0x201, (30_000).to_bytes(2, "little", signed=True) + b"\x12"), RejectReason.OUT_OF_RANGE),
-        (sealed(0x201, (1000).to_bytes(2, "little", signed=True) + b"\xf2"), RejectReason.RESERVED_BITS),
+        (sealed(0x201, (30_000).to_bytes(2, "little", signed=True) + good.data[2:-1]), RejectReason.OUT_OF_RANGE),
+        (sealed(0x201, good.data[:3] + b"\xf0" + good.data[4:-1]), RejectReason.RESERVED_BITS),
         (CanFrame(0x201, b"\x00", is_error_frame=True), RejectReason.ERROR_FRAME),
         (CanFrame(0x5A5, b"garbage!"), RejectReason.UNKNOWN_ID),
         (cmd(1.0, 0), RejectReason.REPEATED_COUNTER),  # replay of the accepted frame
         (cmd(1.0, 12), RejectReason.STALE_COUNTER),
+        (cmd(1.0, 1, session=0xBEEF), RejectReason.STALE_SESSION),  # intact, but of another session
     ]
 
 
@@ -163,7 +178,7 @@ def test_every_rejection_is_counted_by_reason() -> None:
             assert after.get(reason, 0) == before.get(reason, 0) + 1, reason
     assert n.rejected_total == sum(1 for _, r in _invalid_frames() if r is not None)
     hb = n.heartbeat(3 * MS)
-    assert hb.rejected_total == n.rejected_total and hb.last_reject is RejectReason.STALE_COUNTER
+    assert hb.rejected_total == n.rejected_total and hb.last_reject is RejectReason.STALE_SESSION
 
 
 def test_consecutive_bad_command_frames_trip() -> None:
@@ -298,3 +313,76 @@ def test_output_is_always_safe(supply: float, events) -> None:
         assert math.isfinite(v) and abs(v) <= supply
         if n.state is not DriveState.ENABLED:
             assert v == 0.0
+
+
+# -------------------------------------------------------------- sessions
+def test_every_accepted_nmt_frame_opens_the_next_session_and_announces_it() -> None:
+    n = node(boot_session=0xFFFE)
+    assert n.heartbeat(0).session == 0xFFFE
+    assert not n.heartbeat_due(1 * MS)
+    n.on_frame(nmt(NmtCommandCode.CLEAR_FAULT), 1 * MS)  # no effect in DISABLED, but spent all the same
+    assert n.session == 0xFFFF and n.heartbeat_due(1 * MS)  # announced at once, not a period later
+    assert n.heartbeat(1 * MS).session == 0xFFFF
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 2 * MS)
+    assert (n.state, n.session) == (DriveState.ENABLED, 0)  # wraps
+    hb = n.heartbeat(2 * MS)
+    assert (hb.state, hb.session) == (DriveState.ENABLED, 0)
+
+
+def test_frames_of_another_session_are_refused_without_effect() -> None:
+    n = enabled()
+    old = n.session - 1  # the session the ENABLE was sent in
+    assert n.on_frame(cmd(4.0, 0, session=old), 1 * MS) is None
+    assert n.on_frame(nmt(NmtCommandCode.DISABLE, session=old), 2 * MS) is None
+    assert n.state is DriveState.ENABLED and n.accepted_commands == 0
+    assert n.rejected == {RejectReason.STALE_SESSION: 2}
+    # intact frames of another session do not count towards the bad-frame trip (a replay must not fault a drive)
+    assert n.consecutive_bad == 0
+    assert n.heartbeat(3 * MS).last_reject is RejectReason.STALE_SESSION
+
+
+def test_estop_works_with_any_session() -> None:
+    n = enabled()
+    n.on_frame(nmt(NmtCommandCode.ESTOP, node_id=0, session=0x1234), 1 * MS)
+    assert (n.state, n.faults) == (DriveState.FAULT, FaultFlags.ESTOP)
+
+
+def test_a_recorded_sequence_replayed_in_a_later_session_does_nothing() -> None:
+    """clear-fault + enable + commands recorded in one session, replayed after the drive faulted again."""
+    n = node(boot_session=0x4000)
+    n.on_frame(nmt(NmtCommandCode.ESTOP, node_id=0), 0)
+    recorded = [nmt(NmtCommandCode.CLEAR_FAULT)]
+    n.on_frame(recorded[-1], 1 * MS)
+    recorded.append(nmt(NmtCommandCode.ENABLE))
+    n.on_frame(recorded[-1], 2 * MS)
+    for alive in range(5):
+        recorded.append(cmd(6.0, alive))
+        n.on_frame(recorded[-1], (3 + alive) * MS)
+    assert n.on_sync(0, 9 * MS) == 6.0  # the original run moved the drive
+    n.on_frame(nmt(NmtCommandCode.DISABLE), 10 * MS)  # the run ends: a later session
+    n.on_frame(nmt(NmtCommandCode.ESTOP, node_id=0), 10 * MS)  # and a later stop
+    for t, frame in enumerate(recorded * 2, start=11):  # played twice, for good measure
+        n.on_frame(frame, t * MS)
+        assert n.on_sync(t, t * MS) == 0.0
+    assert (n.state, n.faults) == (DriveState.FAULT, FaultFlags.ESTOP)  # not cleared
+    assert n.rejected[RejectReason.STALE_SESSION] == 2 * len(recorded)
+    # and from DISABLED (a cleared fault) the replayed ENABLE is refused too
+    n.on_frame(nmt(NmtCommandCode.CLEAR_FAULT), 40 * MS)
+    for t, frame in enumerate(recorded, start=41):
+        n.on_frame(frame, t * MS)
+        assert n.on_sync(t, t * MS) == 0.0
+    assert n.state is DriveState.DISABLED and n.accepted_commands == 5
+
+
+@settings(deadline=None, max_examples=200)
+@given(st.lists(st.tuples(st.sampled_from(list(NmtCommandCode)), st.booleans(), st.integers(0, 3)), max_size=30))
+def test_a_drive_in_fault_always_says_why(steps) -> None:
+    n = node(bad_frame_trip_count=2)
+    t = 0
+    for code, fresh, commands in steps:
+        t += 30 * MS  # sometimes past the 50 ms watchdog
+        n.on_frame(nmt(code, session=None if fresh else n.session + 7), t)
+        for i in range(commands):
+            n.on_frame(cmd(1.0, i) if i % 2 else CanFrame(0x201, bytes(7)), t + i)
+        hb = n.heartbeat(t + 5)
+        assert (hb.state is DriveState.FAULT) == bool(hb.faults)

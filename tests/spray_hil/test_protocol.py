@@ -32,9 +32,11 @@ from spray_hil.protocol import (
     crc8_autosar,
     cycle_bits,
     decode,
+    describe_faults,
     encode,
     frame_bits_worst_case,
     frame_crc,
+    next_session,
     sign_extend,
     unwrap_counts,
 )
@@ -66,15 +68,20 @@ def test_crc_table_matches_bitwise_reference(data: bytes) -> None:
 
 # ------------------------------------------------------- byte literals
 LITERALS = [
-    (VoltageCommand(1, 12.0, True, 5), 0x201, "E02E15AC"),
-    (VoltageCommand(2, -1.5, False, 15), 0x202, "24FA0FB4"),
+    # 12 V = 0x2EE0; alive 5 | enable bit 12 = 0x1005; session 0xBEEF; all little-endian
+    (VoltageCommand(1, 12.0, True, 5, 0xBEEF), 0x201, "E02E0510EFBE7C"),
+    (VoltageCommand(2, -1.5, False, 0xFFF, 1), 0x202, "24FAFF0F010073"),
     (Sync(0x2A), 0x080, "2A21"),
-    (NmtCommand(NmtCommandCode.ESTOP, 0), 0x000, "0400C7"),
+    (NmtCommand(NmtCommandCode.ESTOP, 0), 0x000, "0400000015"),
+    (NmtCommand(NmtCommandCode.ENABLE, 1, 0x1234), 0x000, "010134126E"),
     (Feedback(2, 7, 0x12345678, -1.5, DriveState.ENABLED, cmd_fresh=True), 0x182, "785634126A5F079E"),
     (
-        Heartbeat(1, DriveState.FAULT, FaultFlags.WATCHDOG | FaultFlags.BAD_FRAMES, 300, RejectReason.BAD_CRC, 0x99),
+        # byte 0: state 2 | reason 6 << 2 = 0x1A
+        Heartbeat(
+            1, DriveState.FAULT, FaultFlags.WATCHDOG | FaultFlags.BAD_FRAMES, 300, RejectReason.BAD_CRC, 0x99, 0xBEEF
+        ),
         0x701,
-        "02052C01069976",
+        "1A052C0199EFBEFC",
     ),
 ]
 
@@ -95,7 +102,8 @@ commands = st.builds(
     node_id=nodes,
     voltage_v=st.integers(-24_000, 24_000).map(lambda raw: raw * 0.001),
     enable=st.booleans(),
-    alive=st.integers(0, 15),
+    alive=st.integers(0, 4095),
+    session=st.integers(0, 0xFFFF),
 )
 feedbacks = st.builds(
     Feedback,
@@ -115,8 +123,14 @@ heartbeats = st.builds(
     rejected_total=st.integers(0, 0xFFFF),
     last_reject=st.none() | st.sampled_from(list(RejectReason)),
     counter=st.integers(0, 255),
+    session=st.integers(0, 0xFFFF),
 )
-nmts = st.builds(NmtCommand, command=st.sampled_from(list(NmtCommandCode)), node_id=st.sampled_from((0, *CFG.node_ids)))
+nmts = st.builds(
+    NmtCommand,
+    command=st.sampled_from(list(NmtCommandCode)),
+    node_id=st.sampled_from((0, *CFG.node_ids)),
+    session=st.integers(0, 0xFFFF),
+)
 syncs = st.builds(Sync, counter=st.integers(0, 255))
 messages = commands | feedbacks | heartbeats | nmts | syncs
 
@@ -158,7 +172,7 @@ _FLAG_SIGNALS = {
 def _expected_signals(msg) -> dict[str, float]:
     """Physical signal values the DBC must give for ``msg``."""
     if isinstance(msg, VoltageCommand):
-        return {"CmdVoltage": msg.voltage_v, "CmdAlive": msg.alive, "CmdEnable": int(msg.enable)}
+        return {"CmdVoltage": msg.voltage_v, "CmdAlive": msg.alive, "CmdEnable": int(msg.enable), "CmdSession": msg.session}
     if isinstance(msg, Feedback):
         return {
             "FbCounts": msg.counts_raw,
@@ -171,9 +185,12 @@ def _expected_signals(msg) -> dict[str, float]:
     if isinstance(msg, Heartbeat):
         out = {name: int(bool(msg.faults & flag)) for name, flag in _FLAG_SIGNALS.items()}
         last = 0 if msg.last_reject is None else int(msg.last_reject)
-        return out | {"HbState": int(msg.state), "HbRejected": msg.rejected_total, "HbLastReject": last, "HbCounter": msg.counter}
+        return out | {
+            "HbState": int(msg.state), "HbRejected": msg.rejected_total, "HbLastReject": last, "HbCounter": msg.counter,
+            "HbSession": msg.session,
+        }
     if isinstance(msg, NmtCommand):
-        return {"NmtCommand": int(msg.command), "NmtNode": msg.node_id}
+        return {"NmtCommand": int(msg.command), "NmtNode": msg.node_id, "NmtSession": msg.session}
     return {"SyncCounter": msg.counter}
 
 
@@ -206,11 +223,11 @@ def test_dbc_encoded_frames_decode_with_the_codec(msg) -> None:
 
 def test_dbc_ids_and_lengths_match_default_config() -> None:
     expected = {
-        "NMT": (CFG.nmt_id, 3),
+        "NMT": (CFG.nmt_id, 5),
         "SYNC": (CFG.sync_id, 2),
-        **{f"Command_{n}": (CFG.command_id(n), 4) for n in CFG.node_ids},
+        **{f"Command_{n}": (CFG.command_id(n), 7) for n in CFG.node_ids},
         **{f"Feedback_{n}": (CFG.feedback_id(n), 8) for n in CFG.node_ids},
-        **{f"Heartbeat_{n}": (CFG.heartbeat_id(n), 7) for n in CFG.node_ids},
+        **{f"Heartbeat_{n}": (CFG.heartbeat_id(n), 8) for n in CFG.node_ids},
     }
     assert {m.name: (m.frame_id, m.length) for m in DB.messages} == expected
     assert not any(m.is_extended_frame for m in DB.messages)
@@ -239,9 +256,15 @@ def test_decode_rejections() -> None:
     assert _reason(CanFrame(0x201, good.data[:-1] + bytes((good.data[-1] ^ 1,)))) is RejectReason.BAD_CRC
     # the CRC covers the id: node 1's command replayed as node 2's fails
     assert _reason(CanFrame(0x202, good.data)) is RejectReason.BAD_CRC
-    assert _reason(_cmd_frame(good.data[:2] + bytes((good.data[2] | 0x20,)))) is RejectReason.RESERVED_BITS
-    assert _reason(_cmd_frame((24_001).to_bytes(2, "little", signed=True) + b"\x11")) is RejectReason.OUT_OF_RANGE
-    assert _reason(_cmd_frame((-32768).to_bytes(2, "little", signed=True) + b"\x11")) is RejectReason.OUT_OF_RANGE
+    for reserved in (0x20, 0x40, 0x80):  # bits 13..15 of bytes 2-3
+        body = good.data[:3] + bytes((good.data[3] | reserved,)) + good.data[4:-1]
+        assert _reason(_cmd_frame(body)) is RejectReason.RESERVED_BITS
+    tail = b"\x01\x10\x00\x00"
+    assert _reason(_cmd_frame((24_001).to_bytes(2, "little", signed=True) + tail)) is RejectReason.OUT_OF_RANGE
+    assert _reason(_cmd_frame((-32768).to_bytes(2, "little", signed=True) + tail)) is RejectReason.OUT_OF_RANGE
+    # the session is covered by the CRC: a replay cannot be re-labelled with the current session
+    relabelled = good.data[:4] + b"\x01\x00" + good.data[-1:]
+    assert _reason(CanFrame(0x201, relabelled)) is RejectReason.BAD_CRC
 
 
 def test_decode_out_of_range_fields() -> None:
@@ -250,10 +273,10 @@ def test_decode_out_of_range_fields() -> None:
     narrow = ProtocolConfig(counts_width_bits=16)
     big_counts = (0x10000).to_bytes(4, "little") + bytes(3)
     assert _reason(_cmd_frame(big_counts, 0x181), narrow) is RejectReason.OUT_OF_RANGE
-    assert _reason(_cmd_frame(bytes((3, 0, 0, 0, 0, 0)), 0x701)) is RejectReason.OUT_OF_RANGE
-    assert _reason(_cmd_frame(bytes((0, 0, 0, 0, 200, 0)), 0x701)) is RejectReason.OUT_OF_RANGE
-    assert _reason(_cmd_frame(bytes((9, 0)), 0x000)) is RejectReason.OUT_OF_RANGE
-    assert _reason(_cmd_frame(bytes((1, 128)), 0x000)) is RejectReason.OUT_OF_RANGE
+    assert _reason(_cmd_frame(bytes((3, 0, 0, 0, 0, 0, 0)), 0x701)) is RejectReason.OUT_OF_RANGE  # state 3
+    assert _reason(_cmd_frame(bytes((50 << 2, 0, 0, 0, 0, 0, 0)), 0x701)) is RejectReason.OUT_OF_RANGE  # reason 50
+    assert _reason(_cmd_frame(bytes((9, 0, 0, 0)), 0x000)) is RejectReason.OUT_OF_RANGE
+    assert _reason(_cmd_frame(bytes((1, 128, 0, 0)), 0x000)) is RejectReason.OUT_OF_RANGE
 
 
 @pytest.mark.parametrize(
@@ -263,7 +286,10 @@ def test_decode_out_of_range_fields() -> None:
         (VoltageCommand(1, math.inf, True, 0), RejectReason.NON_FINITE),
         (VoltageCommand(1, 24.0006, True, 0), RejectReason.OUT_OF_RANGE),
         (VoltageCommand(3, 1.0, True, 0), RejectReason.OUT_OF_RANGE),
-        (VoltageCommand(1, 1.0, True, 16), RejectReason.OUT_OF_RANGE),
+        (VoltageCommand(1, 1.0, True, 4096), RejectReason.OUT_OF_RANGE),
+        (VoltageCommand(1, 1.0, True, 0, 0x10000), RejectReason.OUT_OF_RANGE),
+        (NmtCommand(NmtCommandCode.ENABLE, 1, -1), RejectReason.OUT_OF_RANGE),
+        (Heartbeat(1, DriveState.ENABLED, FaultFlags.NONE, session=0x10000), RejectReason.OUT_OF_RANGE),
         (Feedback(1, 0, 0, math.nan, DriveState.DISABLED), RejectReason.NON_FINITE),
         (Feedback(1, 0, 0, 20.48, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
         (Feedback(1, 0, 2**32, 0.0, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
@@ -287,11 +313,24 @@ def test_encode_refuses_non_messages() -> None:
 
 def test_alive_counter_window() -> None:
     assert alive_step(None, 9, 3) is None  # no reference yet
-    assert alive_step(14, 15, 3) is None
-    assert alive_step(14, 1, 3) is None  # wraps: step 3
+    assert alive_step(4094, 4095, 3) is None
+    assert alive_step(4094, 1, 3) is None  # wraps: step 3
     assert alive_step(5, 5, 3) is RejectReason.REPEATED_COUNTER
     assert alive_step(5, 9, 3) is RejectReason.STALE_COUNTER  # step 4 > window
     assert alive_step(5, 4, 3) is RejectReason.STALE_COUNTER  # backwards = replay
+    # the 12-bit counter: a command from 13..15 back (accepted by the old 4-bit counter) is stale
+    for back in (13, 14, 15, 4092):
+        assert alive_step(100, (100 - back) % 4096, 3) is RejectReason.STALE_COUNTER
+
+
+def test_next_session_steps_and_wraps() -> None:
+    assert next_session(7) == 8 and next_session(0xFFFF) == 0
+
+
+def test_describe_faults_names_every_flag() -> None:
+    assert describe_faults(0x05) == "WATCHDOG, BAD_FRAMES (flags 0x05)"
+    assert describe_faults(FaultFlags.ESTOP) == "ESTOP (flags 0x02)"
+    assert describe_faults(0) == "no fault flag reported (flags 0x00)"
 
 
 # ------------------------------------------------------------ config
@@ -305,9 +344,9 @@ def test_config_validation() -> None:
     with pytest.raises(ValidationError, match="extra"):
         ProtocolConfig(bitrate=5)  # type: ignore[call-arg]
     moved = ProtocolConfig(command_base_id=0x300, left_node_id=5, right_node_id=6)
-    frame = encode(VoltageCommand(6, 2.0, True, 0), moved)
+    frame = encode(VoltageCommand(6, 2.0, True, 0, 9), moved)
     assert frame.arbitration_id == 0x306
-    assert decode(frame, moved) == VoltageCommand(6, 2.0, True, 0)
+    assert decode(frame, moved) == VoltageCommand(6, 2.0, True, 0, 9)
 
 
 # ----------------------------------------------------------- helpers
@@ -336,11 +375,14 @@ def test_frame_bits() -> None:
 
 
 def test_bus_load_budget() -> None:
-    assert cycle_bits(2) == 2 * 95 + 75 + 2 * 135 == 535
+    # the figures of docs/protocol.md and the README: command 7 bytes, heartbeat 8
+    assert cycle_bits(2) == 2 * 125 + 75 + 2 * 135 == 595
     at_1m = bus_load(1000.0, 1_000_000)
-    assert at_1m.load == pytest.approx((535_000 + 2 * 125 * 10) / 1e6)
-    assert at_1m.cycle_airtime_ns == 535_000
-    assert at_1m.max_rate_hz_at_half_load == pytest.approx((500_000 - 2500) / 535)
+    assert at_1m.load == pytest.approx((595_000 + 2 * 135 * 10) / 1e6)
+    assert at_1m.cycle_airtime_ns == 595_000
+    assert at_1m.max_rate_hz_at_half_load == pytest.approx((500_000 - 2700) / 595)
     at_500k = bus_load(1000.0, 500_000)
     assert at_500k.load > 1.0  # 1 kHz does not fit on a 500 kbit/s bus
-    assert at_500k.max_rate_hz_at_half_load == pytest.approx((250_000 - 2500) / 535)
+    assert at_500k.max_rate_hz_at_half_load == pytest.approx((250_000 - 2700) / 595)
+    assert round(bus_load(500.0, 500_000).load * 100, 1) == 60.0
+    assert round(bus_load(500.0, 1_000_000).load * 100, 1) == 30.0
