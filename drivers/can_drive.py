@@ -66,6 +66,7 @@ _NMT_FOR_ACTION = {
 
 _LATE_READS = 32  # frames read after the deadline before a feedback counts as missing
 _NMT_ATTEMPTS = 3  # sends of one NMT frame before a drive that keeps its session counts as not answering
+_FIRST_HEARTBEAT_WAITS = 3  # heartbeat timeouts to wait for the very first heartbeat (the sessions)
 _HB_REORDER_WINDOW = 3  # a heartbeat this many counts behind the newest is an old one delivered late
 
 
@@ -156,7 +157,10 @@ class CanDrivePair(DrivePair):
             self._send(encode_nmt(NmtCommand(code, BROADCAST_NODE), self._protocol, self._clock()))
             return
         self._raise_if_link_down()
-        self._await_sessions(self._nodes, self._clock() + self._hb_timeout_ns, f"{code.name} not sent")
+        # a driver opened between two heartbeats learns the sessions from the next one; a loaded
+        # machine may deliver it late, and a first NMT frame is no safety deadline
+        self._await_sessions(self._nodes, self._clock() + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns,
+                             f"{code.name} not sent")
         pending: tuple[int, ...] = self._nodes
         for attempt in range(1, _NMT_ATTEMPTS + 1):
             sent = {node: self.session(node) for node in pending}
@@ -164,7 +168,6 @@ class CanDrivePair(DrivePair):
                 assert session is not None
                 self._send(encode_nmt(NmtCommand(code, node, session), self._protocol, self._clock()))
             pending = tuple(self._await_acks(sent, self._clock() + self._hb_timeout_ns))
-            pending = self._await_acks(pending, self._clock() + self._hb_timeout_ns)
             if not pending:
                 return
             if attempt == _NMT_ATTEMPTS:
@@ -200,7 +203,7 @@ class CanDrivePair(DrivePair):
             remaining = deadline_ns - self._clock()
             if remaining <= 0:
                 raise TimeoutError_(
-                    f"no heartbeat from {self._names(unknown)} within {self._hb_timeout_ns / 1e6:.0f} ms: "
+                    f"no heartbeat from {self._names(unknown)}: "
                     f"its session is unknown, {what}"
                 )
             frame = self._recv(remaining)
@@ -215,7 +218,9 @@ class CanDrivePair(DrivePair):
         deadline_ns = start_ns + timeout_ns
         self._raise_if_link_down()
         if command is not None:
-            self._await_sessions(self._nodes, deadline_ns, f"cycle {cycle_index}: no command sent")
+            self._await_sessions(self._nodes, max(deadline_ns, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns)
+                                 if any(self.session(n) is None for n in self._nodes) else deadline_ns,
+                                 f"cycle {cycle_index}: no command sent")
             frames = []
             alive = dict(self._alive)
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
@@ -318,9 +323,11 @@ class CanDrivePair(DrivePair):
 
     # ----------------------------------------------------------- helpers
     def _fault_announced(self, node: int) -> bool:
+        """False while a heartbeat producer's latest heartbeat does not yet show its FAULT with flags."""
         with self._lock:
             hb = self._heartbeats.get(node)
-        return hb is not None and hb[0].state is DriveState.FAULT and bool(hb[0].faults)
+        # a node never heard from announces nothing: nothing to wait for
+        return hb is None or (hb[0].state is DriveState.FAULT and bool(hb[0].faults))
 
     def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback]) -> bool:
         """Book one received frame; True if it is a new feedback for this cycle."""

@@ -28,6 +28,7 @@ from spray_hil.config import Config, load_config_file, resolve_config
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
+    ALIVE_MODULUS,
     DriveState,
     FaultFlags,
     Feedback,
@@ -101,15 +102,21 @@ class _Master:
     """Valid traffic of a controller, fed straight into the endpoint (no bus: deterministic)."""
 
     def __init__(self, drives: VirtualDrives) -> None:
-        self.drives, self.alive, self.sync = drives, {1: 15, 2: 15}, 0
+        self.drives, self.alive, self.sync = drives, {1: ALIVE_MODULUS - 1, 2: ALIVE_MODULUS - 1}, 0
+
+    def session(self, node: int) -> int:
+        # what the node's latest heartbeat announced (this master sees every heartbeat)
+        return next(n.session for n in self.drives.nodes if n.node_id == node)
 
     def nmt(self, code: NmtCommandCode, now_ns: int) -> None:
-        self.drives.step_frame(encode_nmt(NmtCommand(code), PROTO), now_ns)
+        for node in (1, 2):
+            self.drives.step_frame(encode_nmt(NmtCommand(code, node, self.session(node)), PROTO), now_ns)
 
     def command(self, volts: tuple[float, float], now_ns: int) -> None:
         for node, v in zip((1, 2), volts):
-            self.alive[node] = (self.alive[node] + 1) % 16
-            self.drives.step_frame(encode_command(VoltageCommand(node, v, True, self.alive[node]), PROTO), now_ns)
+            self.alive[node] = (self.alive[node] + 1) % ALIVE_MODULUS
+            msg = VoltageCommand(node, v, True, self.alive[node], self.session(node))
+            self.drives.step_frame(encode_command(msg, PROTO), now_ns)
         self.sync = (self.sync + 1) % 256
         self.drives.step_frame(encode_sync(Sync(self.sync), PROTO), now_ns)
 
@@ -118,7 +125,7 @@ class _Master:
         self.nmt(NmtCommandCode.DISABLE, now_ns)  # a fresh alive reference, whatever the state
         self.nmt(NmtCommandCode.CLEAR_FAULT, now_ns)
         self.nmt(NmtCommandCode.ENABLE, now_ns)
-        self.alive = {1: 15, 2: 15}
+        self.alive = {1: ALIVE_MODULUS - 1, 2: ALIVE_MODULUS - 1}
         self.command(volts, now_ns)
 
 

@@ -31,7 +31,16 @@ from spray_hil.drivers.transport import TransportConfig, frame_to_message, open_
 from spray_hil.config import load_config_file
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
-from spray_hil.protocol import DriveState, FaultFlags, ProtocolConfig, RejectReason, VoltageCommand, encode_command, frame_crc
+from spray_hil.protocol import (
+    ALIVE_MODULUS,
+    DriveState,
+    FaultFlags,
+    ProtocolConfig,
+    RejectReason,
+    VoltageCommand,
+    encode_command,
+    frame_crc,
+)
 from spray_hil.runtime.hil_config import hil_config
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
@@ -46,37 +55,46 @@ def _sealed(arbitration_id: int, body: bytes) -> bytes:
     return body + bytes((frame_crc(arbitration_id, body),))
 
 
-def _cmd_body(raw: int, flags: int) -> bytes:
-    return raw.to_bytes(2, "little", signed=True) + bytes((flags,))
+ENABLE = 0x1000  # command bytes 2-3, above the 12-bit alive counter
 
 
 def malformed(last_sent: CanFrame, proto: ProtocolConfig, *, socketcand: bool) -> Iterator[tuple[str, can.Message, str]]:
     """``(name, message, expected reason)``; ``last_sent`` is the controller's latest command for LEFT."""
     evil = round(EVIL_V * 1000)
-    good_evil = _sealed(CID, _cmd_body(evil, 0x10 | ((last_sent.data[2] + 1) & 0x0F)))
-    last_alive = last_sent.data[2] & 0x0F
+    session = last_sent.data[4:6]  # the drive's current session: these frames fail for other reasons
+
+    def _cmd_body(raw: int, word: int, session: bytes = session) -> bytes:
+        return raw.to_bytes(2, "little", signed=True) + word.to_bytes(2, "little") + session
+
+    last_alive = int.from_bytes(last_sent.data[2:4], "little") & (ALIVE_MODULUS - 1)
+    nxt = (last_alive + 1) % ALIVE_MODULUS
+    good_evil = _sealed(CID, _cmd_body(evil, ENABLE | nxt))
 
     def msg(data: bytes, aid: int = CID, **kw: object) -> can.Message:
         return can.Message(arbitration_id=aid, data=data, is_extended_id=bool(kw.pop("ext", False)), **kw)  # type: ignore[arg-type]
 
     yield "short DLC", msg(good_evil[:3]), "wrong_dlc"
-    yield "long DLC", msg(good_evil + b"\x00\x00\x00\x00"), "wrong_dlc"
+    yield "long DLC", msg(good_evil + b"\x00"), "wrong_dlc"
     yield "empty", msg(b""), "wrong_dlc"
     yield "unknown id", msg(good_evil, 0x123), "unknown_id"
     yield "command id as 29-bit", msg(good_evil, CID, ext=True), "extended_id"
     yield "29-bit unknown", msg(good_evil, 0x18FF0201, ext=True), "extended_id"
     yield "bad CRC", msg(good_evil[:-1] + bytes((good_evil[-1] ^ 0x5A,))), "bad_crc"
-    yield "CRC of another node", msg(_sealed(0x202, _cmd_body(evil, 0x10 | last_alive))), "bad_crc"
+    yield "CRC of another node", msg(_sealed(0x202, _cmd_body(evil, ENABLE | last_alive))), "bad_crc"
+    other = bytes((session[0] ^ 1, session[1]))
+    yield "another session", msg(_sealed(CID, _cmd_body(evil, ENABLE | nxt, other))), "stale_session"
     yield "repeated alive", msg(last_sent.data), "repeated_counter"
-    stale = encode_command(VoltageCommand(LEFT, EVIL_V, True, (last_alive - 5) % 16), proto)
+    stale = encode_command(
+        VoltageCommand(LEFT, EVIL_V, True, (last_alive - 5) % ALIVE_MODULUS, int.from_bytes(session, "little")), proto
+    )
     yield "stale alive", msg(stale.data), "stale_counter"
-    yield "+32.767 V", msg(_sealed(CID, _cmd_body(0x7FFF, 0x10 | ((last_alive + 1) % 16)))), "out_of_range"
-    yield "-32.768 V", msg(_sealed(CID, _cmd_body(-0x8000, 0x10 | ((last_alive + 1) % 16)))), "out_of_range"
-    yield "24.001 V", msg(_sealed(CID, _cmd_body(24_001, 0x10 | ((last_alive + 1) % 16)))), "out_of_range"
+    yield "+32.767 V", msg(_sealed(CID, _cmd_body(0x7FFF, ENABLE | nxt))), "out_of_range"
+    yield "-32.768 V", msg(_sealed(CID, _cmd_body(-0x8000, ENABLE | nxt))), "out_of_range"
+    yield "24.001 V", msg(_sealed(CID, _cmd_body(24_001, ENABLE | nxt))), "out_of_range"
     for name, value in (("NaN", float("nan")), ("+inf", float("inf")), ("-inf", float("-inf"))):
-        yield f"float32 {name} bytes", msg(_sealed(CID, struct.pack("<f", value)[:3])), "reserved_bits"
+        yield f"float32 {name} bytes", msg(_sealed(CID, struct.pack("<f", value) + session)), "reserved_bits"
     for name, bits in (("NaN", 0x7E00), ("+inf", 0x7C00)):
-        yield f"float16 {name} bits", msg(_sealed(CID, _cmd_body(struct.unpack("<h", struct.pack("<H", bits))[0], 0x10 | ((last_alive + 1) % 16)))), "out_of_range"
+        yield f"float16 {name} bits", msg(_sealed(CID, _cmd_body(struct.unpack("<h", struct.pack("<H", bits))[0], ENABLE | nxt))), "out_of_range"
     if not socketcand:  # the socketcand ASCII link cannot carry these
         yield "RTR on the command id", can.Message(arbitration_id=CID, is_remote_frame=True, dlc=4, is_extended_id=False), "remote_frame"
         yield "error frame", can.Message(arbitration_id=0x008, is_error_frame=True, data=b"\x00" * 8, is_extended_id=False), "error_frame"
@@ -215,7 +233,8 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
             fb = pair.cycle(WheelCommand(1.0, 1.0), next(k), second)
             assert fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
             for _ in range(5):  # the trip, across the processes
-                attacker.send(frame_to_message(CanFrame(CID, b"\x00\x00\x10\x00")))
+                body = b"\x00\x00\x00\x10" + pair.session(LEFT).to_bytes(2, "little")  # right DLC, wrong CRC
+                attacker.send(frame_to_message(CanFrame(CID, body + bytes(((frame_crc(CID, body) + 1) % 256,)))))
             fb = pair.cycle(WheelCommand(1.0, 1.0), next(k), second)
             assert fb.drive_state[0] is DriveState.FAULT
             expected["bad_crc"] += 5

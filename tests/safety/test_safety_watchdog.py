@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import time
 from pathlib import Path
@@ -83,7 +84,8 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
     # latched WATCHDOG fault from their answer to the stop; it neither cleared it nor re-enabled
     assert ctrl.returncode == 3, err.text()[-2000:]
     detail = summary["fault_detail"]
-    assert detail["code"] == "overrun" or summary["fault"].startswith("left drive reports FAULT (flags 0x01)"), summary["fault"]
+    # the message names the flags (WATCHDOG) once the loop uses describe_faults; the value is there either way
+    assert detail["code"] == "overrun" or re.match(r"left drive reports FAULT.*\(flags 0x01\)", summary["fault"]), summary["fault"]
     # the heartbeats it read on the way out say FAULT + WATCHDOG; so does the answer to the stop,
     # unless a loaded machine delayed that answer beyond the stop's 50 ms wait
     assert [(n["state"], n["faults"]) for n in summary["drive_health"]["nodes"]] == [("FAULT", 1), ("FAULT", 1)]
@@ -129,9 +131,8 @@ def test_frozen_controller_leaves_drives_faulted_until_an_explicit_reenable(rig,
 def _last_commands(frames: list[CanFrame], node: int) -> list[CanFrame]:
     """The controller's last 10 command frames for ``node``: alive counters 0..9 steps behind the last.
 
-    Old counters, not just any: the 4-bit counter accepts 1..3 steps ahead, so a frame from 13..15
-    commands ago *is* fresh to the drive — indistinguishable, at the protocol level, from a new
-    command. 10 leaves a margin should the last in-flight frames not have reached the sniffer.
+    Old counters of the current session: the 12-bit counter refuses anything but 1..3 steps
+    ahead. 10 leaves a margin should the last in-flight frames not have reached the sniffer.
     """
     return [f for f in frames if f.arbitration_id == PROTO.command_id(node)][-10:]
 
@@ -176,7 +177,7 @@ def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp
             good = rng.choice(replays[node])
             frame = CanFrame(cid, good.data[:-1] + bytes(((good.data[-1] + rng.randrange(1, 256)) % 256,)))
         elif kind == "garbage":
-            body = bytes(rng.randrange(256) for _ in range(3))
+            body = bytes(rng.randrange(256) for _ in range(6))
             frame = CanFrame(cid, body + bytes(((frame_crc(cid, body) + 1) % 256,)))
         elif kind == "wrong_dlc":
             frame = CanFrame(cid, rng.choice(replays[node]).data + b"\x00")
