@@ -140,7 +140,9 @@ def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
     from spray_hil.drivers.registry import get_driver_class
 
     cls = get_driver_class(hil.loop.driver)
-    return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame)
+    # the driver's own silence bound follows the drives' configured heartbeat (1.5 periods)
+    return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame,
+                    heartbeat_period_ns=hil.drive_logic.heartbeat_period_ns)
 
 
 def _run_once(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, telemetry: Any, recorder: Any,

@@ -45,7 +45,7 @@ from spray_hil.controller import ControlOutput, TrackingController, WheelInterna
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
-from spray_hil.protocol import DriveState
+from spray_hil.protocol import DriveState, describe_faults
 from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.trace import TraceRecorder
@@ -332,7 +332,7 @@ class ControlLoop:
         """A drive in FAULT, or (real time) a drive whose heartbeat stopped: a safety stop."""
         for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
             if state == DriveState.FAULT:
-                raise SafetyStop("drive_fault", f"{side} drive reports FAULT (flags 0x{flags:02X})", start_ns)
+                raise SafetyStop("drive_fault", f"{side} drive reports FAULT: {describe_faults(flags)}", start_ns)
         # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
         if not self.lockstep and self._k % self._health_every == 0:
             try:

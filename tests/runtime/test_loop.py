@@ -141,7 +141,10 @@ def test_no_drives_is_a_startup_safety_stop_recorded_once(
     assert loop.fault_detail is not None and loop.fault_detail["code"] == "startup"
     assert loop.fault_detail["drive_states_at_stop"] is None  # nobody answered the stop either
     assert loop.last_result is not None and loop.last_result.cycles == 0 and loop.last_result.fault == stop.reason
-    _assert_safe_stop_after(_decoded(sniffer, hil))
+    # no drive ever announced a session, so none can be addressed: nothing that could move one went out
+    frames = _decoded(sniffer, hil)
+    assert not [m for m in frames if isinstance(m, VoltageCommand)]
+    assert not [m for m in frames if isinstance(m, NmtCommand) and m.command is NmtCommandCode.ENABLE]
 
 
 def test_a_drive_fault_mid_run_stops_at_the_next_feedback(
