@@ -3,9 +3,10 @@
 The config model (:class:`~spray_hil.hil_config.TransportConfig`) is pure and lives in the
 core; it is re-exported here for the callers that open a bus.
 
-Only three interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
-CAN support), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub
-or a real daemon) and ``virtual`` (in-process). UDP multicast cannot be
+Only four interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
+CAN support), ``sprayhub`` (the project's hub over its binary link, the
+default), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub or a
+real daemon) and ``virtual`` (in-process). UDP multicast cannot be
 configured: it would send traffic off the machine.
 """
 

@@ -45,7 +45,9 @@ class TransportConfig(Frozen):
     """Where the CAN bus is. ``bitrate_bps`` documents the physical bus (used for the
     bus-load budget); SocketCAN takes its bitrate from ``ip link``, not from here."""
 
-    interface: Interface = "socketcand"
+    # the project's hub over its binary link; `socketcand` for a socketcand daemon in front of a
+    # robot's can0 (or any stock client), `socketcan` for can0/vcan0 on the machine itself
+    interface: Interface = "sprayhub"
     channel: str = Field("can0", min_length=1)
     host: str = "127.0.0.1"
     port: int = Field(SOCKETCAND_DEFAULT_PORT, ge=1, le=65535)

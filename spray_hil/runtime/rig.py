@@ -108,9 +108,14 @@ def cli_argv(command: str, *args: str) -> list[str]:
     return [sys.executable, *CLI_MODULE, command, *args]
 
 
-def bus_args(port: int, time_mode: str, host: str = LOOPBACK, channel: str = CHANNEL) -> list[str]:
+#: how the rig's children reach its hub: the binary link (``sprayhub``), not socketcand's ASCII
+HUB_INTERFACE = "sprayhub"
+
+
+def bus_args(port: int, time_mode: str, host: str = LOOPBACK, channel: str = CHANNEL,
+             interface: str = HUB_INTERFACE) -> list[str]:
     """The bus options of ``drive-sim`` and ``run`` for the hub at ``host:port``."""
-    return ["--interface", "socketcand", "--host", host, "--port", str(port), "--channel", channel,
+    return ["--interface", interface, "--host", host, "--port", str(port), "--channel", channel,
             "--time-mode", time_mode]
 
 

@@ -225,12 +225,13 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
                 fb = pair.cycle(WheelCommand(1.0, 1.0), next(k), second)  # fresh and valid: resets the bad run
                 assert fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
                 expected[reason] += 1
-            # python-can's socketcand client cannot parse the hub's "< rtr ... >" line: it logs a
-            # warning and drops it, so an RTR reaches the drive process as nothing at all (the
-            # firmware's RTR rejection is covered in process above). It must not upset anything.
+            # a remote frame end to end: a raw socketcand client sends it, the hub carries it, and
+            # the drive process (on the binary link, which carries RTR frames) rejects it by name.
+            # python-can's stock socketcand client would drop it (docs/protocol.md).
             _raw_rtr(port, CID, 4)
             fb = pair.cycle(WheelCommand(1.0, 1.0), next(k), second)
             assert fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
+            expected["remote_frame"] += 1
             for _ in range(5):  # the trip, across the processes
                 body = b"\x00\x00\x00\x10" + pair.session(LEFT).to_bytes(2, "little")  # right DLC, wrong CRC
                 attacker.send(frame_to_message(CanFrame(CID, body + bytes(((frame_crc(CID, body) + 1) % 256,)))))

@@ -145,7 +145,7 @@ def test_drive_supply_and_voltage_limit_are_derived(tmp_path: Path) -> None:
         ("hil: {protocol: {counts_width_bits: 8}}", "hil.protocol.counts_width_bits=8 is too narrow"),
         ("hil: {transport: {port: 70000}}", "hil.transport.port: Input should be less than or equal to 65535 (got 70000)"),
         ("hil: {telemetry: {mode: client}}", "hil.telemetry: mode 'client' needs at least one connect endpoint"),
-        ("hil: {transport: {host: 192.0.2.1}}", "hil.transport: socketcand host '192.0.2.1' is not a loopback address"),
+        ("hil: {transport: {host: 192.0.2.1}}", "hil.transport: sprayhub host '192.0.2.1' is not a loopback address"),
     ],
 )
 def test_hil_checks_name_the_field(tmp_path: Path, text: str, needle: str) -> None:
