@@ -26,6 +26,7 @@ import copy
 import importlib
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
 from spray_hil.config import Config, ControllerKind
 from spray_hil.errors import ConfigError
@@ -61,6 +62,19 @@ def nominal_wheel_model(cfg: Config, period_s: float | None = None) -> WheelMode
     k = coefficients(cfg.motor, effective_inertia(cfg))
     vmax = cfg.controller.voltage_margin * cfg.drive.supply_voltage_v
     return make_wheel_model(k, t, cfg.drive.encoder_counts_per_rev, vmax)
+
+
+class DriveOutput(IntEnum):
+    """What a drive did with its output at a SYNC, as its feedback tells (``cmd_fresh``, state).
+
+    The controller's observer is driven by the voltage each drive actually applies: a command
+    that arrived late or not at all must not enter the model as if it had been applied (it would
+    be estimated as a disturbance and "compensated").
+    """
+
+    LATCHED = 0  # the command sent for this SYNC was taken: it applies until the next SYNC
+    HELD = 1  # no new command arrived: the drive keeps its previous output
+    OFF = 2  # not enabled: 0 V
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,8 +200,19 @@ class TrackingController:
         """Safe state: the committed voltages are zero from now on (the drives were told so)."""
         self._u_last = self._u_active = (0.0, 0.0)
 
-    def step(self, t_ns: int, counts: tuple[int, int] | None) -> ControlOutput:
-        """One cycle; ``counts=None`` when the feedback of this cycle was lost (coast on the model)."""
+    def step(self, t_ns: int, counts: tuple[int, int] | None,
+             drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> ControlOutput:
+        """One cycle; ``counts=None`` when the feedback of this cycle was lost (coast on the model).
+
+        ``drive_output``: what each drive did at this cycle's SYNC (None: as commanded, which is
+        what the offline simulator's drives always do). The voltage over the coming period is
+        then the one the drive applies, not the one the controller sent.
+        """
+        if drive_output is not None:
+            self._u_active = (
+                _applied(drive_output[0], self._u_active[0], self._u_last[0]),
+                _applied(drive_output[1], self._u_active[1], self._u_last[1]),
+            )
         k_wheel = self._wheel_per_motor
         if counts is None:
             if not self._started:
@@ -252,3 +277,12 @@ class TrackingController:
             accel_r - pred_r.accel_rad_s2, out_r.sliding_s, ur, raw_r,
         )
         return ControlOutput((ul, ur), self.pose, (xe, ye, the), ref, left, right, saturated, fault)
+
+
+def _applied(output: DriveOutput, sent_v: float, previous_v: float) -> float:
+    """The voltage a drive applies from a SYNC on: the command it latched, its previous output, or 0."""
+    if output is DriveOutput.LATCHED:
+        return sent_v
+    if output is DriveOutput.HELD:
+        return previous_v
+    return 0.0

@@ -41,7 +41,7 @@ import numpy as np
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
-from spray_hil.controller import ControlOutput, TrackingController, WheelInternals
+from spray_hil.controller import ControlOutput, DriveOutput, TrackingController, WheelInternals
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.metrics import compute_metrics, path_errors
@@ -65,6 +65,12 @@ class LoopResult:
     trace: Any = None
     commands: list[tuple[float, float]] = field(default_factory=list)
     counts: list[tuple[int, int]] = field(default_factory=list)
+
+
+def _drive_output(state: int, cmd_fresh: bool) -> DriveOutput:
+    if state != DriveState.ENABLED:
+        return DriveOutput.OFF
+    return DriveOutput.LATCHED if cmd_fresh else DriveOutput.HELD
 
 
 def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
@@ -112,6 +118,7 @@ class _Run:
     missed: int = 0  # consecutive exchanges without feedback
     total_missed: int = 0
     miss_start_ns: int = 0  # from when the drives' current silence is counted
+    stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
 
 
 class ControlLoop:
@@ -347,8 +354,19 @@ class ControlLoop:
                     )
 
     def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> ControlOutput:
-        """The controller's step (on a lost feedback it coasts one period on its model)."""
-        out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None)
+        """The controller's step (on a lost feedback it coasts one period on its model).
+
+        The feedback says what each drive did at this SYNC (``cmd_fresh``, its state): the
+        controller's model is driven by the voltage actually applied, so a late or lost command
+        is not mistaken for a disturbance.
+        """
+        applied = None
+        if got_feedback:
+            fb = run.fb
+            applied = (_drive_output(fb.drive_state[0], fb.cmd_fresh[0]), _drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
+            if run.k > run.k0 and DriveOutput.HELD in applied:
+                run.stale_commands += 1
+        out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
         if out.fault:
             raise SafetyStop("controller", out.fault, start_ns)
         run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
@@ -423,6 +441,7 @@ class ControlLoop:
             "achieved_rate_hz": cycles / wall if cycles and wall > 0 else math.nan,
             "overruns": run.overruns,
             "missed_feedback": run.total_missed,
+            "stale_commands": run.stale_commands,
             "jitter_us": _percentiles(np.abs(run.jitter_ns[:cycles])),
             "latency_us": _percentiles(latency[latency >= 0]),
             "compute_us": _percentiles(run.compute_ns[:cycles]),
