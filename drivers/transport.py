@@ -15,7 +15,7 @@ from __future__ import annotations
 import socket
 import time
 from contextlib import AbstractContextManager, nullcontext
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Final, Protocol, runtime_checkable
 
 import can
 
@@ -121,8 +121,8 @@ def link_dead_reason(bus: can.BusABC) -> str | None:
     connection exactly as on a timeout, so the socket is asked directly: a
     non-blocking peek returning b"" means the peer closed it.
     """
-    if isinstance(bus, ReportsLink):
-        return bus.link_dead_reason()
+    if _has(bus, ReportsLink):
+        return bus.link_dead_reason()  # type: ignore[attr-defined, no-any-return]
     sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
     if isinstance(sock, socket.socket):
         if sock.fileno() < 0:
@@ -150,11 +150,25 @@ class SupportsBatch(Protocol):
     def batch(self) -> AbstractContextManager[None]: ...
 
 
+_NO_BATCH: Final = nullcontext()
+# isinstance() against a runtime-checkable Protocol walks the protocol's members every call
+# (tens of µs in 3.11); these run on every control cycle, so the answer is kept per class
+_CAPABLE: dict[tuple[type, type], bool] = {}
+
+
+def _has(bus: object, capability: type) -> bool:
+    key = (type(bus), capability)
+    known = _CAPABLE.get(key)
+    if known is None:
+        known = _CAPABLE[key] = isinstance(bus, capability)
+    return known
+
+
 def batched(bus: can.BusABC | None) -> AbstractContextManager[None]:
     """``bus.batch()`` where the bus supports it, else a no-op context."""
-    if isinstance(bus, SupportsBatch):
-        return bus.batch()
-    return nullcontext()
+    if bus is not None and _has(bus, SupportsBatch):
+        return bus.batch()  # type: ignore[attr-defined, no-any-return]
+    return _NO_BATCH
 
 
 @runtime_checkable

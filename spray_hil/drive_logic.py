@@ -163,18 +163,24 @@ class DriveNode:
         return self._ignored
 
     # --------------------------------------------------------------- inputs
-    def on_frame(self, frame: CanFrame, now_ns: int) -> Message | None:
+    def on_frame(self, frame: CanFrame, now_ns: int, decoded: Message | FrameRejected | None = None) -> Message | None:
         """Process one received frame; returns the message if it concerns this node.
 
         A returned :class:`Sync` tells the endpoint to call :meth:`on_sync` and
         send :meth:`feedback`. Other nodes' traffic returns None silently.
+        ``decoded``: the frame already decoded (or its rejection) by an endpoint that serves
+        several nodes from one bus, so that it is decoded once, not once per node.
         """
         self.tick(now_ns)
-        try:
-            msg = decode(frame, self._protocol)
-        except FrameRejected as exc:
-            self._reject(exc.reason, aimed_at_control=frame.arbitration_id in self._control_ids)
+        if decoded is None:
+            try:
+                decoded = decode(frame, self._protocol)
+            except FrameRejected as exc:
+                decoded = exc
+        if isinstance(decoded, FrameRejected):
+            self._reject(decoded.reason, aimed_at_control=frame.arbitration_id in self._control_ids)
             return None
+        msg = decoded
         if isinstance(msg, VoltageCommand) and msg.node_id == self._node_id:
             return msg if self._on_command(msg, now_ns) else None
         if isinstance(msg, NmtCommand) and msg.targets(self._node_id):

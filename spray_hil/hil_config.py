@@ -81,6 +81,10 @@ class LoopConfig(Frozen):
     max_missed_feedback: int = Field(10, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
     max_stall_s: float = Field(0.025, gt=0, le=10, description="a loop stalled longer → safe stop (drive watchdog: 50 ms)")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)
+    # real time only: the whole path (sockets, the hub, the drives' compiled plant, our own code)
+    # is exercised with the drives disabled before they are enabled, so that a first-cycle
+    # hiccup cannot stop a run
+    warmup_s: float = Field(0.25, ge=0, le=10, description="SYNC exchanges with the drives disabled before enable")
     # busy-waiting burns the CPU the robot's small computer does not have; SCHED_FIFO
     # (hil.realtime) gives a punctual wake-up without it
     spin_us: int = Field(0, ge=0, le=5000, description="busy-wait this long before each deadline")

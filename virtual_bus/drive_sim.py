@@ -55,10 +55,13 @@ from spray_hil.plant import RobotPlant
 from spray_hil.protocol import (
     DriveState,
     FaultFlags,
+    FrameRejected,
+    Message,
     NmtCommand,
     ProtocolConfig,
     Sync,
     VoltageCommand,
+    decode,
     encode_feedback,
     encode_heartbeat,
 )
@@ -226,8 +229,12 @@ class VirtualDrives:
             self._start_ns = now_ns
         self.stats.frames_rx += 1
         sync: Sync | None = None
+        try:
+            decoded: Message | FrameRejected = decode(frame, self._protocol)
+        except FrameRejected as exc:
+            decoded = exc
         for i, node in enumerate(self.nodes):
-            msg = node.on_frame(frame, now_ns)
+            msg = node.on_frame(frame, now_ns, decoded)
             self._note(i, msg, now_ns)
             if isinstance(msg, Sync):
                 sync = msg

@@ -160,6 +160,7 @@ class ControlLoop:
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
         self._last_feedback_ns: int | None = None
         self.fault_detail: dict[str, Any] | None = None
+        self.startup_syncs = 1  # SYNCs sent before cycle k0's control: the first, then any warm-up
         self.last_result: LoopResult | None = None
 
     @property
@@ -243,10 +244,32 @@ class ControlLoop:
         timeout = int(self.hil.loop.startup_timeout_s * 1e9)
         self.drives.clear_fault()
         fb = self.drives.cycle(None, self._k0, timeout)
+        if not self.lockstep and self.hil.loop.warmup_s > 0:
+            self._warm_up()
+            fb = self.drives.cycle(None, self._k0, timeout)  # the counts the run starts from
         self.controller.reset(fb.counts, self._start_pose)
         self.drives.enable()
         self._last_feedback_ns = fb.received_ns
         return fb
+
+    def _warm_up(self) -> None:
+        """SYNC exchanges at the loop's rate with the drives disabled (nothing moves): every hop,
+        cache and compiled path is warm before the first cycle that counts. Lost answers are fine here."""
+        n = int(self.hil.loop.warmup_s * 1e9 / self.period_ns)
+        self.startup_syncs += n + 1  # and the SYNC after them, whose counts the run starts from
+        wait = max(1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns))
+        t0 = time.monotonic_ns()
+        for i in range(n):
+            sleep_until(t0 + i * self.period_ns)
+            try:
+                self.drives.cycle(None, self._k0, wait)
+            except TimeoutError_:
+                continue
+            # the same cycle every time: a controller step here would advance its state, so the
+            # warm-up exercises the bus and the drives, and one throw-away step warms the law below
+        probe = TrackingController(self.cfg, self.trajectory, self.trajectory.initial_pose)
+        probe.step(0, (0, 0))
+        probe.step(self.period_ns, (0, 0))
 
     def _cycle(self, run: _Run) -> None:
         """Control period k, step by step (module docstring); advances ``run.k``."""
@@ -442,6 +465,7 @@ class ControlLoop:
             "overruns": run.overruns,
             "missed_feedback": run.total_missed,
             "stale_commands": run.stale_commands,
+            "startup_syncs": self.startup_syncs,
             "jitter_us": _percentiles(np.abs(run.jitter_ns[:cycles])),
             "latency_us": _percentiles(latency[latency >= 0]),
             "compute_us": _percentiles(run.compute_ns[:cycles]),

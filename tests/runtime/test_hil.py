@@ -105,7 +105,7 @@ def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
     assert timing["cycles"] + timing["overruns"] == 2500  # stalled periods are coasted, not lost
     # from 1 m off the line to (nearly) on it, as seen by the controller's odometry
     assert summary["final_position_error_m"] < 0.1
-    assert last_json(out)["syncs"] == timing["cycles"] + 1
+    assert last_json(out)["syncs"] == timing["cycles"] + timing["startup_syncs"]
 
 
 WATCHDOG_NS = 100_000_000
