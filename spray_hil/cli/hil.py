@@ -33,8 +33,10 @@ from spray_hil.cli.common import (
 from spray_hil.config import Config, resolve_config, with_overrides
 from spray_hil.errors import BusError, ConfigError, DriveFaultError, SprayHilError
 from spray_hil.hil_config import HilConfig
+from spray_hil.sinks import SinkFanout
 
 DEMO_DEFAULT_S = 12.0
+FOXGLOVE_DEFAULT_PORT = 8765  # spray_hil.runtime.foxglove.DEFAULT_PORT, without importing the SDK
 
 
 def _transport_overrides(cfg: Config, args: argparse.Namespace) -> Config:
@@ -171,14 +173,18 @@ def _run_once(cfg: Config, hil: HilConfig, scenario: str, duration: float | None
 
 
 def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, log_path: Path | None, out_dir: Path | None,
-            supervise: bool = False) -> dict[str, Any]:
+            supervise: bool = False, foxglove: Any = None) -> dict[str, Any]:
     """One controller run against the configured drives; returns the JSON summary.
 
     ``supervise``: outlive safety stops and lost links (:mod:`spray_hil.runtime.supervisor`).
+    ``foxglove``: a :class:`~spray_hil.runtime.foxglove.FoxgloveSettings` to serve the live
+    view (:mod:`spray_hil.runtime.foxglove`), or None.
     """
     _quiet_socketcand_logger()
-    recorder = telemetry = watch = None
+    recorder = telemetry = watch = fox = None
     summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}
+    # one start for the flight record and the live Foxglove view: a lockstep run's two clocks agree
+    start_unix_ns = time.time_ns()
     try:
         if log_path is not None and hil.recorder.enabled:
             from spray_hil.runtime.recorder import FlightRecorder
@@ -188,13 +194,24 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
 
             dbc = dbc_text()
             recorder = FlightRecorder(log_path, config_json=_config_json(cfg, hil, scenario), dbc_text=dbc,
-                                      queue_size=hil.recorder.queue_size, time_mode=hil.loop.time_mode)
+                                      queue_size=hil.recorder.queue_size, time_mode=hil.loop.time_mode,
+                                      start_unix_ns=start_unix_ns)
         if hil.telemetry.enabled:
             from spray_hil.runtime.telemetry import TelemetryPublisher
 
             telemetry = TelemetryPublisher(hil.telemetry, cfg.robot.name, cfg.controller.rate_hz)
             telemetry.set_config(_config_json(cfg, hil, scenario))
-        watch = _watch_recorder(recorder, telemetry)
+        if foxglove is not None:
+            from spray_hil.runtime.foxglove import FoxgloveSink
+
+            fox = FoxgloveSink(foxglove, cfg.robot.name, cfg.controller.rate_hz, time_mode=hil.loop.time_mode,
+                               start_unix_ns=start_unix_ns)
+            summary["foxglove_url"] = fox.url
+            # the rig and the demo wait for this line (stdout is the JSON summary's at the end)
+            print(f"spray-hil run: Foxglove live view on {fox.url}", file=sys.stderr, flush=True)
+        # the loop takes one live sink: Zenoh and Foxglove side by side (spray_hil/sinks.py)
+        live = SinkFanout(telemetry, fox) if fox is not None else telemetry
+        watch = _watch_recorder(recorder, SinkFanout(telemetry, fox))
         # last, so that only this (the loop's) thread runs SCHED_FIFO: the recorder's and
         # telemetry's threads, started above, keep the normal scheduler (the policy is per thread)
         summary["realtime"] = _apply_realtime(hil, "run")
@@ -206,10 +223,10 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             # reconnect attempts must be short: the supervisor backs off between them
             fast = hil.model_copy(update={"transport": hil.transport.model_copy(update={"connect_timeout_ns": 250_000_000})})
             sup = Supervisor(cfg, hil, scenario, lambda: _open_drives(cfg, fast, tap), duration_s=duration,  # type: ignore[arg-type]
-                             telemetry=telemetry, recorder=recorder)
+                             telemetry=live, recorder=recorder)
             summary.update(sup.run())
         else:
-            trace = _run_once(cfg, hil, scenario, duration, telemetry, recorder, tap, summary)
+            trace = _run_once(cfg, hil, scenario, duration, live, recorder, tap, summary)
         if out_dir is not None and trace is not None and trace.t_s.size > 1:
             from spray_hil.cli.figures import plot_run
 
@@ -221,6 +238,9 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
             stats = telemetry.stats()
             summary["telemetry"] = dataclasses.asdict(stats) if dataclasses.is_dataclass(stats) else dict(stats)
             telemetry.close()
+        if fox is not None:
+            fox.close()
+            summary["foxglove"] = dataclasses.asdict(fox.stats())
         if recorder is not None:
             recorder.close()
             summary["log"] = str(log_path)
@@ -228,17 +248,17 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
     return summary
 
 
-def _watch_recorder(recorder: Any, telemetry: Any) -> threading.Event | None:
-    """Publish a recorder failure (disk full, I/O error) live as a telemetry fault; control goes on."""
-    if recorder is None or telemetry is None:
+def _watch_recorder(recorder: Any, live: SinkFanout) -> threading.Event | None:
+    """Publish a recorder failure (disk full, I/O error) live as a fault; control goes on."""
+    if recorder is None or live.empty:
         return None
     done = threading.Event()
 
     def watch() -> None:
         while not done.wait(0.05):
             if recorder.failed:
-                telemetry.offer_fault(time.monotonic_ns(), "recorder", "recorder_failed",
-                                      f"flight log stopped, control continues: {recorder.failed_reason}")
+                live.log_fault(time.monotonic_ns(), "recorder", "recorder_failed",
+                               f"flight log stopped, control continues: {recorder.failed_reason}")
                 return
 
     threading.Thread(target=watch, name="recorder-watch", daemon=True).start()
@@ -271,7 +291,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _transport_overrides(cfg, args)
     hil = cfg.hil
     log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
-    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None, args.supervise)
+    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None,
+                      args.supervise, _foxglove_settings(args))
     if args.json:
         print(json.dumps(summary, default=str), flush=True)
     else:
@@ -280,6 +301,32 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"spray-hil run: safety stop: {summary['fault']}", file=sys.stderr)
         return 3
     return 0
+
+
+def _foxglove_settings(args: argparse.Namespace) -> Any:
+    """``--foxglove [PORT]`` / ``--foxglove-host`` as FoxgloveSettings, or None when not asked for."""
+    if getattr(args, "foxglove", None) is None:
+        return None
+    from spray_hil.runtime.foxglove import FoxgloveSettings
+
+    return FoxgloveSettings(host=args.foxglove_host, port=args.foxglove)
+
+
+def _viewer_hint(cfg: Config, args: argparse.Namespace) -> str:
+    """The exact commands to watch the demo live: its Zenoh endpoint, and Foxglove if served."""
+    tel = cfg.hil.telemetry
+    if args.telemetry_port is not None:
+        endpoint: str | None = f"tcp/127.0.0.1:{args.telemetry_port}"
+    else:
+        endpoint = tel.listen[0] if tel.enabled and tel.listen else None
+    if endpoint is not None:
+        hint = f"watch live with: spray-hil telemetry --robot {cfg.robot.name} --connect {endpoint}"
+    else:
+        hint = "telemetry is off in this config (hil.telemetry)"
+    if args.foxglove is not None:
+        hint += (f"; in Foxglove open ws://{args.foxglove_host}:{args.foxglove} with the layout "
+                 "configs/foxglove/spray-hil.json")
+    return hint
 
 
 def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run") -> None:
@@ -324,10 +371,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     "--log", str(log), "--out", str(out_dir), *common]
         if args.telemetry_port is not None:
             run_args += ["--telemetry-port", str(args.telemetry_port)]
+        if args.foxglove is not None:
+            run_args += ["--foxglove", str(args.foxglove), "--foxglove-host", args.foxglove_host]
         if not args.json:
             console.print(f"[bold]spray-hil demo[/]: hub on 127.0.0.1:{port}, virtual drives, controller "
                           f"({args.controller}, {args.scenario}, {args.duration:g} s, {args.time_mode}); "
-                          f"watch live with: spray-hil telemetry --robot {cfg.robot.name}")
+                          f"{_viewer_hint(cfg, args)}")
         with rig.start_controller(port, args.time_mode, *run_args) as ctrl:
             try:
                 run = ctrl.wait(args.duration * 20 + 60)
@@ -351,6 +400,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # -------------------------------------------------------------- register
+
+
+def _add_foxglove_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--foxglove", type=PORT, nargs="?", const=FOXGLOVE_DEFAULT_PORT, default=None, metavar="PORT",
+                   help=bounded_help(f"serve the live view to Foxglove over WebSocket (default port "
+                                     f"{FOXGLOVE_DEFAULT_PORT}; needs the extra spray-hil[foxglove]; "
+                                     "layout configs/foxglove/spray-hil.json)", PORT))
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address the Foxglove server binds (default 127.0.0.1: this machine only)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -379,6 +437,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", metavar="DIR", help="write figures here")
     p.add_argument("--telemetry-port", type=PORT, metavar="PORT", help=bounded_help("Zenoh listen port on 127.0.0.1", PORT))
     p.add_argument("--no-telemetry", action="store_true")
+    _add_foxglove_args(p)
     p.add_argument("--supervise", action="store_true",
                    help="stay up after a safety stop or a lost bus: reconnect with backoff, keep the drives "
                         "disabled, resume only on SIGUSR1 (kill -USR1 PID); SIGTERM ends with the summary")
@@ -396,6 +455,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--time-mode", choices=TIME_MODES, default="lockstep")
     p.add_argument("--faults", metavar="FILE|NAME", help="run the demo under a fault script: a file or a built-in name (realistic, harsh)")
     p.add_argument("--telemetry-port", type=PORT, metavar="PORT", help=bounded_help("Zenoh listen port on 127.0.0.1", PORT))
+    _add_foxglove_args(p)
     p.add_argument("--out", default="out/demo", metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -1,7 +1,10 @@
 """``spray-hil telemetry``: watch a running controller's live state over Zenoh.
 
 Shows a refreshing table (one column per robot), or prints one JSON line per
-LoopState message with ``--json``. ``--query status|config|schema`` asks the
+LoopState message with ``--json``. The table's "age at viewer" row is this
+machine's wall clock minus the sample's Zenoh timestamp (the wall-clock time the
+controller's loop handed the state over; :mod:`spray_hil.runtime.telemetry`):
+the loop -> viewer latency when both clocks agree. ``--query status|config|schema`` asks the
 controller's queryables once and prints each reply as a JSON line.
 
 Exit status: 0 done, 1 bad arguments/config, 2 nothing arrived within
@@ -66,15 +69,20 @@ def _key(args: argparse.Namespace, leaf: str) -> str:
     return f"{args.prefix}/{args.robot or '*'}/{leaf}"
 
 
-def _receive(session: zenoh.Session, key: str, timeout_s: float | None) -> Iterator[bytes | None]:
-    """Yield payloads; yield None when ``timeout_s`` passed without one."""
+Received = tuple[bytes, int | None, int]  # payload, Zenoh timestamp (Unix ns), received (Unix ns)
+
+
+def _receive(session: zenoh.Session, key: str, timeout_s: float | None) -> Iterator[Received | None]:
+    """Yield (payload, stamp, received) per sample; yield None when ``timeout_s`` passed without one."""
+    from spray_hil.runtime.telemetry import sample_unix_ns
+
     # The Zenoh callback only enqueues; the main thread waits in short slices so
     # that Ctrl-C is handled promptly.
-    inbox: queue.Queue[bytes] = queue.Queue(maxsize=_INBOX_SIZE)
+    inbox: queue.Queue[Received] = queue.Queue(maxsize=_INBOX_SIZE)
 
     def on_sample(sample: zenoh.Sample) -> None:
         try:
-            inbox.put_nowait(sample.payload.to_bytes())
+            inbox.put_nowait((sample.payload.to_bytes(), sample_unix_ns(sample), time.time_ns()))
         except queue.Full:
             pass  # a slow terminal loses samples rather than memory
 
@@ -110,7 +118,13 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def _table(latest: dict[str, LoopState], counts: dict[str, int]) -> Any:
+def _age(ages_ns: dict[str, int | None], robot: str) -> str:
+    age = ages_ns.get(robot)
+    return "-" if age is None else f"{age / 1e6:.1f}"
+
+
+def _table(latest: dict[str, LoopState], counts: dict[str, int],
+           ages_ns: dict[str, int | None] | None = None) -> Any:
     from rich.table import Table
 
     table = Table(title="spray-hil telemetry", expand=False)
@@ -120,6 +134,7 @@ def _table(latest: dict[str, LoopState], counts: dict[str, int]) -> Any:
         table.add_column(robot, justify="right")
     rows: list[tuple[str, Any]] = [
         ("messages", lambda s, r: counts[r]),
+        ("age at viewer [ms]", lambda s, r: _age(ages_ns or {}, r)),
         ("t [s]", lambda s, r: f"{s.t_ns / 1e9:.3f}"),
         ("cycle", lambda s, r: s.cycle),
         ("controller / scenario", lambda s, r: f"{s.controller} / {s.scenario}"),
@@ -156,6 +171,7 @@ def _watch(args: argparse.Namespace, session: zenoh.Session, out: TextIO, err: T
     received = 0
     latest: dict[str, LoopState] = {}
     counts: dict[str, int] = {}
+    ages_ns: dict[str, int | None] = {}
     live = None
     if not args.json:
         from rich.console import Console
@@ -164,13 +180,14 @@ def _watch(args: argparse.Namespace, session: zenoh.Session, out: TextIO, err: T
         live = Live(_table(latest, counts), console=Console(file=out), refresh_per_second=10)
         live.start()
     try:
-        for payload in _receive(session, key, args.timeout):
-            if payload is None:
+        for item in _receive(session, key, args.timeout):
+            if item is None:
                 what = f"after {received} message(s)" if received else "at all"
                 print(f"spray-hil telemetry: no state on {key} for {args.timeout:g} s ({what}); "
                       "is the controller running with telemetry enabled, and is --connect "
                       "its listen endpoint?", file=err)
                 return EXIT_TIMEOUT
+            payload, stamp_ns, received_ns = item
             decoded = _decode(payload, err)
             if decoded is None:
                 continue
@@ -182,8 +199,9 @@ def _watch(args: argparse.Namespace, session: zenoh.Session, out: TextIO, err: T
             else:
                 latest[state.robot] = state
                 counts[state.robot] = counts.get(state.robot, 0) + 1
+                ages_ns[state.robot] = None if stamp_ns is None else received_ns - stamp_ns
                 assert live is not None
-                live.update(_table(latest, counts))
+                live.update(_table(latest, counts, ages_ns))
             if args.count is not None and received >= args.count:
                 return EXIT_OK
     finally:

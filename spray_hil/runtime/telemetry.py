@@ -27,6 +27,14 @@ key expression                      kind       payload
                                                (``.../schema/*`` returns all)
 ==================================  =========  ===============================================
 
+Every sample carries a Zenoh timestamp (``sample.timestamp``): the wall-clock
+Unix time at which the loop handed it over (:meth:`TelemetryPublisher.offer`, at
+the end of its cycle), in both time modes, stamped with this session's id. A
+subscriber on a clock-synchronised machine measures loop -> subscriber latency
+as its own ``time.time_ns()`` minus :func:`sample_unix_ns` ``(sample)``; the
+payload's ``t_ns`` stays loop time (docs/records.md). The sessions built here
+also turn Zenoh's timestamping on, so that nothing we put goes unstamped.
+
 Every Zenoh config built here disables multicast scouting and uses the given
 (default loopback ``tcp/127.0.0.1``) endpoints. A user's own Zenoh config file
 (``zenoh_config_file``) is used as it is, except for the keys listed in
@@ -98,6 +106,7 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("listen/endpoints", json.dumps(list(listen) if mode == "peer" else []))
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        config.insert_json5("timestamping/enabled", "true")
     except zenoh.ZError as exc:
         raise ConfigError(f"telemetry: invalid Zenoh setting ({mode=}, {listen=}, {connect=}): "
                           f"{exc}") from exc
@@ -119,6 +128,18 @@ def open_session(config: zenoh.Config, what: str) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         raise ConfigError(f"{what}: cannot open Zenoh session: {exc}") from exc
+
+
+def zenoh_timestamp(unix_ns: int, stamp_id: zenoh.TimestampId) -> zenoh.Timestamp:
+    """A Zenoh timestamp at wall-clock ``unix_ns`` carrying ``stamp_id`` (a session's id)."""
+    seconds, nanos = divmod(max(0, unix_ns), 1_000_000_000)
+    return zenoh.Timestamp(zenoh.NTP64(seconds, nanos), stamp_id)
+
+
+def sample_unix_ns(sample: zenoh.Sample) -> int | None:
+    """The Unix time (ns) a sample was stamped with, or None for an unstamped sample."""
+    stamp = sample.timestamp
+    return None if stamp is None else stamp.get_time_as_ntp64().as_nanos()
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,6 +195,7 @@ class TelemetryPublisher:
         loop_rate_hz: float,
         *,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self._robot = validate_robot_name(robot)
         if not loop_rate_hz > 0:
@@ -182,11 +204,13 @@ class TelemetryPublisher:
         self._loop_rate_hz = float(loop_rate_hz)
         self._keys = telemetry_keys(cfg.key_prefix, robot)
         self._clock_ns = clock_ns
+        self._wall_clock_ns = wall_clock_ns
         self._start_ns = clock_ns()
         self._every = max(1, round(loop_rate_hz / cfg.rate_hz))
         self._countdown = 1  # the first state goes out at once
-        self._queue: deque[LoopState] = deque(maxlen=cfg.queue_size)
-        self._faults: deque[FaultEvent] = deque(maxlen=FAULT_QUEUE_SIZE)
+        # (sample, wall-clock Unix ns when the loop handed it over): the Zenoh timestamp
+        self._queue: deque[tuple[LoopState, int]] = deque(maxlen=cfg.queue_size)
+        self._faults: deque[tuple[FaultEvent, int]] = deque(maxlen=FAULT_QUEUE_SIZE)
         self._wake = threading.Event()
         self._latest: LoopState | None = None
         self._last_fault: FaultEvent | None = None
@@ -205,6 +229,7 @@ class TelemetryPublisher:
                              config_file=cfg.zenoh_config_file, overrides=cfg.zenoh_overrides)
         self._session = open_session(zconf, f"telemetry for robot {robot!r}")
         try:
+            self._stamp_id = self._session.new_timestamp().get_id()
             self._declare(self._session)
         except zenoh.ZError as exc:
             self._session.close()
@@ -250,7 +275,7 @@ class TelemetryPublisher:
         if self._closing:
             return
         self._offered += 1
-        self._queue.append(state)  # a full deque drops its oldest entry
+        self._queue.append((state, self._wall_clock_ns()))  # a full deque drops its oldest entry
         self._wake.set()
 
     def offer_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
@@ -260,7 +285,7 @@ class TelemetryPublisher:
         if self._closing:
             return
         self._faults_offered += 1
-        self._faults.append(event)
+        self._faults.append((event, self._wall_clock_ns()))
         self._wake.set()
 
     # ---- the LoopSink protocol (spray_hil/sinks.py): states and faults are what
@@ -329,24 +354,24 @@ class TelemetryPublisher:
 
     def _drain(self) -> None:
         while self._faults:
-            event = self._faults.popleft()
+            event, fault_ns = self._faults.popleft()
             self._faults_taken += 1
-            if self._put(self._fault_pub, lambda: dumps_compact(fault_to_json_dict(event))):
+            if self._put(self._fault_pub, lambda: dumps_compact(fault_to_json_dict(event)), fault_ns):
                 self._faults_published += 1
         while self._queue:
             try:
-                state = self._queue.popleft()
+                state, state_ns = self._queue.popleft()
             except IndexError:  # pragma: no cover - only this thread pops
                 break
             self._taken += 1
-            if self._put(self._state_pub, lambda: to_json_bytes(state)):
+            if self._put(self._state_pub, lambda: to_json_bytes(state), state_ns):
                 self._published += 1
 
-    def _put(self, publisher: zenoh.Publisher, encode: Callable[[], bytes]) -> bool:
+    def _put(self, publisher: zenoh.Publisher, encode: Callable[[], bytes], unix_ns: int) -> bool:
         # Anything a bad sample or a broken session throws is counted, never
         # propagated: telemetry must not take the controller down.
         try:
-            publisher.put(encode())
+            publisher.put(encode(), timestamp=zenoh_timestamp(unix_ns, self._stamp_id))
             return True
         except Exception as exc:  # noqa: BLE001 - see comment above
             self._errors += 1
