@@ -1,12 +1,16 @@
 """Benchmark telemetry and recording at a 1 kHz loop (a measurement, not a test).
 
 Measures, in one run on this machine:
-  * cost of one ``TelemetryPublisher.offer()`` and of the recorder's ``log_*()``
-    calls as seen by the loop thread (median / p99, µs; timer overhead subtracted);
-  * loop wake-up lateness at 1 kHz without and with telemetry + recording
-    running in the same process (their background threads share the GIL);
+  * cost of one ``TelemetryPublisher.offer()``, of the recorder's ``log_*()``
+    calls and of the live Foxglove sink's ``log_state()`` (50 Hz, with a
+    foxglove.websocket.v1 client subscribed to every topic when ``websockets``
+    is installed) as seen by the loop thread (median / p99, µs; timer overhead
+    subtracted);
+  * loop wake-up lateness at 1 kHz without and with telemetry + recording +
+    Foxglove running in the same process (their background threads share the GIL);
   * end-to-end latency loop -> subscriber in another process over
-    tcp/127.0.0.1 (p50 / p99, µs; both sides read CLOCK_MONOTONIC);
+    tcp/127.0.0.1 (p50 / p99, µs): the subscriber's wall clock minus the
+    sample's Zenoh timestamp, as any subscriber measures it;
   * MCAP bytes per minute at 1 kHz with 5 CAN frames per cycle.
 
 Usage: python -m spray_hil.bench.telemetry [--seconds S] [--json]
@@ -23,11 +27,13 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from spray_hil.errors import SprayHilError
 from spray_hil.frames import CanFrame
 from spray_hil.runtime.recorder import FlightRecorder
 from spray_hil.runtime.telemetry import TelemetryConfig, TelemetryPublisher
@@ -47,10 +53,10 @@ c.insert_json5("listen/endpoints", "[]")
 c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
 lat = []
 def on(sample):
-    now = time.monotonic_ns()
+    now = time.time_ns()
     d = json.loads(sample.payload.to_bytes())
-    if d["cycle"] >= 0:
-        lat.append(now - d["t_ns"])
+    if d["cycle"] >= 0 and sample.timestamp is not None:
+        lat.append(now - sample.timestamp.get_time_as_ntp64().as_nanos())
 with zenoh.open(c) as s:
     s.declare_subscriber("spray_hil/*/state", on)
     print("ready", flush=True)
@@ -100,6 +106,58 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+class _FoxgloveReader:
+    """A foxglove.websocket.v1 client in a thread, subscribed to every channel, counting messages."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+
+        self._connection = connect(url, subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"])  # type: ignore[list-item]
+        self._ws = self._connection.__enter__()
+        self.received = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        subscribed = 0
+        try:
+            for raw in self._ws:
+                if isinstance(raw, bytes):
+                    self.received += 1
+                    continue
+                msg = json.loads(raw)
+                if msg["op"] == "advertise":
+                    subs = [{"id": subscribed + k, "channelId": c["id"]} for k, c in enumerate(msg["channels"])]
+                    subscribed += len(subs)
+                    self._ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        except Exception:  # noqa: BLE001 - the connection closes at the end of the benchmark
+            return
+
+    def close(self) -> None:
+        self._connection.__exit__(None, None, None)
+        self._thread.join(timeout=5.0)
+
+
+def _foxglove() -> tuple[Any, Any]:
+    """(sink, reader) for the benchmark, or (None, None) without the foxglove extra."""
+    try:
+        from spray_hil.runtime.foxglove import FoxgloveSettings, FoxgloveSink
+
+        sink = FoxgloveSink(FoxgloveSettings(port=0, rate_hz=50.0), "bench", LOOP_HZ)
+    except (ImportError, SprayHilError):
+        return None, None
+    try:
+        reader = _FoxgloveReader(sink.url)
+    except ImportError:
+        reader = None
+    else:
+        deadline = time.monotonic() + 30.0
+        while reader.received == 0 and time.monotonic() < deadline:  # until the client subscribed
+            sink.log_state(example_state())
+            time.sleep(0.001)
+    return sink, reader
+
+
 def bench_costs(seconds: float, workdir: Path) -> dict[str, Any]:
     cycles = int(seconds * LOOP_HZ)
     overhead = _timer_overhead_ns()
@@ -110,8 +168,10 @@ def bench_costs(seconds: float, workdir: Path) -> dict[str, Any]:
     offer_ns: list[float] = []
     log_state_ns: list[float] = []
     log_frame_ns: list[float] = []
+    foxglove_ns: list[float] = []
     mcap = workdir / "bench.mcap"
     tcfg = TelemetryConfig(listen=(_free_endpoint(),), rate_hz=50.0)
+    fox, reader = _foxglove()
     with TelemetryPublisher(tcfg, "bench", LOOP_HZ) as pub, \
             FlightRecorder(mcap, config_json={"bench": True}, dbc_text=None) as rec:
 
@@ -126,11 +186,20 @@ def bench_costs(seconds: float, workdir: Path) -> dict[str, Any]:
             for k, f in enumerate(stamped):
                 rec.log_frame("tx" if k < 2 else "rx", f)
             t3 = time.perf_counter_ns()
+            if fox is not None:
+                fox.log_state(state)
+                foxglove_ns.append(time.perf_counter_ns() - t3 - overhead)
             offer_ns.append(t1 - t0 - overhead)
             log_state_ns.append(t2 - t1 - overhead)
             log_frame_ns.append((t3 - t2 - overhead) / FRAMES_PER_CYCLE)
 
-        loaded = _loop(cycles, body)
+        try:
+            loaded = _loop(cycles, body)
+        finally:
+            if reader is not None:
+                reader.close()
+            if fox is not None:
+                fox.close()
     stats = rec.stats()
     size = mcap.stat().st_size
     return {
@@ -139,7 +208,10 @@ def bench_costs(seconds: float, workdir: Path) -> dict[str, Any]:
         "log_state": _summary_us(log_state_ns),
         "log_frame": _summary_us(log_frame_ns),
         "lateness_baseline": _summary_us(baseline),
-        "lateness_with_telemetry_and_recorder": _summary_us(loaded),
+        "lateness_with_telemetry_recorder_foxglove": _summary_us(loaded),
+        "foxglove_log_state": _summary_us(foxglove_ns) if foxglove_ns else None,
+        "foxglove": None if fox is None else {**dataclasses.asdict(fox.stats()),
+                                              "client_messages": None if reader is None else reader.received},
         "recorder_dropped": dict(stats.dropped),
         "mcap_bytes_per_minute": size * 60.0 / seconds,
         "mcap_bytes": size,
@@ -193,10 +265,14 @@ def _print_table(result: dict[str, Any]) -> None:
     rows = [("offer() (telemetry 50 Hz)", c["offer"]), ("log_state()", c["log_state"]),
             ("log_frame() per frame", c["log_frame"]),
             ("loop lateness, idle process", c["lateness_baseline"]),
-            ("loop lateness, telemetry + recorder", c["lateness_with_telemetry_and_recorder"]),
+            ("Foxglove log_state() (50 Hz, client subscribed)", c["foxglove_log_state"]),
+            ("loop lateness, telemetry + recorder + Foxglove", c["lateness_with_telemetry_recorder_foxglove"]),
             ("latency loop->subscriber @ 50 Hz", result["latency_50hz"]),
             ("latency loop->subscriber @ 1 kHz", result["latency_1khz"])]
     for name, s in rows:
+        if s is None:
+            table.add_row(name, "-", "-", "not installed (spray-hil[foxglove])")
+            continue
         table.add_row(name, f"{s['p50_us']:.1f}", f"{s['p99_us']:.1f}", f"{s['max_us']:.1f}")
     console = Console()
     console.print(table)

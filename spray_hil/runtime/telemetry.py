@@ -33,7 +33,9 @@ the end of its cycle), in both time modes, stamped with this session's id. A
 subscriber on a clock-synchronised machine measures loop -> subscriber latency
 as its own ``time.time_ns()`` minus :func:`sample_unix_ns` ``(sample)``; the
 payload's ``t_ns`` stays loop time (docs/records.md). The sessions built here
-also turn Zenoh's timestamping on, so that nothing we put goes unstamped.
+also turn Zenoh's timestamping on, so that nothing we put goes unstamped (a
+receiving session with timestamping on restamps a sample stamped further in the
+future than its clock allows, Zenoh's rule for its hybrid logical clock).
 
 Every Zenoh config built here disables multicast scouting and uses the given
 (default loopback ``tcp/127.0.0.1``) endpoints. A user's own Zenoh config file

@@ -247,3 +247,30 @@ def test_sink_through_the_fanout_like_the_loop() -> None:
             fan.log_state(dataclasses.replace(example_state(), cycle=cycle))
         fan.log_fault(7, "controller", "stall", "25 ms")
     assert fox.stats().offered == 3 and fox.stats().faults_offered == 1
+
+
+@pytest.mark.processes
+def test_run_serves_foxglove_on_loopback_during_a_real_hil_run(tmp_path: Path) -> None:
+    """``spray-hil run --foxglove PORT`` (hub, virtual drives, controller as processes, lockstep)."""
+    from spray_hil.runtime.rig import config_with_hil, free_port, hub_and_drives, start_controller
+
+    cfg = config_with_hil("asr", {"loop": {"time_mode": "lockstep"}, "telemetry": {"enabled": False}}, tmp_path)
+    port = free_port()
+    with hub_and_drives("lockstep", ["--config", str(cfg)]) as (_, _, bus_port):
+        with start_controller(bus_port, "lockstep", "--duration", "600", "--no-log", "--foxglove", str(port),
+                              config=cfg) as ctrl:
+            ctrl.wait_line(f"Foxglove live view on ws://127.0.0.1:{port}", 60)
+            with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
+                client.pump(lambda: set(client.by_topic()) >= set(LIVE_TOPICS), 30, "the channels")
+                client.subscribe(["/state", "/pose", "/tf"])
+                client.pump(lambda: all(len(client.messages(t)) >= 3 for t in ("/state", "/pose", "/tf")), 60,
+                            "states, poses and transforms from the running controller")
+            run = ctrl.stop()
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["fault"] == "" and summary["stopped_by"] == "SIGTERM"
+    assert summary["foxglove_url"] == f"ws://127.0.0.1:{port}" and summary["foxglove"]["errors"] == 0
+    states = [m.json() for m in client.messages("/state")]
+    assert {s["robot"] for s in states} == {"asr-01"} and states[-1]["cycle"] > states[0]["cycle"]
+    validator = strict_validator(recorder_schemas()["spray_hil.LoopState"])
+    for state in states:
+        validator.validate(state)

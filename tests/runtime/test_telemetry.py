@@ -347,3 +347,50 @@ def test_subscribe_example_script_prints_states(endpoint: str) -> None:
     line = next(line for line in lines if line.startswith("asr-01 t="))
     assert "t=    2.000 s" in line and "error=0.0224 m" in line
     assert proc.returncode == 0  # Ctrl-C exits cleanly
+
+
+def test_samples_carry_the_wall_clock_time_the_loop_handed_them_over(endpoint: str) -> None:
+    """Zenoh timestamps: Unix ns at offer(), so a subscriber measures loop -> subscriber latency."""
+    from spray_hil.runtime.telemetry import sample_unix_ns
+
+    stamps: list[tuple[str, int | None]] = []
+    session = zenoh.open(zenoh_config(connect=(endpoint,)))
+    session.declare_subscriber("spray_hil/*/*", lambda s: stamps.append((str(s.key_expr), sample_unix_ns(s))))
+    clock = [1_700_000_000_000_000_000]
+
+    def wall() -> int:
+        clock[0] += 1_000_000
+        return clock[0]
+
+    cfg = TelemetryConfig(listen=(endpoint,), rate_hz=1000.0)
+    try:
+        with TelemetryPublisher(cfg, "asr-01", 1000.0, wall_clock_ns=wall) as pub:
+            offer_until(pub, lambda: any(k.endswith("/state") for k, _ in stamps), "the first state")
+            pub.offer_fault(1, "controller", "stall", "25 ms")
+            wait_until(lambda: any(k.endswith("/fault") for k, _ in stamps), 30, "the fault")
+    finally:
+        session.close()
+    states = [t for k, t in stamps if k.endswith("/state")]
+    fault = next(t for k, t in stamps if k.endswith("/fault"))
+    # every stamp is one the injected wall clock gave at offer time, in order
+    assert states and all(t is not None and t % 1_000_000 == 0 and t > 1_700_000_000_000_000_000 for t in states)
+    assert states == sorted(states) and fault is not None and fault > states[0]
+    # the sessions we build turn Zenoh's timestamping on
+    assert json.loads(zenoh_config(connect=(endpoint,)).get_json("timestamping/enabled")) is True
+
+
+def test_real_clock_stamps_give_a_plausible_latency(endpoint: str, local_subscriber: Any) -> None:
+    from spray_hil.runtime.telemetry import sample_unix_ns
+
+    ages: list[int] = []
+    session, _, _ = local_subscriber
+
+    def on(sample: zenoh.Sample) -> None:
+        stamp = sample_unix_ns(sample)
+        assert stamp is not None
+        ages.append(time.time_ns() - stamp)
+
+    session.declare_subscriber("spray_hil/*/state", on)
+    with publisher(endpoint) as pub:
+        offer_until(pub, lambda: len(ages) >= 5, "five stamped states")
+    assert all(0 <= age < 60_000_000_000 for age in ages)  # after the offer, never before it
