@@ -19,6 +19,7 @@ from typing import Any, Final, Literal, get_args
 
 from pydantic import Field, field_validator, model_validator
 
+from spray_hil.cia402 import Cia402Config
 from spray_hil.config_base import Frozen
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.protocol import ProtocolConfig
@@ -194,3 +195,4 @@ class HilConfig(Frozen):
     telemetry: TelemetryConfig = TelemetryConfig()
     recorder: RecorderConfig = RecorderConfig()
     realtime: RealtimeConfig = RealtimeConfig()
+    cia402: Cia402Config = Cia402Config()  # used by the cia402 driver and drive family
