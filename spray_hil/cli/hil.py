@@ -109,6 +109,10 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
         from spray_hil.virtual_bus.faults import load_fault_script
 
         faults = load_fault_script(args.faults)
+    if hil.loop.driver == "cia402":
+        return _serve_cia402(cfg, args, faults)
+    if args.cia402_modes is not None or args.cia402_fault:
+        raise ConfigError("drive-sim: --cia402-modes/--cia402-fault need a config with hil.loop.driver: cia402")
     bus = open_bus(hil.transport)
     drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -133,6 +137,58 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     return code
 
 
+def _serve_cia402(cfg: Config, args: argparse.Namespace, faults: Any) -> int:
+    """drive-sim for ``hil.loop.driver: cia402``: the virtual CiA 402 pair (spray_hil.virtual_bus.cia402_sim)."""
+    from spray_hil.drivers.transport import open_bus
+    from spray_hil.virtual_bus.cia402_sim import VirtualCia402Drives
+
+    hil = cfg.hil
+    if args.reconnect:
+        raise ConfigError("drive-sim: --reconnect is not available for the cia402 drive family")
+    bus = open_bus(hil.transport)
+    drives = VirtualCia402Drives(bus, cfg, args.scenario, hil.loop.time_mode, faults=faults,
+                                 supported_modes=args.cia402_modes, injected=args.cia402_fault or ())
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: drives.stop())
+    realtime = _apply_realtime(hil, "drive-sim")
+    print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.cia402.node_ids} family=cia402",
+          flush=True)
+    code = 0
+    try:
+        drives.serve(args.duration)
+    except BusError as exc:
+        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        drives.close()
+    if args.json:
+        print(json.dumps({**drives.summary(), "realtime": realtime}), flush=True)
+    return code
+
+
+def _modes_arg(text: str) -> int:
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (e.g. 0x200)") from None
+    if not 0 <= value <= 0xFFFFFFFF:
+        raise argparse.ArgumentTypeError(f"{text} is outside 0..0xFFFFFFFF")
+    return value
+
+
+def _fault_arg(text: str) -> Any:
+    from spray_hil.virtual_bus.cia402_sim import InjectedFault
+
+    try:
+        node, at_s, code = text.split(":")
+        fault = InjectedFault(int(node, 0), float(at_s), int(code, 0))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NODE:SECONDS:CODE (e.g. 1:2.5:0x2310)") from None
+    if not (1 <= fault.node_id <= 127 and 0 <= fault.at_s <= 604800 and 0 < fault.code <= 0xFFFF):
+        raise argparse.ArgumentTypeError(f"{text}: node 1..127, seconds 0..604800, code 0x0001..0xFFFF")
+    return fault
+
+
 # ------------------------------------------------------------------- run
 
 
@@ -140,6 +196,9 @@ def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
     from spray_hil.drivers.registry import get_driver_class
 
     cls = get_driver_class(hil.loop.driver)
+    if hil.loop.driver == "cia402":  # its bring-up needs the motor, the drive and hil.cia402
+        return cls.open(transport=hil.transport, protocol=hil.protocol, config=cfg.model_copy(update={"hil": hil}),
+                        on_frame=on_frame)
     # the driver's own silence bound follows the drives' configured heartbeat (1.5 periods)
     return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame,
                     heartbeat_period_ns=hil.drive_logic.heartbeat_period_ns)
@@ -363,6 +422,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--faults", metavar="FILE|NAME", help="fault script, a file or a built-in name (drive-level faults: silence, encoder glitches)")
     p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
+    p.add_argument("--cia402-modes", type=_modes_arg, metavar="BITS",
+                   help="cia402 family: supported drive modes 0x6502 to advertise (default: the EDS's, CST)")
+    p.add_argument("--cia402-fault", type=_fault_arg, action="append", metavar="NODE:S:CODE",
+                   help="cia402 family: drive fault with EMCY CODE at S seconds after the first frame (repeatable)")
     _add_bus_args(p)
     p.set_defaults(func=cmd_drive_sim)
 
