@@ -1,0 +1,96 @@
+"""The CiA 402 family across real processes over the hub: hub, virtual CiA 402 drives, controller."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from spray_hil.runtime import rig
+
+pytestmark = pytest.mark.processes
+CONFIG = "asr-cia402"
+
+
+def _drives(port: int, *extra: str) -> rig.Child:
+    return rig.start_drives(port, "lockstep", *extra, config=CONFIG, scenario="straight")
+
+
+@pytest.mark.xfail(strict=True, reason="the interim voltage→torque bridge does not track yet (docs/cia402.md, 'What is left')")
+def test_controller_brings_the_drives_up_and_tracks_the_line() -> None:
+    hub, port = rig.start_hub()
+    try:
+        drives = _drives(port)
+        try:
+            ctl = rig.start_controller(port, "lockstep", "--duration", "6", "--no-telemetry", config=CONFIG,
+                                       scenario="straight")
+            done = ctl.wait(300)
+            summary = rig.last_json(done.stdout)
+            assert done.returncode == 0, done.stderr
+            assert summary["fault"] == "" and summary["max_position_error_m"] < 0.06
+        finally:
+            sim = rig.last_json(drives.stop().stdout)
+        assert sim["family"] == "cia402" and sim["syncs"] >= 3000 and sim["emcy"] == []
+        events = [e["state"] for e in sim["nodes"][0]["events"]]
+        assert events[:3] == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
+        assert sim["states"] == ["SWITCH ON DISABLED", "SWITCH ON DISABLED"]  # quick stop, disable voltage
+    finally:
+        hub.stop()
+
+
+def test_a_killed_controller_gets_the_drives_communication_loss_reaction() -> None:
+    hub, port = rig.start_hub()
+    try:
+        drives = _drives(port)
+        try:
+            ctl = rig.start_controller(port, "lockstep", "--duration", "60", "--no-telemetry", config=CONFIG,
+                                       scenario="straight")
+            time.sleep(8)  # bring-up and a few hundred cycles on a loaded machine
+            ctl.stop(signal.SIGKILL)
+            time.sleep(1.0)  # > hil.cia402.consumer_timeout_ms
+        finally:
+            sim = rig.last_json(drives.stop().stdout)
+        codes = {(e["node"], e["code"]) for e in sim["emcy"]}
+        assert codes == {(1, 0x8130), (2, 0x8130)}  # heartbeat consumer: the controller is gone
+        assert all(n["comm_lost"] for n in sim["nodes"])
+        # 0x6007 = 3: quick stop (a lockstep plant without SYNC stays frozen, so it is still braking)
+        assert all("QUICK STOP ACTIVE" in [e["state"] for e in n["events"]] for n in sim["nodes"])
+    finally:
+        hub.stop()
+
+
+def test_a_drive_without_cst_is_refused_with_one_line_before_any_motion() -> None:
+    hub, port = rig.start_hub()
+    try:
+        drives = _drives(port, "--cia402-modes", "0x100")
+        try:
+            ctl = rig.start_controller(port, "lockstep", "--duration", "2", "--no-telemetry", config=CONFIG,
+                                       scenario="straight")
+            done = ctl.wait(120)
+        finally:
+            sim = rig.last_json(drives.stop().stdout)
+        assert done.returncode != 0
+        assert "does not support CST" in done.stderr and "Traceback" not in done.stderr
+        assert sim["syncs"] == 0 and sim["states"] == ["SWITCH ON DISABLED", "SWITCH ON DISABLED"]
+    finally:
+        hub.stop()
+
+
+def test_emcy_in_a_run_is_a_safe_stop_with_the_code() -> None:
+    hub, port = rig.start_hub()
+    try:
+        drives = _drives(port, "--cia402-fault", "2:6:0x2310")
+        try:
+            ctl = rig.start_controller(port, "lockstep", "--duration", "60", "--no-telemetry", config=CONFIG,
+                                       scenario="straight")
+            done = ctl.wait(240)
+        finally:
+            sim = rig.last_json(drives.stop().stdout)
+        summary = rig.last_json(done.stdout)
+        assert done.returncode == 3, done.stderr
+        assert "right drive reports FAULT" in summary["fault"] and "flags 0x231008" in summary["fault"]  # OVERCURRENT, EMCY 0x2310
+        assert (sim["emcy"][0]["node"], sim["emcy"][0]["code"]) == (2, 0x2310)  # later: 0x8130, the controller gone
+        assert sim["nodes"][0]["state"] == "SWITCH ON DISABLED"
+    finally:
+        hub.stop()
