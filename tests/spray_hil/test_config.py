@@ -188,14 +188,14 @@ def test_an_empty_config_file_is_an_error(tmp_path: Path, text: str) -> None:
     path.write_text(text)
     with pytest.raises(ConfigError) as exc:
         resolve_config(str(path))
-    assert str(exc.value) == f"{path}: empty config file — name a built-in (asr, paper) or give a full config"
+    assert str(exc.value) == f"{path}: empty config file — name a built-in (asr, asr-cia402, paper) or give a full config"
 
 
 def test_an_empty_config_file_fails_the_command(tmp_path: Path) -> None:
     (tmp_path / "x.yaml").write_text("# nothing yet\n")
     sim = _cli("sim", "--config", "x.yaml", "--json", cwd=tmp_path)
     assert sim.returncode == 2
-    assert sim.stderr == "spray-hil sim: error: x.yaml: empty config file — name a built-in (asr, paper) or give a full config\n"
+    assert sim.stderr == "spray-hil sim: error: x.yaml: empty config file — name a built-in (asr, asr-cia402, paper) or give a full config\n"
 
 
 # ------------------------------------------------------------ one-line errors
