@@ -5,8 +5,10 @@
 # Values the paper does not give (docs/design.md §2), and why:
 # - supply 24 V: the usual battery bus of 70 W servo drives; top speed then
 #   24 V × 14.89 rad/s/V / 33 × 0.05 m ≈ 0.54 m/s.
-# - current limit 5.5 A: 70 W / 24 V ≈ 2.9 A continuous, ~2× peak for acceleration
-#   (the drive's inner current loop; it caps motor torque at 0.14 N·m, 4.6 N·m at the wheel).
+# - current limit 5.5 A: 70 W / 24 V ≈ 2.9 A rated (continuous), ~1.9× rated as the peak
+#   for acceleration (the drive's inner current loop; it caps motor torque at 0.14 N·m,
+#   4.6 N·m at the wheel). configs/paper.yaml uses the same 24 V / 5.5 A, so every
+#   controller on both configs runs under equal limits (docs/results.md).
 # - encoder 2048 counts/rev after quadrature on the motor shaft (512-line encoder):
 #   67 584 counts per wheel turn, 4.6 µm of travel per count.
 # - body 40 kg, yaw inertia 2 kg·m², rolling resistance 0.04 on greenhouse soil.
@@ -50,14 +52,18 @@ controller:
   # 500 Hz loads a 500 kbit/s bus to 54 % and a 1 Mbit/s bus to 27 %; 1 kHz fits
   # only at 1 Mbit/s (54 %), see docs/protocol.md
   rate_hz: 500
-  # kappa = 60 1/s: 12x the surface's natural frequency; faster reaching only feeds
-  # encoder quantization into the voltage (the geared drive rejects load itself)
-  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
+  # every law, SSMC included, tuned by tools/tune_baselines.py on scenarios outside the
+  # comparison (docs/tuning.md). SSMC: a slower surface (wn = 2.7 rad/s, zeta = 0.65) with
+  # faster reaching
+  ssmc: {c1: 3.531, c2: 7.307, gamma: 0.95, reaching_rate_per_s: 215.7}
+  # the paper's surface (c1 = 6.5, c2 = 25: wn = 5 rad/s) at kappa = 60 1/s (12x the surface's
+  # natural frequency; faster reaching only feeds encoder quantization into the voltage):
+  # the ssmc-paper variant of the comparison
+  ssmc_paper: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
   guidance: {lookahead_m: 0.25}
-  # baselines tuned by tools/tune_baselines.py on scenarios outside the comparison (docs/tuning.md)
   pid: {kp_v_per_rad: 2.281, ki_v_per_rad_s: 23.75, kd_v_s_per_rad: 0.01281, derivative_filter_hz: 100.0}
   fuzzy: {error_scale_rad: 4.33, rate_scale_rad_s: 221.2, integral_gain_v_per_rad_s: 43.3, output_scale_v: 22.8, feedforward: false}
-  smc: {c1: 6.5, c2: 25.0, beta_v: 0.02774}
+  smc: {c1: 8.403, c2: 19.51, beta_v: 0.1227}
 scenario:
   duration_s: 12.0
   straight_speed_m_s: 0.3

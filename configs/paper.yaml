@@ -7,8 +7,13 @@
 #   0.54 m/s and cannot reach y = 1 from P(0) = [0, 0, π/3] in 1.5 s;
 # - body: eq. 11/17 is the whole plant in the paper — no robot mass, no tank, no
 #   rolling resistance — so the body terms are zero;
-# - voltage range: the paper states none; its figures need a few volts at most with
-#   the coaxial reading, we allow a 32 V supply (the protocol carries ±32.767 V) and a current limit that never binds;
+# - supply and current limit: the paper states none. Every controller of the comparison
+#   runs under the SAME limits on both configs (docs/results.md, "Equal actuator limits"),
+#   those of the real 70 W drive (configs/asr.yaml): a 24 V supply (the controller may
+#   command 0.95 x 24 = 22.8 V) and a 5.5 A current limit. Reading: rated current
+#   70 W / 24 V = 2.9 A, peak ~1.9x rated for acceleration = 5.5 A (0.14 N·m at the
+#   shaft). An earlier 32 V / 200 A reading let the baselines draw ~50 A, which no
+#   70 W drive delivers;
 # - encoder: not stated; a fine 16-bit encoder (65536 counts/rev) so quantization
 #   plays no part, as in a continuous-time MATLAB run.
 robot:
@@ -31,19 +36,23 @@ motor:
 drive:
   gear_ratio: 1.0
   encoder_counts_per_rev: 65536
-  supply_voltage_v: 32.0
-  current_limit_a: 200.0
+  supply_voltage_v: 24.0
+  current_limit_a: 5.5
 controller:
   kind: ssmc
   rate_hz: 1000
-  # kappa = 1000 1/s: the bare motor is so light that a 0.1 V residual moves it
-  # centimetres at 1 Hz; fast reaching keeps s near zero (see docs/results.md)
-  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 1000.0}
+  # every law, SSMC included, tuned by tools/tune_baselines.py on scenarios outside the
+  # comparison, under the limits above (docs/tuning.md). SSMC: c2 ended on the search bound
+  # (100x the paper's 25): wn = 50 rad/s, zeta = 0.77
+  ssmc: {c1: 76.75, c2: 2500.0, gamma: 0.95, reaching_rate_per_s: 178.5}
+  # the paper's surface (c1 = 6.5, c2 = 25: wn = 5 rad/s) at kappa = 1000 1/s (the bare motor is so
+  # light that a 0.1 V residual moves it centimetres at 1 Hz; fast reaching keeps s near zero):
+  # the ssmc-paper variant of the comparison
+  ssmc_paper: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 1000.0}
   guidance: {lookahead_m: 0.15}
-  # baselines tuned by tools/tune_baselines.py on scenarios outside the comparison (docs/tuning.md)
-  pid: {kp_v_per_rad: 31.6, ki_v_per_rad_s: 1955.0, kd_v_s_per_rad: 0.2584, derivative_filter_hz: 100.0}
-  fuzzy: {error_scale_rad: 8.245, rate_scale_rad_s: 41.96, integral_gain_v_per_rad_s: 61.8, output_scale_v: 30.4, feedforward: false}
-  smc: {c1: 6.5, c2: 25.0, beta_v: 0.06868}
+  pid: {kp_v_per_rad: 102.9, ki_v_per_rad_s: 605.5, kd_v_s_per_rad: 0.4579, derivative_filter_hz: 100.0}
+  fuzzy: {error_scale_rad: 6.111, rate_scale_rad_s: 74.45, integral_gain_v_per_rad_s: 64.17, output_scale_v: 22.8, feedforward: false}
+  smc: {c1: 26.23, c2: 227.6, beta_v: 0.06984}
 scenario:
   duration_s: 10.0
   straight_speed_m_s: 0.3

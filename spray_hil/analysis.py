@@ -88,9 +88,13 @@ def _jacobian(step: "callable[[NDArray[np.float64]], NDArray[np.float64]]", size
     return jac
 
 
-def closed_loop_eigenvalues(cfg: Config, kind: str, rate_hz: float, mismatch: float = 0.0) -> LoopEigen:
+def closed_loop_eigenvalues(
+    cfg: Config, kind: str, rate_hz: float, mismatch: float = 0.0, name: str | None = None
+) -> LoopEigen:
+    """``name`` labels the loop (default: the kind), e.g. ``ssmc-paper`` for that variant."""
     loop = _Loop(cfg, kind, 1.0 / rate_hz, mismatch)
-    label = kind if mismatch == 0.0 else f"{kind} (plant {mismatch:+.0%})"
+    name = kind if name is None else name
+    label = name if mismatch == 0.0 else f"{name} (plant {mismatch:+.0%})"
     return LoopEigen(label, rate_hz, np.linalg.eigvals(_jacobian(loop.step, loop.size)))
 
 
@@ -108,14 +112,20 @@ def literal_ideal_eigenvalues(cfg: Config, rate_hz: float) -> LoopEigen:
 
 
 def analyze(cfg: Config, rates_hz: list[float] | None = None, mismatches: tuple[float, ...] = (-0.2, 0.2)) -> list[LoopEigen]:
-    """Eigenvalues for the configured law, the paper's literal law, and the mismatch cases."""
+    """Eigenvalues for the configured law, the paper's literal law, and the mismatch cases.
+
+    For the ssmc kind both SSMC variants of the comparison: the configured (tuned) law, and
+    ``ssmc-paper`` (the paper's surface, ``controller.ssmc_paper``), each with the mismatches.
+    """
     rates = rates_hz or [cfg.controller.rate_hz]
     kind = cfg.controller.kind if cfg.controller.kind != "ssmc-literal" else "ssmc"
+    variants = [(kind, cfg)] + ([("ssmc-paper", cfg.with_law("ssmc-paper"))] if kind == "ssmc" else [])
     out: list[LoopEigen] = []
     for rate in rates:
-        out.append(closed_loop_eigenvalues(cfg, kind, rate))
-        for m in mismatches:
-            out.append(closed_loop_eigenvalues(cfg, kind, rate, m))
+        for name, vcfg in variants:
+            out.append(closed_loop_eigenvalues(vcfg, kind, rate, name=name))
+            for m in mismatches:
+                out.append(closed_loop_eigenvalues(vcfg, kind, rate, m, name=name))
         out.append(closed_loop_eigenvalues(cfg, "ssmc-literal", rate))
         out.append(literal_ideal_eigenvalues(cfg, rate))
     return out

@@ -152,6 +152,12 @@ class PidConfig(Frozen):
 
 ControllerKind = Literal["ssmc", "smc", "fuzzy", "pid", "ssmc-literal"]
 
+# The laws the comparison reports (docs/results.md). ``ssmc-paper`` is not a controller kind but a
+# config variant: the same ``ssmc`` law (same code, same compiled kernel, same HIL path) with
+# ``controller.ssmc_paper`` as its parameters, so the tuned and the paper's surface run side by side.
+LawName = Literal["ssmc", "ssmc-paper", "smc", "fuzzy", "pid"]
+COMPARED_LAWS: tuple[LawName, ...] = ("ssmc", "ssmc-paper", "smc", "fuzzy", "pid")
+
 
 class ControllerConfig(Frozen):
     kind: ControllerKind = "ssmc"
@@ -159,6 +165,9 @@ class ControllerConfig(Frozen):
     guidance: GuidanceConfig = GuidanceConfig()
     observer: ObserverConfig = ObserverConfig()
     ssmc: SsmcConfig = SsmcConfig()
+    ssmc_paper: SsmcConfig = Field(
+        SsmcConfig(), description="the paper's surface (c1 = 6.5, c2 = 25) for the ssmc-paper variant of the comparison"
+    )
     smc: SmcConfig = SmcConfig()
     fuzzy: FuzzyConfig = FuzzyConfig()
     pid: PidConfig = PidConfig()
@@ -286,6 +295,14 @@ class Config(Frozen):
 
     def with_controller(self, kind: ControllerKind) -> "Config":
         return self.model_copy(update={"controller": self.controller.model_copy(update={"kind": kind})})
+
+    def with_law(self, name: LawName | ControllerKind) -> "Config":
+        """The config that runs one law of the comparison: a controller kind, or ``ssmc-paper``
+        (kind ``ssmc`` with ``controller.ssmc_paper`` as its parameters)."""
+        if name == "ssmc-paper":
+            c = self.controller
+            return self.model_copy(update={"controller": c.model_copy(update={"kind": "ssmc", "ssmc": c.ssmc_paper})})
+        return self.with_controller(name)
 
 
 def parse_config(text: str, source: str = "<string>", model: type[BaseModel] = Config) -> Any:

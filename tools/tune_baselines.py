@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Honest, runnable tuning of the baseline laws (pid, fuzzy, fuzzy with feed-forward, smc's beta).
+"""Honest, runnable tuning of every law: SSMC's surface and reaching rate, and the baselines
+(pid, fuzzy, fuzzy with feed-forward, smc's surface and beta), by the same runs, cost, optimizer and budget.
 
 Procedure (docs/tuning.md has the reasoning and the results):
 
@@ -25,17 +26,18 @@ Procedure (docs/tuning.md has the reasoning and the results):
   smoothness price, not a ban on effort).
 - Search: a coarse grid around an analytic start point evaluated in parallel,
   then Nelder–Mead in log-parameters from the best grid point, within 100× of
-  the start, with a bounded number of cost evaluations (``--budget``); smc's
-  single beta gets a log grid and a bounded scalar search. Start points: pid —
-  the gains that give it the SSMC's nominal closed-loop poles
+  the start (1000× for smc), with a bounded number of cost evaluations
+  (``--budget``); a single-parameter law would get a bounded scalar search. Start points: pid —
+  the gains that give it the nominal closed-loop poles of SSMC on the paper's surface
   (:func:`spray_hil.pid.matched_pid_gains`); fuzzy — the same small-signal gains
   mapped to scales (E = U/kp, DE = U/kd, Ki = ki, U = the controller's voltage
-  limit); smc — the config's beta.
+  limit); smc — the paper's surface and β = 1 V, searched in (c1, c2, β); ssmc — the paper's surface (c1, c2) and the
+  config's reaching rate κ (``controller.ssmc_paper``), searched in (c1, c2, κ).
 
-Prints the per-law table (before / at the start point / tuned), the SSMC
-reference on the same runs, and a YAML snippet per config to paste into
+Prints the per-law table (before / at the start point / tuned), ``ssmc-paper``
+(the paper's surface, untuned) as the reference on the same runs, and a YAML snippet per config to paste into
 configs/. ``--validate`` also runs the tuned laws and SSMC on the comparison
-scenarios (straight, circle, curve) and reports the metrics of
+scenarios (straight, circle, curve), with ssmc-paper beside them, and reports the metrics of
 :mod:`spray_hil.metrics` (settling time, RMS after settling).
 
     .venv/bin/python tools/tune_baselines.py --validate            # both configs, all laws
@@ -67,7 +69,7 @@ from spray_hil.pid import matched_pid_gains
 from spray_hil.simulator import simulate
 from spray_hil.trajectories import make_trajectory
 
-LAWS = ("pid", "fuzzy", "fuzzy-ff", "smc")
+LAWS = ("ssmc", "pid", "fuzzy", "fuzzy-ff", "smc")
 COMPARISON_SCENARIOS: tuple[ScenarioName, ...] = ("straight", "circle", "curve")
 TUNING_SINE_HZ = 0.7  # the comparison runs use 1 Hz
 RMS_FLOOR_M = 1e-3  # below a millimetre every law is equally good for spraying
@@ -228,7 +230,7 @@ class Search:
 
 
 def pid_search(cfg: Config) -> Search:
-    kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller)
+    kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller.model_copy(update={"ssmc": cfg.controller.ssmc_paper}))
 
     def overrides(v: Sequence[float]) -> dict[str, Any]:
         return {"pid": {"kp_v_per_rad": v[0], "ki_v_per_rad_s": v[1], "kd_v_s_per_rad": v[2]}}
@@ -239,7 +241,7 @@ def pid_search(cfg: Config) -> Search:
 
 
 def fuzzy_search(cfg: Config, feedforward: bool) -> Search:
-    kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller)
+    kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller.model_copy(update={"ssmc": cfg.controller.ssmc_paper}))
     u = nominal_wheel_model(cfg).voltage_limit_v
 
     def overrides(v: Sequence[float]) -> dict[str, Any]:
@@ -259,14 +261,31 @@ def fuzzy_search(cfg: Config, feedforward: bool) -> Search:
 
 
 def smc_search(cfg: Config) -> Search:
-    def overrides(v: Sequence[float]) -> dict[str, Any]:
-        return {"smc": {"beta_v": v[0]}}
+    """sgn-SMC gets its surface searched as SSMC does (c1, c2 from the paper's), and β from 1 V."""
+    p = cfg.controller.ssmc_paper
 
-    grid = tuple((f,) for f in (0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0))
-    return Search("smc", "smc", ("beta_v",), (1.0,), overrides, grid, bound=1000.0)
+    def overrides(v: Sequence[float]) -> dict[str, Any]:
+        return {"smc": {"c1": v[0], "c2": v[1], "beta_v": v[2]}}
+
+    grid = tuple((a, a * a, f) for a in (0.5, 1.0, 2.0) for f in (0.01, 0.1, 1.0) if (a, f) != (1.0, 1.0))
+    return Search("smc", "smc", ("c1", "c2", "beta_v"), (p.c1, p.c2, 1.0), overrides, grid, bound=1000.0)
+
+
+def ssmc_search(cfg: Config) -> Search:
+    """From the paper's surface at the config's κ: the surface's bandwidth (c1 ∝ a, c2 ∝ a²,
+    ζ kept), κ alone, and the damping (c1 alone)."""
+    p = cfg.controller.ssmc_paper
+
+    def overrides(v: Sequence[float]) -> dict[str, Any]:
+        return {"ssmc": {"c1": v[0], "c2": v[1], "reaching_rate_per_s": v[2]}}
+
+    grid = tuple((a, a * a, b) for a in (0.5, 1.0, 2.0) for b in (0.25, 1.0, 4.0) if (a, b) != (1.0, 1.0))
+    return Search("ssmc", "ssmc", ("c1", "c2", "reaching_rate_per_s"), (p.c1, p.c2, p.reaching_rate_per_s), overrides, grid)
 
 
 def make_search(label: str, cfg: Config) -> Search:
+    if label == "ssmc":
+        return ssmc_search(cfg)
     if label == "pid":
         return pid_search(cfg)
     if label in ("fuzzy", "fuzzy-ff"):
@@ -283,6 +302,8 @@ def current_overrides(label: str, cfg: Config) -> dict[str, Any]:
         return {"pid": c.pid.model_dump()}
     if label in ("fuzzy", "fuzzy-ff"):
         return {"fuzzy": {**c.fuzzy.model_dump(), "feedforward": label == "fuzzy-ff"}}
+    if label == "ssmc":
+        return {"ssmc": c.ssmc.model_dump()}
     return {"smc": c.smc.model_dump()}
 
 
@@ -356,9 +377,14 @@ def tune(search: Search, tuner: Tuner, budget: int, log: Callable[[str], None]) 
 # ------------------------------------------------------------------ reporting
 
 
+def paper_overrides(cfg: Config) -> dict[str, Any]:
+    """ssmc-paper: the ssmc law with the paper's surface (``controller.ssmc_paper``)."""
+    return {"ssmc": cfg.controller.ssmc_paper.model_dump()}
+
+
 def reference_score(tuner: Tuner) -> Score:
-    """SSMC as configured (not tuned here: its gains are the paper's) on the same tuning runs."""
-    return tuner.score_many("ssmc", [{}])[0]
+    """ssmc-paper (the paper's surface, untuned) on the same tuning runs."""
+    return tuner.score_many("ssmc", [paper_overrides(tuner.cfg)])[0]
 
 
 def _runs(score: Score) -> str:
@@ -370,7 +396,7 @@ def table(config_name: str, ssmc: Score, outcomes: Sequence[Outcome]) -> str:
         f"### {config_name}\n\n| law | cost before | cost at start point | cost tuned | GM tuned [mm] "
         f"| RMS (a) / (b) / (c) [mm] | TV [V/s] | evaluations | wall [s] |\n|---|---|---|---|---|---|---|---|---|"
     )
-    rows = [f"| ssmc (reference, untuned) | {ssmc.cost:.4g} | | | {ssmc.gm_m * 1e3:.3g} | {_runs(ssmc)} | {ssmc.tv_v_per_s:.4g} | | |"]
+    rows = [f"| ssmc-paper (reference, untuned) | {ssmc.cost:.4g} | | | {ssmc.gm_m * 1e3:.3g} | {_runs(ssmc)} | {ssmc.tv_v_per_s:.4g} | | |"]
     for o in outcomes:
         b = o.best
         label = o.label + (f" (bound: {', '.join(o.at_bound)})" if o.at_bound else "")
@@ -390,6 +416,8 @@ def yaml_snippet(config_name: str, outcomes: Sequence[Outcome]) -> str:
     """The tuned parameters as YAML for the config's controller section (fuzzy: the faithful, no-FF law)."""
     by = {o.label: o for o in outcomes}
     lines = [f"# tuned by tools/tune_baselines.py for {config_name}", "controller:"]
+    if "ssmc" in by:
+        lines.append(f"  ssmc: {_flow(by['ssmc'].overrides['ssmc'])}")
     if "pid" in by:
         lines.append(f"  pid: {_flow({**by['pid'].overrides['pid'], 'derivative_filter_hz': 100.0})}")
     if "fuzzy" in by:
@@ -404,7 +432,7 @@ def yaml_snippet(config_name: str, outcomes: Sequence[Outcome]) -> str:
 
 def validate(cfg: Config, outcomes: Sequence[Outcome], pool: Any) -> str:
     """Tuned laws and SSMC on the comparison scenarios (config duration and seed), spray_hil.metrics figures."""
-    laws: list[tuple[str, str, dict[str, Any]]] = [("ssmc", "ssmc", {})]
+    laws: list[tuple[str, str, dict[str, Any]]] = [("ssmc-paper", "ssmc", paper_overrides(cfg))]
     laws += [(o.label, o.label.split("-")[0], o.overrides) for o in outcomes]
     jobs = [
         Job(with_overrides(cfg.with_controller(kind), {"controller": ov}), sc, cfg.scenario.duration_s, 0.0)  # type: ignore[arg-type]
@@ -461,7 +489,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def _entry(ssmc: Score, outcomes: Sequence[Outcome], windows: list[tuple[float, float]]) -> dict[str, Any]:
     return {
         "windows_s": windows,
-        "ssmc": {"cost": ssmc.cost, "rms_m": [r.rms_m for r in ssmc.runs], "tv_v_per_s": ssmc.tv_v_per_s},
+        "ssmc-paper": {"cost": ssmc.cost, "rms_m": [r.rms_m for r in ssmc.runs], "tv_v_per_s": ssmc.tv_v_per_s},
         "laws": {
             o.label: {
                 "params": o.params, "overrides": o.overrides, "cost_before": o.before.cost, "cost_start": o.start.cost,

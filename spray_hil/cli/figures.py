@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 from spray_hil.metrics import RunTrace, wrap  # noqa: E402
 
-_STYLE = {"ssmc": "C0", "smc": "C3", "fuzzy": "C2", "pid": "C1", "ssmc-literal": "C4"}
+_STYLE = {"ssmc": "C0", "ssmc-paper": "C9", "smc": "C3", "fuzzy": "C2", "pid": "C1", "ssmc-literal": "C4"}
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

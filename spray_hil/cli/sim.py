@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,7 +22,7 @@ from spray_hil.cli.common import (
     progress_for,
     result_json,
 )
-from spray_hil.config import Config
+from spray_hil.config import COMPARED_LAWS, Config
 from spray_hil.simulator import SimResult, cycles_for, simulate
 
 
@@ -34,8 +35,9 @@ def run_one(cfg: Config, scenario: str, duration: float | None, label: str, show
 def cmd_sim(args: argparse.Namespace) -> int:
     from spray_hil.cli.figures import plot_run
 
-    cfg = load(args).with_controller(args.controller)
+    cfg = load(args).with_law(args.controller)
     res = run_one(cfg, args.scenario, args.duration, f"{args.scenario}/{args.controller}", not args.json)
+    res = dataclasses.replace(res, controller=args.controller)  # ssmc-paper runs as kind ssmc: keep the law's name
     out_dir = Path(args.out)
     files = plot_run(res.trace, f"{args.scenario} / {args.controller}", out_dir)
     if args.log:
@@ -51,8 +53,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def compare(cfg: Config, scenario: str, duration: float | None, show_progress: bool, controllers: Sequence[str] = CONTROLLERS) -> list[SimResult]:
-    return [run_one(cfg.with_controller(k), scenario, duration, f"{scenario}/{k}", show_progress) for k in controllers]  # type: ignore[arg-type]
+def compare(
+    cfg: Config, scenario: str, duration: float | None, show_progress: bool, controllers: Sequence[str] = COMPARED_LAWS
+) -> list[SimResult]:
+    """Every law of the comparison (``ssmc-paper`` included: the ssmc law on the paper's surface), labelled by law."""
+    return [
+        dataclasses.replace(run_one(cfg.with_law(k), scenario, duration, f"{scenario}/{k}", show_progress), controller=k)  # type: ignore[arg-type]
+        for k in controllers
+    ]
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -61,7 +69,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cfg = load(args)
     results = compare(cfg, args.scenario, args.duration, not args.json)
     files = plot_compare([(r.controller, r.trace) for r in results], args.scenario, Path(args.out))
-    rows = [result_json(r, cfg.with_controller(r.controller)) for r in results]
+    rows = [result_json(r, cfg.with_law(r.controller)) for r in results]  # type: ignore[arg-type]
     if args.json:
         for row in rows:
             row["figures"] = [str(f) for f in files]
@@ -103,7 +111,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("sim", help="run one closed loop offline; metrics table and figures")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
-    p.add_argument("--controller", choices=CONTROLLERS + ("ssmc-literal",), default="ssmc")
+    p.add_argument("--controller", choices=CONTROLLERS + ("ssmc-paper", "ssmc-literal"), default="ssmc",
+                   help="ssmc-paper: the ssmc law with the paper's surface (controller.ssmc_paper)")
     p.add_argument("--out", default="out/sim", metavar="DIR", help="where PNG figures go (default out/sim)")
     p.add_argument("--log", metavar="FILE", help="also record the run to an MCAP file")
     add_common(p)

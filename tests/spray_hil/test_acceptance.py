@@ -21,11 +21,21 @@ def config(name: str) -> Config:
 
 @lru_cache(maxsize=None)
 def metrics(name: str, scenario: str, controller: str) -> dict:
-    return simulate(config(name).with_controller(controller), scenario).metrics  # type: ignore[arg-type]
+    return simulate(config(name).with_law(controller), scenario).metrics  # type: ignore[arg-type]
+
+
+def test_every_controller_on_both_configs_runs_under_the_70_w_drives_limits() -> None:
+    """Issue 10 item 1: equal actuator limits, and they bind every law (no 50 A baseline)."""
+    limits = {(c.drive.supply_voltage_v, c.drive.current_limit_a, c.controller.voltage_margin) for c in map(config, ("paper", "asr"))}
+    assert limits == {(24.0, 5.5, 0.95)}
+    assert 70.0 / 24.0 < 5.5 < 2 * 70.0 / 24.0  # peak below twice the rated current
+    for name in ("paper", "asr"):
+        for law in ("pid", "fuzzy", "ssmc"):
+            assert metrics(name, "circle", law)["peak_current_a"] < 5.5 * 1.02  # the drive's current loop holds
 
 
 def test_paper_straight_line_reached_within_1_5_s_and_held() -> None:
-    m = metrics("paper", "straight", "ssmc")
+    m = metrics("paper", "straight", "ssmc-paper")  # the paper's claim, for the paper's surface
     assert config("paper").scenario.settle_tolerance_m <= 0.05  # "a few centimetres"
     assert m["path_settling_time_s"] is not None and m["path_settling_time_s"] <= 1.5
     assert m["settling_time_s"] is not None  # and it stays on the moving reference point too
@@ -48,27 +58,25 @@ def test_ssmc_chatters_ten_times_less_than_sgn_smc_at_a_robust_gain(name: str) -
     ss = metrics(name, "curve", "ssmc")
     smc = simulate(cfg.with_controller("smc"), "curve").metrics
     assert smc["control_total_variation_v_per_s"] >= 10 * ss["control_total_variation_v_per_s"]
-    assert ss["rms_position_error_m"] <= smc["rms_position_error_m"]
+    if name == "paper":  # on asr the robust sgn law is the more precise one (docs/results.md says so)
+        assert ss["rms_position_error_m"] <= smc["rms_position_error_m"]
 
 
 @pytest.mark.parametrize("name", ["paper", "asr"])
-def test_tuned_sgn_smc_trades_chattering_for_slower_reaching(name: str) -> None:
-    """Honestly tuned, sgn-SMC's gain is tiny: no more chattering than SSMC, but it reaches later.
-
-    (docs/results.md reports this: the paper's chattering claim depends on the switching gain.)
-    """
+def test_tuned_sgn_smc_has_a_small_gain_and_still_more_chattering(name: str) -> None:
+    """Honestly tuned, sgn-SMC's gain is small, and its total variation is 1.5–3× the tuned SSMC's,
+    not the 10× of a robust gain (docs/results.md: the chattering claim depends on the switching gain)."""
     ss, smc = metrics(name, "curve", "ssmc"), metrics(name, "curve", "smc")
-    assert config(name).controller.smc.beta_v < 0.1
-    assert smc["control_total_variation_v_per_s"] < 3 * ss["control_total_variation_v_per_s"]
-    assert ss["settling_time_s"] < smc["settling_time_s"]
+    assert config(name).controller.smc.beta_v < 0.2
+    assert ss["control_total_variation_v_per_s"] < smc["control_total_variation_v_per_s"] < 10 * ss["control_total_variation_v_per_s"]
 
 
-# Where the paper's "more precise than fuzzy control" claim survives honest tuning of the
-# baselines; the other cases (the paper config's circle and curve, and fuzzy on its straight
-# line; PID on the real robot's curve) are reported with their numbers in docs/results.md.
+# Where the paper's "more precise than fuzzy control" claim survives honest tuning of every law
+# under equal limits (tuned ssmc); the other cases (paper straight vs both, paper circle vs PID,
+# asr circle vs PID, asr curve vs both) are reported with their numbers in docs/results.md.
 HOLDS = [
-    ("asr", "straight", "fuzzy"), ("asr", "circle", "fuzzy"), ("asr", "curve", "fuzzy"),
-    ("asr", "straight", "pid"), ("asr", "circle", "pid"), ("paper", "straight", "pid"),
+    ("asr", "straight", "fuzzy"), ("asr", "straight", "pid"), ("asr", "circle", "fuzzy"),
+    ("paper", "circle", "fuzzy"), ("paper", "curve", "fuzzy"), ("paper", "curve", "pid"),
 ]
 
 

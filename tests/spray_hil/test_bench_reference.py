@@ -29,7 +29,9 @@ DURATION_S = 1.0
 
 
 def _quiet(name: str, substeps: int) -> Config:
-    return with_overrides(comparison_config(load_config_file(CONFIGS / f"{name}.yaml")), {"physics": {"substeps": substeps}})
+    # ssmc-paper: its gentle surface never reaches the 5.5 A current limit, so the paper plant stays linear
+    cfg = load_config_file(CONFIGS / f"{name}.yaml").with_law("ssmc-paper")
+    return with_overrides(comparison_config(cfg), {"physics": {"substeps": substeps}})
 
 
 def test_linear_plant_matches_the_continuous_ode_to_nanometres() -> None:

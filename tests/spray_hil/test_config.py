@@ -125,8 +125,8 @@ def test_sim_refuses_a_bad_hil_section_exactly_as_run(tmp_path: Path) -> None:
 
 
 def test_drive_supply_and_voltage_limit_are_derived(tmp_path: Path) -> None:
-    paper = resolve_config("paper")  # 32 V supply: the drives clamp at ±32 V, the wire carries ±32.767 V
-    assert paper.hil.protocol.voltage_limit_v == paper.hil.drive_logic.supply_voltage_v == 32.0
+    paper = resolve_config("paper")  # 24 V supply, as asr (equal limits): the drives clamp at ±24 V
+    assert paper.hil.protocol.voltage_limit_v == paper.hil.drive_logic.supply_voltage_v == 24.0
     high = with_overrides(paper, {"drive": {"supply_voltage_v": 48.0}, "controller": {"voltage_margin": 0.6}})
     assert high.hil.protocol.voltage_limit_v == high.hil.drive_logic.supply_voltage_v == 32.767
     # derived values follow an override instead of being frozen by the first validation

@@ -153,7 +153,7 @@ def test_pole_placement_rejects_bad_input(model: WheelModel) -> None:
 @pytest.mark.parametrize("name", ["paper", "asr"])
 def test_matched_gains_appear_in_the_sampled_loop(name: str) -> None:
     """The code's own linearized loop (observer, delay, D-filter) has the SSMC surface's dominant poles."""
-    cfg = load_builtin_config(name)
+    cfg = load_builtin_config(name).with_law("ssmc-paper")  # rule 1 matches the paper's surface (docs/tuning.md §2)
     kp, ki, kd = matched_pid_gains(nominal_wheel_model(cfg), cfg.controller)
     tuned = with_overrides(cfg, {"controller": {"kind": "pid", "pid": {"kp_v_per_rad": kp, "ki_v_per_rad_s": ki, "kd_v_s_per_rad": kd}}})
     eig = closed_loop_eigenvalues(tuned, "pid", cfg.controller.rate_hz)
