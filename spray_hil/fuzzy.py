@@ -62,6 +62,8 @@ gap is the model rather than the control law.
 from __future__ import annotations
 
 import functools
+import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -124,8 +126,11 @@ def surface() -> tuple[float, ...]:
     return tuple(float(v) for v in table.ravel())
 
 
-def lookup(table: tuple[float, ...], x: float, y: float) -> float:
-    """Bilinear interpolation of the surface at (x, y), inputs clipped to [−1, 1]."""
+def lookup(table: Sequence[float], x: float, y: float) -> float:
+    """Bilinear interpolation of the surface at (x, y), inputs clipped to [−1, 1]; NaN in, NaN out."""
+    if math.isnan(x) or math.isnan(y):
+        # clipping would keep the NaN and int() refuse it; the controller flags a non-finite output
+        return math.nan
     n1 = GRID_POINTS - 1
     gx = (min(max(x, -1.0), 1.0) + 1.0) * 0.5 * n1
     gy = (min(max(y, -1.0), 1.0) + 1.0) * 0.5 * n1
@@ -134,6 +139,11 @@ def lookup(table: tuple[float, ...], x: float, y: float) -> float:
     fx, fy = gx - i, gy - j
     row, nxt = i * GRID_POINTS + j, (i + 1) * GRID_POINTS + j
     return (1.0 - fx) * ((1.0 - fy) * table[row] + fy * table[row + 1]) + fx * ((1.0 - fy) * table[nxt] + fy * table[nxt + 1])
+
+
+def fuzzy_feedback_of(e: float, de: float, table: Sequence[float], inv_e: float, inv_de: float, output_scale_v: float) -> float:
+    """U·F(e/E, ė/DE) on plain floats (the class below and the compiled offline loop call it)."""
+    return output_scale_v * lookup(table, e * inv_e, de * inv_de)
 
 
 class FuzzyController(IntegralFeedbackLaw):
@@ -151,4 +161,4 @@ class FuzzyController(IntegralFeedbackLaw):
         self._setup(p.integral_gain_v_per_rad_s, p.feedforward)
 
     def _feedback(self, e: float, de: float) -> float:
-        return self.output_scale_v * lookup(self._table, e * self._inv_e, de * self._inv_de)
+        return fuzzy_feedback_of(e, de, self._table, self._inv_e, self._inv_de, self.output_scale_v)

@@ -21,9 +21,14 @@ white-noise block), progress callbacks, and the path errors and metrics after
 the run. The kernel returns to Python for each of those and resumes where it
 stopped (cycle k, physics substep j).
 
-Covered: the sliding-mode laws (``ssmc``, ``smc``) on every scenario. The
-baselines with integrators (``pid``, ``fuzzy``) and the demonstration-only
-``ssmc-literal`` run in the Python loop (:func:`supports` says which).
+Covered: every law of the comparison (``ssmc``, ``smc``, ``pid``, ``fuzzy``) on every
+scenario. The baselines' integrator, its anti-windup memory and the PID's derivative
+filter are floats of the controller state; the fuzzy surface is the same lookup table
+(:func:`spray_hil.fuzzy.surface`) as an array, interpolated by the same
+:func:`~spray_hil.fuzzy.lookup`. Only the demonstration-only ``ssmc-literal`` runs in
+the Python loop (:func:`supports` says which). The kernel also counts the cycles whose
+law output was not finite (:func:`run_offline_counted`), what the controller reports as
+the fault "non-finite control output".
 """
 
 from __future__ import annotations
@@ -38,9 +43,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spray_hil.controller import TrackingController, limit_pair, odometry_from_counts, saturate_pair, wheel_references
+from spray_hil.fuzzy import FuzzyController, fuzzy_feedback_of, lookup
 from spray_hil.guidance import feedforward_of, navigation_of
 from spray_hil.kinematics import arc_wheel_displacements, odometry_increment, tracking_error_of, wrap_angle
 from spray_hil.observer import observer_propagate, observer_update
+from spray_hil.pid import (
+    IntegralFeedbackLaw, PidController, feedforward_of as model_feedforward_of, integral_law_voltage, integrator_advance,
+    integrator_after_saturation, pid_feedback_of,
+)
 from spray_hil.plant import _CMD_L, _CMD_R, _PTH, _PX, _PY, RobotPlant, _advance, _fingerprint, command_quantized, compiled_advance
 from spray_hil.sliding_mode import SmoothSlidingMode, ConventionalSlidingMode, discrete_equivalent_of, smc_voltage, ssmc_voltage
 from spray_hil.trajectories import (
@@ -50,23 +60,29 @@ from spray_hil.trajectories import (
 
 TRACE_COLUMNS = 16  # the layout of spray_hil.simulator.TraceRecorder: t, pose, ref, path, u, i, s, ω
 
-LAW_SSMC, LAW_SMC = 0, 1
+LAW_SSMC, LAW_SMC, LAW_PID, LAW_FUZZY = 0, 1, 2, 3
 TRAJ_STRAIGHT, TRAJ_CIRCLE, TRAJ_CURVE, TRAJ_ROWS = 0, 1, 2, 3
 
 # controller state (floats; counts are exact integers below 2**53)
 _Z_L, _Z_R = 0, 4  # observer states [θ, θ′, θ″, d]
 _CNT_L, _CNT_R, _POSE_X, _POSE_Y, _POSE_TH, _ULAST_L, _ULAST_R, _UACT_L, _UACT_R, _STARTED = range(8, 18)
-N_STATE = 18
+# the baselines per wheel: integrator, its value before the last step, that step, PID derivative filter
+_I_L, _BEFORE_L, _STEP_L, _RATE_F_L, _I_R, _BEFORE_R, _STEP_R, _RATE_F_R = range(18, 26)
+_NONFINITE = 26  # cycles whose law output was not finite (sent as 0 V)
+N_STATE = 27
 # controller constants: observer [F | G] rows (15), Kalman gain (4), then scalars
 _FG, _GAIN = 0, 15
 (
     _RAD_PER_COUNT, _MOTOR_RAD_PER_COUNT, _WHEEL_PER_MOTOR, _R, _B, _T, _PERIOD_NS, _GK, _GB, _LOOK, _MAX_NAV, _LIMIT,
     _LAW, _C1, _C2, _LAW_T, _SP0, _SP1, _SP2, _SGAMMA, _COMPENSATE, _LAW_GAIN, _TRAJ, _TP0, _TP1, _TP2,
     _RESOLUTION, _SUPPLY, _COUNTS_PER_RAD, _SUBSTEPS,
-) = range(19, 49)
-N_PAR = 49
+    # baselines: PID (kp, kd, α) or fuzzy (1/E, 1/DE, U), then the integral gain, its period,
+    # feed-forward on/off and the nominal model's A1, A2, A3, C
+    _Q0, _Q1, _Q2, _KI, _KI_T, _FF, _A1, _A2, _A3, _AC,
+) = range(19, 59)
+N_PAR = 59
 
-_LAW_KINDS = {"ssmc": LAW_SSMC, "smc": LAW_SMC}
+_LAW_KINDS = {"ssmc": LAW_SSMC, "smc": LAW_SMC, "pid": LAW_PID, "fuzzy": LAW_FUZZY}
 
 
 def supports(kind: str, trajectory: object) -> bool:
@@ -85,15 +101,16 @@ def _reference(t_s: float, traj: int, p0: float, p1: float, p2: float, segments:
 
 
 def run_cycles(
-    k: int, j: int, resume: bool, stop: int, cs: Any, cp: Any, segments: Any, x: Any, aux: Any, par: Any, soil: Any, white: Any,
-    trace: Any,
+    k: int, j: int, resume: bool, stop: int, cs: Any, cp: Any, segments: Any, table: Any, x: Any, aux: Any, par: Any,
+    soil: Any, white: Any, trace: Any,
 ) -> tuple[int, int, bool]:
     """Cycles k … stop−1 of the offline loop; ``resume``: cycle k's controller has run, its plant step is at substep j.
 
     Returns (k, j, refresh): (stop, 0, False) when done, or the cycle and substep at
     which the plant needs :meth:`~spray_hil.plant.RobotPlant.refresh` before resuming.
-    ``cs`` is the controller state, ``cp`` its constants (layout above), ``trace`` the
-    (n, TRACE_COLUMNS) buffer. Lists (pure Python) or float64 arrays (compiled).
+    ``cs`` is the controller state, ``cp`` its constants (layout above), ``table`` the
+    fuzzy surface (unused by the other laws), ``trace`` the (n, TRACE_COLUMNS) buffer.
+    Lists (pure Python) or float64 arrays (compiled).
     """
     fg = (cp[0], cp[1], cp[2], cp[3], cp[4], cp[5], cp[6], cp[7], cp[8], cp[9], cp[10], cp[11], cp[12], cp[13], cp[14])
     gain = (cp[_GAIN], cp[_GAIN + 1], cp[_GAIN + 2], cp[_GAIN + 3])
@@ -104,6 +121,8 @@ def run_cycles(
     sp0, sp1, sp2, sgamma, compensate, law_gain = cp[_SP0], cp[_SP1], cp[_SP2], cp[_SGAMMA], cp[_COMPENSATE] != 0.0, cp[_LAW_GAIN]
     traj, tp0, tp1, tp2 = int(cp[_TRAJ]), cp[_TP0], cp[_TP1], cp[_TP2]
     resolution, supply, counts_per_rad, substeps = cp[_RESOLUTION], cp[_SUPPLY], cp[_COUNTS_PER_RAD], int(cp[_SUBSTEPS])
+    q0, q1, q2, ki, ki_t, ff = cp[_Q0], cp[_Q1], cp[_Q2], cp[_KI], cp[_KI_T], cp[_FF] != 0.0
+    a1, a2, a3, ac = cp[_A1], cp[_A2], cp[_A3], cp[_AC]
     while k < stop:
         if not resume:
             # --- controller cycle k (TrackingController.step with counts) ---
@@ -132,17 +151,42 @@ def run_cycles(
                 ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], ref[9],
                 wheel_per_motor, r, b, gk, gb, look, max_nav,
             )
-            ueq_l, s_l = discrete_equivalent_of(
-                th_l, rate_l, accel_l, jerk_l, pl[0], pl[1], pl[2], pl[3], c1, c2, law_t, sp0, sp1, sp2, sgamma, compensate
-            )
-            ueq_r, s_r = discrete_equivalent_of(
-                th_r, rate_r, accel_r, jerk_r, pr[0], pr[1], pr[2], pr[3], c1, c2, law_t, sp0, sp1, sp2, sgamma, compensate
-            )
-            if law == LAW_SSMC:
-                raw_l, raw_r = ssmc_voltage(ueq_l, s_l, law_gain), ssmc_voltage(ueq_r, s_r, law_gain)
+            i_l = i_r = step_l = step_r = 0.0
+            if law == LAW_SSMC or law == LAW_SMC:
+                ueq_l, s_l = discrete_equivalent_of(
+                    th_l, rate_l, accel_l, jerk_l, pl[0], pl[1], pl[2], pl[3], c1, c2, law_t, sp0, sp1, sp2, sgamma, compensate
+                )
+                ueq_r, s_r = discrete_equivalent_of(
+                    th_r, rate_r, accel_r, jerk_r, pr[0], pr[1], pr[2], pr[3], c1, c2, law_t, sp0, sp1, sp2, sgamma, compensate
+                )
+                if law == LAW_SSMC:
+                    raw_l, raw_r = ssmc_voltage(ueq_l, s_l, law_gain), ssmc_voltage(ueq_r, s_r, law_gain)
+                else:
+                    raw_l, raw_r = smc_voltage(ueq_l, s_l, law_gain), smc_voltage(ueq_r, s_r, law_gain)
             else:
-                raw_l, raw_r = smc_voltage(ueq_l, s_l, law_gain), smc_voltage(ueq_r, s_r, law_gain)
-            ul, ur, _saturated, _nonfinite = limit_pair(raw_l, raw_r, limit)
+                # IntegralFeedbackLaw.voltage of both wheels: feedback, u = fb + I [+ u_ff], then I's step
+                s_l = s_r = 0.0
+                e_l, e_r = th_l - pl[0], th_r - pr[0]
+                if law == LAW_PID:
+                    fb_l, rf_l = pid_feedback_of(e_l, rate_l - pl[1], cs[_RATE_F_L], q2, q0, q1)
+                    fb_r, rf_r = pid_feedback_of(e_r, rate_r - pr[1], cs[_RATE_F_R], q2, q0, q1)
+                    cs[_RATE_F_L], cs[_RATE_F_R] = rf_l, rf_r
+                else:
+                    fb_l = fuzzy_feedback_of(e_l, rate_l - pl[1], table, q0, q1, q2)
+                    fb_r = fuzzy_feedback_of(e_r, rate_r - pr[1], table, q0, q1, q2)
+                raw_l = integral_law_voltage(fb_l, cs[_I_L], ff, rate_l, accel_l, jerk_l, a1, a2, a3, ac)
+                raw_r = integral_law_voltage(fb_r, cs[_I_R], ff, rate_r, accel_r, jerk_r, a1, a2, a3, ac)
+                cs[_BEFORE_L], cs[_BEFORE_R] = cs[_I_L], cs[_I_R]
+                i_l, step_l = integrator_advance(cs[_I_L], ki, e_l, ki_t)
+                i_r, step_r = integrator_advance(cs[_I_R], ki, e_r, ki_t)
+            ul, ur, _saturated, nonfinite = limit_pair(raw_l, raw_r, limit)
+            if nonfinite:
+                cs[_NONFINITE] += 1.0
+            if law == LAW_PID or law == LAW_FUZZY:
+                # IntegralFeedbackLaw.applied: the voltage actually sent decides the anti-windup
+                cs[_I_L] = integrator_after_saturation(i_l, cs[_BEFORE_L], step_l, raw_l, ul)
+                cs[_I_R] = integrator_after_saturation(i_r, cs[_BEFORE_R], step_r, raw_r, ur)
+                cs[_STEP_L] = cs[_STEP_R] = 0.0
             cs[_ULAST_L], cs[_ULAST_R] = cs[_UACT_L], cs[_UACT_R]
             cs[_UACT_L], cs[_UACT_R] = ul, ur
             # --- the simulator's trace row, then the plant gets the command of cycle k−1 ---
@@ -168,7 +212,8 @@ _HELPERS: tuple[Callable[..., Any], ...] = (
     observer_propagate, observer_update, straight_sample, circle_sample, curve_sample, planar_sample, rows_sample,
     pose_along, _smoothstep5, square, navigation_of, tracking_error_of, wrap_angle, arc_wheel_displacements, feedforward_of,
     odometry_from_counts, wheel_references, limit_pair, saturate_pair, discrete_equivalent_of, ssmc_voltage, smc_voltage,
-    command_quantized, _advance, _reference,
+    command_quantized, _advance, _reference, model_feedforward_of, integral_law_voltage, integrator_advance,
+    integrator_after_saturation, pid_feedback_of, fuzzy_feedback_of, lookup,
 )
 
 
@@ -188,8 +233,10 @@ def compiled_run_cycles() -> Callable[..., tuple[int, int, bool]] | None:
     return compiled
 
 
-def kernel_constants(ctrl: TrackingController, plant: RobotPlant, trajectory: object) -> tuple[list[float], list[float], list[float]]:
-    """(controller state, controller constants, rows segment table) of a controller and a plant, as lists."""
+def kernel_constants(
+    ctrl: TrackingController, plant: RobotPlant, trajectory: object
+) -> tuple[list[float], list[float], list[float], list[float]]:
+    """(controller state, controller constants, rows segment table, fuzzy surface) of a controller and a plant, as lists."""
     if not supports(ctrl.kind, trajectory):
         raise ValueError(f"offline kernel: controller {ctrl.kind!r} on {type(trajectory).__name__} runs in the Python loop")
     cs = [0.0] * N_STATE
@@ -209,12 +256,30 @@ def kernel_constants(ctrl: TrackingController, plant: RobotPlant, trajectory: ob
     cp[_GK], cp[_GB], cp[_LOOK], cp[_MAX_NAV] = ctrl._guidance_par
     cp[_LIMIT] = ctrl._limit
     law = ctrl.laws[0]
-    assert isinstance(law, (SmoothSlidingMode, ConventionalSlidingMode))
     cp[_LAW] = float(_LAW_KINDS[ctrl.kind])
-    cp[_C1], cp[_C2], cp[_LAW_T] = law.c1, law.c2, law._t
-    cp[_SP0], cp[_SP1], cp[_SP2] = law._sphi
-    cp[_SGAMMA], cp[_COMPENSATE] = law._sgamma, float(law.compensate)
-    cp[_LAW_GAIN] = law.gamma_d if isinstance(law, SmoothSlidingMode) else law.beta
+    table = [0.0]
+    if isinstance(law, (SmoothSlidingMode, ConventionalSlidingMode)):
+        cp[_C1], cp[_C2], cp[_LAW_T] = law.c1, law.c2, law._t
+        cp[_SP0], cp[_SP1], cp[_SP2] = law._sphi
+        cp[_SGAMMA], cp[_COMPENSATE] = law._sgamma, float(law.compensate)
+        cp[_LAW_GAIN] = law.gamma_d if isinstance(law, SmoothSlidingMode) else law.beta
+    else:
+        assert isinstance(law, IntegralFeedbackLaw)
+        if isinstance(law, PidController):
+            cp[_Q0], cp[_Q1], cp[_Q2] = law.kp, law.kd, law._alpha
+        else:
+            assert isinstance(law, FuzzyController)
+            cp[_Q0], cp[_Q1], cp[_Q2] = law._inv_e, law._inv_de, law.output_scale_v
+            table = list(law._table)
+        integrator = law._integrator
+        cp[_KI], cp[_KI_T], cp[_FF] = integrator.gain, integrator.period_s, float(law.feedforward)
+        k = law.model.coeffs
+        cp[_A1], cp[_A2], cp[_A3], cp[_AC] = k.a1, k.a2, k.a3, k.c
+        for wheel, slot in ((ctrl.laws[0], _I_L), (ctrl.laws[1], _I_R)):
+            assert isinstance(wheel, IntegralFeedbackLaw)
+            w = wheel._integrator
+            cs[slot], cs[slot + 1], cs[slot + 2] = w.value, w._before, w._step
+            cs[slot + 3] = wheel._rate_f if isinstance(wheel, PidController) else 0.0
     segments = [0.0]
     if isinstance(trajectory, StraightLine):
         cp[_TRAJ], cp[_TP0], cp[_TP1], cp[_TP2] = TRAJ_STRAIGHT, trajectory.x0_m, trajectory.y_m, trajectory.speed_m_s
@@ -227,7 +292,7 @@ def kernel_constants(ctrl: TrackingController, plant: RobotPlant, trajectory: ob
         cp[_TRAJ], segments = TRAJ_ROWS, list(trajectory.segments)
     cp[_RESOLUTION], cp[_SUPPLY], cp[_COUNTS_PER_RAD] = plant.command_limits
     cp[_SUBSTEPS] = float(plant.substeps)
-    return cs, cp, segments
+    return cs, cp, segments, table
 
 
 def run_offline(
@@ -239,14 +304,22 @@ def run_offline(
     ``compiled=False`` runs the same source in pure Python (slow; for tests). The
     plant must then be built with ``jit=False``, otherwise with the compiled inner loop.
     """
+    return run_offline_counted(ctrl, plant, trajectory, n, progress, compiled)[0]
+
+
+def run_offline_counted(
+    ctrl: TrackingController, plant: RobotPlant, trajectory: object, n: int,
+    progress: Callable[[int, int], None] | None = None, compiled: bool = True,
+) -> tuple[NDArray[np.float64], int]:
+    """:func:`run_offline` and the number of cycles whose law output was not finite (sent as 0 V)."""
     kernel = compiled_run_cycles() if compiled else run_cycles
     if kernel is None:
         raise ValueError("offline kernel: numba is not installed (pip install numba), use the Python loop")
     if plant.jit != compiled:
         raise ValueError(f"offline kernel: compiled={compiled} needs a plant built with jit={compiled}")
-    cs_l, cp_l, seg_l = kernel_constants(ctrl, plant, trajectory)
+    cs_l, cp_l, seg_l, table_l = kernel_constants(ctrl, plant, trajectory)
     store: Callable[[list[float]], Any] = (lambda v: np.array(v, np.float64)) if compiled else list
-    cs, cp, segments = store(cs_l), store(cp_l), store(seg_l)
+    cs, cp, segments, table = store(cs_l), store(cp_l), store(seg_l), store(table_l)
     trace = np.full((max(n, 1), TRACE_COLUMNS), np.nan)
     x, aux = plant.kernel_state()
     every = max(1, n // 100)
@@ -256,10 +329,10 @@ def run_offline(
         # the Python loop reports after cycles 0, every, 2·every, …: stop just after each
         stop = min(n, (k + every - 1) // every * every + 1) if progress is not None else n
         par, soil, white = plant.kernel_tables()
-        k, j, resume = kernel(k, j, resume, stop, cs, cp, segments, x, aux, par, soil, white, trace)
+        k, j, resume = kernel(k, j, resume, stop, cs, cp, segments, table, x, aux, par, soil, white, trace)
         if resume:
             plant.refresh()
         elif progress is not None and (k - 1) % every == 0:
             progress(k - 1, n)
     plant.kernel_done(x)
-    return trace[:n]
+    return trace[:n], int(cs[_NONFINITE])

@@ -105,7 +105,48 @@ def matched_pid_gains(model: WheelModel, cfg: ControllerConfig) -> tuple[float, 
 def model_feedforward(model: WheelModel, ref: WheelReference) -> float:
     """Inverse of the nominal model along the reference: (A3·θd′ + A2·θd″ + A1·θd‴)/C [V]."""
     k = model.coeffs
-    return (k.a3 * ref.rate_rad_s + k.a2 * ref.accel_rad_s2 + k.a1 * ref.jerk_rad_s3) / k.c
+    return feedforward_of(ref.rate_rad_s, ref.accel_rad_s2, ref.jerk_rad_s3, k.a1, k.a2, k.a3, k.c)
+
+
+# The baselines' per-cycle arithmetic on plain floats: the classes below, spray_hil/fuzzy.py and the
+# compiled offline loop (spray_hil/offline_kernel.py) call the same code.
+
+
+def feedforward_of(rate: float, accel: float, jerk: float, a1: float, a2: float, a3: float, c: float) -> float:
+    """(A3·θd′ + A2·θd″ + A1·θd‴)/C on plain floats."""
+    return (a3 * rate + a2 * accel + a1 * jerk) / c
+
+
+def integrator_advance(value: float, gain: float, error: float, period_s: float) -> tuple[float, float]:
+    """(new value, step) of one forward-Euler period of ∫ gain·e dt."""
+    step = gain * error * period_s
+    return value + step, step
+
+
+def integrator_after_saturation(value: float, before: float, step: float, raw_v: float, sent_v: float) -> float:
+    """The integrator once the sent voltage is known: the last step taken back if the output was
+    clipped and that step pushed it further out (conditional integration)."""
+    excess = raw_v - sent_v
+    if excess != 0.0 and step * excess > 0.0:
+        return before
+    return value
+
+
+def integral_law_voltage(
+    feedback_v: float, integrator_v: float, feedforward: bool, rate: float, accel: float, jerk: float,
+    a1: float, a2: float, a3: float, c: float,
+) -> float:
+    """u = feedback + I [+ u_ff] of :class:`IntegralFeedbackLaw` (the integrator before this period's step)."""
+    u = feedback_v + integrator_v
+    if feedforward:
+        u += feedforward_of(rate, accel, jerk, a1, a2, a3, c)
+    return u
+
+
+def pid_feedback_of(e: float, de: float, rate_f: float, alpha: float, kp: float, kd: float) -> tuple[float, float]:
+    """(kp·e + kd·ėf, ėf): the filtered-derivative PD part with the filter advanced one period."""
+    rate_f = rate_f + alpha * (de - rate_f)
+    return kp * e + kd * rate_f, rate_f
 
 
 class ConditionalIntegrator:
@@ -123,14 +164,11 @@ class ConditionalIntegrator:
     def advance(self, error: float) -> None:
         """Integrate one period (optimistically; :meth:`saturated` may take it back)."""
         self._before = self.value
-        self._step = self.gain * error * self.period_s
-        self.value += self._step
+        self.value, self._step = integrator_advance(self.value, self.gain, error, self.period_s)
 
     def saturated(self, raw_v: float, sent_v: float) -> None:
         """Take the last step back if the output was clipped and the step pushed it further out."""
-        excess = raw_v - sent_v
-        if excess != 0.0 and self._step * excess > 0.0:
-            self.value = self._before
+        self.value = integrator_after_saturation(self.value, self._before, self._step, raw_v, sent_v)
         self._step = 0.0
 
     def reset(self) -> None:
@@ -163,9 +201,11 @@ class IntegralFeedbackLaw(WheelLaw):
 
     def voltage(self, ref: WheelReference, est: WheelEstimate) -> LawOutput:
         e = ref.angle_rad - est.angle_rad
-        u = self._feedback(e, ref.rate_rad_s - est.speed_rad_s) + self._integrator.value
-        if self.feedforward:
-            u += model_feedforward(self.model, ref)
+        k = self.model.coeffs
+        u = integral_law_voltage(
+            self._feedback(e, ref.rate_rad_s - est.speed_rad_s), self._integrator.value, self.feedforward,
+            ref.rate_rad_s, ref.accel_rad_s2, ref.jerk_rad_s3, k.a1, k.a2, k.a3, k.c,
+        )
         self._integrator.advance(e)
         self._raw_v = u
         return LawOutput(u, 0.0)
@@ -208,8 +248,8 @@ class PidController(IntegralFeedbackLaw):
         self._setup(self.ki, bool(getattr(p, "feedforward", False)))
 
     def _feedback(self, e: float, de: float) -> float:
-        self._rate_f += self._alpha * (de - self._rate_f)
-        return self.kp * e + self.kd * self._rate_f
+        u, self._rate_f = pid_feedback_of(e, de, self._rate_f, self._alpha, self.kp, self.kd)
+        return u
 
     def _feedback_state(self) -> tuple[float, ...]:
         return (self._rate_f,)

@@ -39,7 +39,7 @@ def pure_python_kernel(cfg: Config, scenario: ScenarioName, duration_s: float) -
 
 
 @pytest.mark.parametrize("config", ["asr", "paper"])
-@pytest.mark.parametrize("kind", ["ssmc", "smc"])
+@pytest.mark.parametrize("kind", ["ssmc", "smc", "pid", "fuzzy"])
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_pure_python_kernel_is_the_python_loop_bit_for_bit(config: str, kind: str, scenario: ScenarioName) -> None:
     cfg = with_kind(load_builtin_config(config), kind)
@@ -52,7 +52,7 @@ def test_pure_python_kernel_is_the_python_loop_bit_for_bit(config: str, kind: st
 
 @needs_numba
 @pytest.mark.parametrize("config", ["asr", "paper"])
-@pytest.mark.parametrize("kind", ["ssmc", "smc"])
+@pytest.mark.parametrize("kind", ["ssmc", "smc", "pid", "fuzzy"])
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_compiled_kernel_is_the_python_loop_bit_for_bit(config: str, kind: str, scenario: ScenarioName) -> None:
     cfg = with_kind(load_builtin_config(config), kind)
@@ -93,11 +93,48 @@ def test_progress_reports_as_the_python_loop() -> None:
 
 
 def test_laws_outside_the_kernel_run_in_the_python_loop() -> None:
-    cfg = with_kind(load_builtin_config("asr"), "pid")
-    assert not offline_kernel.supports("pid", make_trajectory("straight", cfg.scenario))
-    with pytest.raises(ConfigError, match="no compiled kernel for controller 'pid'"):
+    cfg = with_kind(load_builtin_config("asr"), "ssmc-literal")
+    assert not offline_kernel.supports("ssmc-literal", make_trajectory("straight", cfg.scenario))
+    with pytest.raises(ConfigError, match="no compiled kernel for controller 'ssmc-literal'"):
         simulate(cfg, "straight", 0.1, kernel=True)
-    assert simulate(cfg, "straight", 0.1).trace.t_s.size == 50
+    assert simulate(cfg, "straight", 0.01).trace.t_s.size == 5
+
+
+@pytest.mark.parametrize("kind", ["pid", "fuzzy"])
+def test_baseline_state_carried_into_the_kernel(kind: str) -> None:
+    """A controller that already ran in Python hands its integrator and filter to the kernel."""
+    cfg = with_kind(load_builtin_config("asr"), kind)
+    traj = make_trajectory("curve", cfg.scenario)
+    plant = RobotPlant(cfg, cfg.disturbance_for("curve"), traj.initial_pose, cfg.controller.period_ns * 1e-9, jit=False)
+    ctrl = TrackingController(cfg, traj, traj.initial_pose)
+    ctrl.reset(plant.encoder_counts())
+    for k in range(5):
+        ctrl.step(k * ctrl.period_ns, plant.encoder_counts())
+    ctrl.laws[0].set_state((0.7, 0.3) if kind == "pid" else (0.7,))
+    ctrl.laws[1].set_state((-0.2, 0.1) if kind == "pid" else (-0.2,))
+    cs, _cp, _seg, table = offline_kernel.kernel_constants(ctrl, plant, traj)
+    assert (cs[offline_kernel._I_L], cs[offline_kernel._I_R]) == (0.7, -0.2)
+    if kind == "pid":
+        assert (cs[offline_kernel._RATE_F_L], cs[offline_kernel._RATE_F_R]) == (0.3, 0.1)
+    else:
+        assert len(table) == 121 * 121
+
+
+@pytest.mark.parametrize("kind", ["pid", "fuzzy", "ssmc"])
+def test_non_finite_law_output_is_counted(kind: str) -> None:
+    """A NaN in the observer state makes every law output NaN: each cycle is counted and sent as 0 V."""
+    cfg = with_kind(load_builtin_config("paper"), kind)
+    traj = make_trajectory("straight", cfg.scenario)
+    plant = RobotPlant(cfg, cfg.disturbance_for("straight"), traj.initial_pose, cfg.controller.period_ns * 1e-9, jit=False)
+    ctrl = TrackingController(cfg, traj, traj.initial_pose)
+    ctrl.reset(plant.encoder_counts())
+    ctrl.observers[0].set_state((float("nan"), 0.0, 0.0, 0.0))
+    ctrl._started = True
+    rows, nonfinite = offline_kernel.run_offline_counted(ctrl, plant, traj, 20, compiled=False)
+    assert nonfinite == 20
+    assert np.all(rows[:, 8:10] == 0.0)
+    ctrl.reset(plant.encoder_counts())
+    assert offline_kernel.run_offline_counted(ctrl, plant, traj, 20, compiled=False)[1] == 0
 
 
 def test_vectorized_straight_path_distance_is_the_scalar_one() -> None:
