@@ -319,18 +319,21 @@ class RobotPlant:
     """Discrete-time plant with explicit step ``dt_s`` (python-control style update).
 
     ``jit``: compile the inner loop with numba (None: when numba is installed).
-    Both ways give bit-identical results.
+    Both ways give bit-identical results. ``motors``: (left, right) drive constants in place
+    of the config's motor and ``motor_mismatch``.
     """
 
     def __init__(
         self, cfg: Config, disturbance: DisturbanceConfig, initial_pose: Pose, dt_s: float, seed: int | None = None,
-        jit: bool | None = None,
+        jit: bool | None = None, motors: tuple[MotorConfig, MotorConfig] | None = None,
     ) -> None:
         self._cfg = cfg
         self._dist_cfg = disturbance
         self._dt = dt_s / cfg.physics.substeps
         self._substeps = cfg.physics.substeps
-        self._motors = (cfg.motor, mismatched_motor(cfg.motor, disturbance.motor_mismatch))
+        # ``motors``: each drive's own constants (the Monte-Carlo study draws them); else the
+        # config's motor on the left and its mismatched copy on the right
+        self._motors = motors if motors is not None else (cfg.motor, mismatched_motor(cfg.motor, disturbance.motor_mismatch))
         self._dist = Disturbances(disturbance, cfg.seed if seed is None else seed)
         self._tank_cfg = cfg.robot.tank
         self._slosh = disturbance.slosh and self._tank_cfg is not None

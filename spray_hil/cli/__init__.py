@@ -6,7 +6,8 @@ a safety stop of the control loop exits 3; Ctrl-C exits 130.
 
 Command groups: :mod:`~spray_hil.cli.sim` (sim, compare, analyze), :mod:`~spray_hil.cli.bus`,
 :mod:`~spray_hil.cli.hil` (drive-sim, run, demo), :mod:`~spray_hil.cli.telemetry`,
-:mod:`~spray_hil.cli.replay`, :mod:`~spray_hil.cli.bench`; what they share is in
+:mod:`~spray_hil.cli.replay`, :mod:`~spray_hil.cli.bench`, :mod:`~spray_hil.cli.study` (montecarlo);
+what they share is in
 :mod:`~spray_hil.cli.common`.
 """
 
@@ -32,6 +33,7 @@ _MODULES = (
     "spray_hil.cli.replay",
     "spray_hil.cli.recover",
     "spray_hil.cli.bench",
+    "spray_hil.cli.study",
 )
 
 
