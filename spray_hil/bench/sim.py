@@ -18,6 +18,12 @@ plant integrates the linear part exactly (ZOH) and holds the load torques and
 the current-limit clamp over each physics substep, the reference evaluates them
 continuously. The report gives both speeds, their ratio and the difference of
 the two trajectories. Nothing here asserts a time: it measures and reports.
+
+Every law: the same 20 s run for each of ``ssmc``, ``smc``, ``pid`` and ``fuzzy`` (all
+in the compiled offline loop, :mod:`spray_hil.offline_kernel`), best of REPEATS.
+Study throughput: a small Monte-Carlo study (:mod:`spray_hil.study`, every core, every
+law, STUDY_SAMPLES_PER_CORE samples per core) gives runs × simulated seconds per wall
+second, process start-up and each run's set-up (plant matrices, metrics) included.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ BENCH_RATE_HZ = 1000
 REPEATS = 3
 # LSODA switches to BDF for the electrical pole; these tolerances put its error far below the ZOH plant's
 REF_METHOD, REF_RTOL, REF_ATOL = "LSODA", 1e-9, 1e-11
+LAWS = ("ssmc", "smc", "pid", "fuzzy")
+STUDY_SAMPLES_PER_CORE = 6
 
 
 def comparison_config(cfg: Config, scenario: ScenarioName = BENCH_SCENARIO, rate_hz: int = BENCH_RATE_HZ) -> Config:
@@ -187,6 +195,37 @@ def _time_simulate(cfg: Config, duration_s: float) -> tuple[list[float], RunTrac
             return walls, trace
 
 
+def time_laws(cfg: Config, duration_s: float) -> dict[str, float]:
+    """× real time (best of REPEATS) of one run of each law at the benchmark's rate."""
+    out = {}
+    for kind in LAWS:
+        c = cfg.model_copy(update={"controller": cfg.controller.model_copy(update={"kind": kind, "rate_hz": BENCH_RATE_HZ})})
+        simulate(c, BENCH_SCENARIO, 0.05)
+        walls = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            simulate(c, BENCH_SCENARIO, duration_s)
+            walls.append(time.perf_counter() - t0)
+        out[kind] = duration_s / min(walls)
+    return out
+
+
+def study_throughput(cfg: Config, duration_s: float) -> dict[str, Any]:
+    """A small study on every core: runs, wall time, runs per second, simulated seconds per wall second."""
+    import os
+
+    from spray_hil.study import run_study
+
+    bench = cfg.model_copy(update={"controller": cfg.controller.model_copy(update={"rate_hz": BENCH_RATE_HZ})})
+    cores = os.cpu_count() or 1
+    r = run_study(bench, BENCH_SCENARIO, STUDY_SAMPLES_PER_CORE * cores, cfg.seed, LAWS, duration_s=duration_s)
+    return {
+        "samples": len(r.samples), "controllers": list(LAWS), "runs": r.runs, "workers": cores, "engine": r.engine,
+        "wall_s": r.wall_s, "runs_per_s": r.runs / r.wall_s,
+        "simulated_s_per_wall_s": r.runs * r.simulated_s_per_run / r.wall_s,
+    }
+
+
 def run_bench(cfg: Config, duration_s: float = BENCH_DURATION_S) -> dict[str, Any]:
     """Every figure of the benchmark, as a dict (see :func:`bench_sim`)."""
     t0 = time.perf_counter()
@@ -213,6 +252,8 @@ def run_bench(cfg: Config, duration_s: float = BENCH_DURATION_S) -> dict[str, An
                       "x_realtime": duration_s / ref.wall_s, "rhs_calls": ref.rhs_calls},
         "speed_ratio": ref.wall_s / statistics.median(quiet_walls),
         "difference": trajectory_difference(trace, ref),
+        "laws_best_x_realtime": time_laws(full, duration_s),
+        "study": study_throughput(cfg, duration_s),
     }
 
 
@@ -245,5 +286,12 @@ def bench_sim(cfg: Config, as_json: bool) -> int:
         f"undisturbed; {r['speed_ratio']:.0f}× the simulator's wall time.\n"
         f"simulator − reference (undisturbed): position max {diff['max_position_mm']:.3f} mm, RMS {diff['rms_position_mm']:.3f} mm; "
         f"heading max {diff['max_heading_mrad']:.3f} mrad; voltage max {diff['max_voltage_v']:.3f} V"
+    )
+    laws = ", ".join(f"{k} {v:.0f}×" for k, v in r["laws_best_x_realtime"].items())
+    st = r["study"]
+    out.print(
+        f"every law, one run (best of {REPEATS}): {laws} real time\n"
+        f"study: {st['runs']} runs ({st['samples']} samples × {len(st['controllers'])} laws, {st['engine']}) in "
+        f"{st['wall_s']:.1f} s: {st['runs_per_s']:.1f} runs/s, {st['simulated_s_per_wall_s']:.0f} simulated s per wall s"
     )
     return 0

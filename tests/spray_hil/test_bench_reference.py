@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spray_hil.config import Config, DisturbanceConfig, load_config_file, with_overrides
+from spray_hil.config import Config, DisturbanceConfig, load_builtin_config, load_config_file, with_overrides
 from spray_hil.errors import ConfigError, SprayHilError
 from spray_hil.kinematics import Pose
 from spray_hil.plant import RobotPlant, jit_available
@@ -91,3 +91,10 @@ def test_compiled_and_python_inner_loops_give_the_same_bits() -> None:
         assert a.pose == b.pose and a.encoder_counts() == b.encoder_counts()
         assert a.snapshot() == b.snapshot()
     assert plants[0].liquid_l < cfg.robot.tank.initial_l - 1.0  # type: ignore[union-attr]
+
+
+def test_every_law_is_timed_through_the_compiled_loop() -> None:
+    from spray_hil.bench.sim import LAWS, time_laws
+
+    speeds = time_laws(load_builtin_config("paper"), 0.2)
+    assert tuple(speeds) == LAWS and all(v > 0.0 for v in speeds.values())
