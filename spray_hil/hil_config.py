@@ -82,6 +82,9 @@ class LoopConfig(Frozen):
     # busy-waiting burns the CPU the robot's small computer does not have; SCHED_FIFO
     # (hil.realtime) gives a punctual wake-up without it
     spin_us: int = Field(0, ge=0, le=5000, description="busy-wait this long before each deadline")
+    # the figures of a run show its last minute; the MCAP file is the full record and the metrics
+    # are streamed (spray_hil/streaming.py), so nothing else the loop keeps grows with the run
+    trace_window_s: float = Field(60.0, gt=0, le=600, description="the last this many seconds are kept for figures")
 
 
 class RealtimeConfig(Frozen):

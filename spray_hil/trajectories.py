@@ -309,6 +309,18 @@ class GreenhouseRows:
         return best
 
 
+def end_time_s(trajectory: object) -> float | None:
+    """When the reference ends, for a run until stopped; None if it goes on for ever.
+
+    ``straight`` continues along its line, ``circle`` goes round again, ``curve``
+    continues along its graph: a run of these lasts until stopped. ``rows`` ends
+    at the end of its last row (``rows_count`` rows, the reference at rest there);
+    a longer shift is configured with more or longer rows, not by repeating the
+    pattern, whose start is elsewhere than its end for an odd ``rows_count``.
+    """
+    return getattr(trajectory, "duration_s", None) if isinstance(trajectory, GreenhouseRows) else None
+
+
 def make_trajectory(name: ScenarioName, cfg: ScenarioConfig) -> "StraightLine | Circle | ComparisonCurve | GreenhouseRows":
     if name == "straight":
         return StraightLine(cfg.straight_speed_m_s)

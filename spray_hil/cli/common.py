@@ -72,8 +72,12 @@ class Bounded:
 PORT = Bounded(True, 0, 65535)
 SEED = Bounded(True, 0, 2**32 - 1)
 RATE_HZ = Bounded(False, 1.0, 10_000.0)
-# as the config's scenario.duration_s: offline traces and the loop's buffers are held in memory
+# as the config's scenario.duration_s: an offline run keeps its whole trace in memory
 DURATION_S = Bounded(False, 0.0, 3600.0, lo_open=True)
+# the real-time loop holds fixed-size buffers only (spray_hil/streaming.py): a week is a bound on
+# typing, not on memory; 0 is "until stopped" for ``run``
+RUN_DURATION_S = Bounded(False, 0.0, 7 * 86_400.0)
+DEMO_DURATION_S = Bounded(False, 0.0, 7 * 86_400.0, lo_open=True)
 SERVE_DURATION_S = Bounded(False, 0.0, 7 * 86_400.0, lo_open=True)
 TIMEOUT_S = Bounded(False, 0.0, 86_400.0, lo_open=True)
 COUNT = Bounded(True, 1, 10**9)

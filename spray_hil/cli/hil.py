@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -20,9 +21,10 @@ from rich.table import Table
 
 from spray_hil.cli.common import (
     CONTROLLERS,
-    DURATION_S,
+    DEMO_DURATION_S,
     PORT,
     RATE_HZ,
+    RUN_DURATION_S,
     SCENARIOS,
     SEED,
     SERVE_DURATION_S,
@@ -271,7 +273,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _transport_overrides(cfg, args)
     hil = cfg.hil
     log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
-    summary = run_hil(cfg, hil, args.scenario, args.duration, log, Path(args.out) if args.out else None, args.supervise)
+    # omitted or 0: until SIGINT/SIGTERM or the end of the trajectory (only rows ends)
+    duration = math.inf if not args.duration else args.duration
+    summary = run_hil(cfg, hil, args.scenario, duration, log, Path(args.out) if args.out else None, args.supervise)
     if args.json:
         print(json.dumps(summary, default=str), flush=True)
     else:
@@ -371,8 +375,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
     p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
-    p.add_argument("--duration", type=DURATION_S, metavar="S",
-                   help=bounded_help("run length in seconds (default: the scenario's)", DURATION_S))
+    p.add_argument("--duration", type=RUN_DURATION_S, metavar="S", default=0.0,
+                   help=bounded_help("run length in seconds; 0 or omitted: until SIGINT/SIGTERM or the end of the "
+                                     "trajectory (rows ends after its last row; straight, circle and curve go on). "
+                                     "Memory stays bounded: metrics are streamed, figures show the last "
+                                     "hil.loop.trace_window_s, the MCAP log is the full record", RUN_DURATION_S))
     p.add_argument("--json", action="store_true")
     p.add_argument("--log", metavar="FILE", help="MCAP flight record (default out/run/<robot>-<time>.mcap)")
     p.add_argument("--no-log", action="store_true")
@@ -389,8 +396,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
     p.add_argument("--controller", choices=CONTROLLERS, default="ssmc")
-    p.add_argument("--duration", type=DURATION_S, default=DEMO_DEFAULT_S, metavar="S",
-                   help=bounded_help(f"run length in seconds (default {DEMO_DEFAULT_S:g})", DURATION_S))
+    p.add_argument("--duration", type=DEMO_DURATION_S, default=DEMO_DEFAULT_S, metavar="S",
+                   help=bounded_help(f"run length in seconds (default {DEMO_DEFAULT_S:g})", DEMO_DURATION_S))
     # lockstep by default: the same frames over the same processes, reproducible on any machine however
     # loaded; --time-mode realtime runs the loop on the wall clock (see `spray-hil bench hil`)
     p.add_argument("--time-mode", choices=TIME_MODES, default="lockstep")

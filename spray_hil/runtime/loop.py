@@ -24,12 +24,22 @@ raises :class:`~spray_hil.errors.SafetyStop` (a
 feedback was last complete.
 A supervisor resumes a stopped run with ``start_cycle``/``start_pose``: the
 reference continues from that cycle and odometry from that pose.
+
+Memory (a run may last a shift): ``duration_s=UNTIL_STOPPED`` runs until a stop
+request, SIGINT/SIGTERM or the end of the trajectory
+(:func:`~spray_hil.trajectories.end_time_s`: only ``rows`` ends). Whatever the
+duration, the loop holds fixed-size buffers only — streaming metrics and timing
+histograms (:mod:`spray_hil.streaming`), the last ``hil.loop.trace_window_s`` of
+the trace for figures (:class:`~spray_hil.trace.TraceWindow`) — taken in
+``_begin``; :meth:`ControlLoop.buffer_bytes` sums them. The flight record (MCAP)
+is the full record. ``keep_history`` (tests only) keeps every command and grows.
 """
 
 from __future__ import annotations
 
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -37,22 +47,21 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import ControlOutput, TrackingController, WheelInternals
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
-from spray_hil.metrics import compute_metrics, path_errors
 from spray_hil.protocol import DriveState, describe_faults
 from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
-from spray_hil.trace import TraceRecorder
+from spray_hil.streaming import LogHistogram, StreamingMetrics, wrap_angle
+from spray_hil.trace import TraceWindow
 from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState
-from spray_hil.trajectories import ReferenceSample, make_trajectory
+from spray_hil.trajectories import ReferenceSample, end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
+UNTIL_STOPPED = math.inf  # ``duration_s``: until a stop request, a signal or the end of the trajectory
 
 
 @dataclass
@@ -80,28 +89,19 @@ def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
             time.sleep((left - spin_ns) / 1e9)
 
 
-def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict[str, float]:
-    if values.size == 0:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {
-        "p50": float(np.percentile(values, 50)) * scale,
-        "p99": float(np.percentile(values, 99)) * scale,
-        "max": float(values.max()) * scale,
-    }
-
-
 @dataclass(slots=True, eq=False)
 class _Run:
-    """The bookkeeping of one :meth:`ControlLoop.run`: buffers taken up front, counters, the last exchange."""
+    """The bookkeeping of one :meth:`ControlLoop.run`: fixed-size buffers taken up front, counters, the last exchange."""
 
-    n: int  # the cycle the scenario ends at (exclusive)
+    n: int  # the cycle the scenario ends at (exclusive; sys.maxsize: until stopped)
     k0: int
     k: int
     timeout_ns: int  # how long one exchange waits for feedback
-    trace: TraceRecorder
-    jitter_ns: np.ndarray
-    latency_ns: np.ndarray
-    compute_ns: np.ndarray
+    trace: TraceWindow  # the last hil.loop.trace_window_s, for figures
+    metrics: StreamingMetrics
+    jitter_ns: LogHistogram  # |start − deadline|
+    latency_ns: LogHistogram  # SYNC → feedback, cycles with feedback only
+    compute_ns: LogHistogram  # feedback → recorded
     cpu0_ns: int
     t0_ns: int = 0  # the clock at cycle 0: cycle k is due at t0 + k·T
     fb: WheelFeedback = field(init=False)  # the latest feedback (stale while coasting)
@@ -148,6 +148,7 @@ class ControlLoop:
             raise ValueError(f"start_cycle must be >= 0, got {start_cycle}")
         self._k0, self._start_pose = start_cycle, start_pose
         self._k = start_cycle
+        self._run: _Run | None = None
         # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
         # missed cycles the loop tolerates otherwise
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
@@ -159,6 +160,14 @@ class ControlLoop:
     def cycle_reached(self) -> int:
         """The cycle the loop was in when it ended (where a resumed run starts)."""
         return self._k
+
+    def buffer_bytes(self) -> int:
+        """Bytes held by the current (or last) run's buffers: fixed at ``_begin``, whatever the cycle count."""
+        run = self._run
+        if run is None:
+            return 0
+        return (run.trace.nbytes + run.metrics.nbytes + run.jitter_ns.nbytes + run.latency_ns.nbytes
+                + run.compute_ns.nbytes)
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
@@ -205,20 +214,28 @@ class ControlLoop:
             for sig, handler in old.items():
                 signal.signal(sig, handler)
 
+    def _end_cycle(self) -> int:
+        """The cycle the run ends at (exclusive): the duration's, or the trajectory's end, or never."""
+        if math.isfinite(self.duration_s):
+            return int(round(self.duration_s * 1e9 / self.period_ns))
+        end_s = end_time_s(self.trajectory)
+        # the cycle at the trajectory's end is the last one run
+        return sys.maxsize if end_s is None else int(math.ceil(end_s * 1e9 / self.period_ns)) + 1
+
     def _begin(self) -> _Run:
-        n = int(round(self.duration_s * 1e9 / self.period_ns))
+        n = self._end_cycle()
         k0 = self._k0
-        rows = max(n - k0, 0) + 1
-        # np.full writes every page now: the buffers are resident from the start, so the
-        # process's memory stays flat for the whole run (zeros would be mapped lazily)
-        jitter = np.full(rows, 0, dtype=np.int64)
+        # the window is never longer than the run; TraceWindow and the histograms fill their
+        # buffers now, so the process's memory stays flat for the whole run
+        window = min(max(n - k0, 0), int(math.ceil(self.hil.loop.trace_window_s * 1e9 / self.period_ns))) + 1
         timeout_ns = int(self.hil.loop.lockstep_feedback_timeout_s * 1e9) if self.lockstep else max(
             1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns)
         )
         self._k = k0
-        return _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, trace=TraceRecorder(rows), jitter_ns=jitter,
-                    latency_ns=np.full_like(jitter, 0), compute_ns=np.full_like(jitter, 0),
-                    cpu0_ns=time.process_time_ns())
+        self._run = _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, trace=TraceWindow(window),
+                         metrics=StreamingMetrics(self.cfg.scenario.settle_tolerance_m), jitter_ns=LogHistogram(),
+                         latency_ns=LogHistogram(), compute_ns=LogHistogram(), cpu0_ns=time.process_time_ns())
+        return self._run
 
     # ----------------------------------------------------------------- steps
 
@@ -355,17 +372,24 @@ class ControlLoop:
         return out
 
     def _record(self, run: _Run, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
-        """Timing accounts, the trace row, the history, the state to the sinks, ``on_cycle``."""
+        """Timing accounts, the metrics and trace-window row, the history, the state to the sinks, ``on_cycle``."""
         done = time.monotonic_ns()
         fb, k = run.fb, run.k
-        i = k - run.k0
-        run.jitter_ns[i] = start_ns - deadline_ns if not self.lockstep else 0
-        run.latency_ns[i] = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
-        run.compute_ns[i] = done - fb.received_ns
+        jitter = start_ns - deadline_ns if not self.lockstep else 0
+        latency = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
+        compute = done - fb.received_ns
+        run.jitter_ns.add(abs(jitter))
+        if got_feedback:
+            run.latency_ns.add(latency)
+        run.compute_ns.add(compute)
         t_ns = k * self.period_ns
-        ref = self.trajectory.sample(t_ns * 1e-9)
+        t_s = t_ns * 1e-9
+        ref = self.trajectory.sample(t_s)
         p = out.pose
-        run.trace.add(t_ns * 1e-9, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), 0.0,
+        path_m = self.trajectory.path_distance(p.x_m, p.y_m)
+        run.metrics.add(t_s, math.hypot(p.x_m - ref.x_m, p.y_m - ref.y_m), path_m, wrap_angle(ref.theta_rad - p.theta_rad),
+                        out.voltage_v, fb.current_a)
+        run.trace.add(t_s, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), path_m,
                       out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
                       (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s))
         if self.keep_history:
@@ -373,8 +397,7 @@ class ControlLoop:
             run.history_c.append(fb.counts)
         if not self._sink.empty:
             self._sink.log_state(self._state(
-                k, t_ns, out, ref, fb, int(run.jitter_ns[i]), int(run.latency_ns[i]), int(run.compute_ns[i]),
-                run.overruns,
+                k, t_ns, out, ref, fb, jitter, latency, compute, run.overruns,
             ))
         if self._on_cycle is not None:
             self._on_cycle(k, out)
@@ -407,15 +430,12 @@ class ControlLoop:
     # ---------------------------------------------------------------- result
 
     def _result(self, run: _Run, stop: SafetyStop | None) -> LoopResult:
+        """The summary from the streamed metrics and histograms; the trace is the last window."""
         cpu = time.process_time_ns() - run.cpu0_ns
         trace = run.trace.trace()
-        cycles = trace.t_s.size
-        metrics: dict[str, Any] = {}
-        if cycles > 1:
-            trace = path_errors(trace, self.trajectory)
-            metrics = compute_metrics(trace, self.cfg.scenario.settle_tolerance_m)
+        cycles = run.metrics.n
+        metrics: dict[str, Any] = run.metrics.result()
         wall = (time.monotonic_ns() - run.t0_ns - run.k0 * self.period_ns) * 1e-9 if cycles else math.nan
-        latency = run.latency_ns[:cycles]
         timing = {
             "time_mode": self.hil.loop.time_mode,
             "rate_hz": self.cfg.controller.rate_hz,
@@ -423,9 +443,9 @@ class ControlLoop:
             "achieved_rate_hz": cycles / wall if cycles and wall > 0 else math.nan,
             "overruns": run.overruns,
             "missed_feedback": run.total_missed,
-            "jitter_us": _percentiles(np.abs(run.jitter_ns[:cycles])),
-            "latency_us": _percentiles(latency[latency >= 0]),
-            "compute_us": _percentiles(run.compute_ns[:cycles]),
+            "jitter_us": run.jitter_ns.percentiles(),
+            "latency_us": run.latency_ns.percentiles(),
+            "compute_us": run.compute_ns.percentiles(),
             "cpu_us_per_cycle": cpu / max(cycles, 1) / 1e3,
         }
         fault = "" if stop is None else stop.reason
