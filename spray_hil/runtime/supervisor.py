@@ -27,6 +27,11 @@ EVENT detail``, offered to ``on_event`` and handed to the sinks
 does not stream events).
 The run's summary lists the segments and events; ``fault`` is the safety stop
 the process ended in ("" if it ended running or completed the scenario).
+
+A supervised run may last a shift: each segment's loop holds fixed-size buffers
+only (:mod:`spray_hil.runtime.loop`), and the supervisor keeps the latest
+:data:`KEEP_EVENTS` events and :data:`KEEP_SEGMENTS` segments (the counts in the
+summary cover all of them; the flight record has every event).
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -49,6 +55,8 @@ from spray_hil.runtime.loop import ControlLoop
 from spray_hil.sinks import LoopSink, SinkFanout
 
 EventSink = Callable[[dict[str, Any]], None]
+KEEP_EVENTS = 1000
+KEEP_SEGMENTS = 100
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,8 +108,10 @@ class Supervisor:
         self._stop_reason = ""
         self._loop: ControlLoop | None = None
         self._drives: DrivePair | None = None
-        self.events: list[dict[str, Any]] = []
-        self.segments: list[dict[str, Any]] = []
+        self.events: deque[dict[str, Any]] = deque(maxlen=KEEP_EVENTS)
+        self.segments: deque[dict[str, Any]] = deque(maxlen=KEEP_SEGMENTS)
+        self.event_counts: Counter[str] = Counter()
+        self.segment_count = 0
         self._poll_k = 0
         self._drive_view = ""
 
@@ -123,6 +133,7 @@ class Supervisor:
         t_ns = time.monotonic_ns()
         event = {"t_ns": t_ns, "event": name, "detail": detail, **data}
         self.events.append(event)
+        self.event_counts[name] += 1
         if self._echo:
             print(f"spray-hil supervise: {name} {detail}".rstrip(), file=sys.stderr, flush=True)
         self._sink.log_event(t_ns, f"supervisor.{name}", {"detail": detail})
@@ -193,6 +204,7 @@ class Supervisor:
             loop.request_stop(self._stop_reason)
         self._event("running", f"from cycle {start_cycle}", cycle=start_cycle)
         seg: dict[str, Any] = {"start_cycle": start_cycle, "fault": "", "fault_detail": None, "stopped_by": ""}
+        self.segment_count += 1
         try:
             result = loop.run()
         except DriveFaultError as exc:
@@ -271,11 +283,12 @@ class Supervisor:
         out: dict[str, Any] = dict(last_ok["metrics"]) if last_ok else {}
         if last_ok:
             out["timing"] = last_ok["timing"]
-        count = lambda name: sum(1 for e in self.events if e["event"] == name)  # noqa: E731
+        count = self.event_counts.__getitem__
         out.update(
             supervised=True, fault=safe_fault, stopped_by=self._stop_reason,
             completed=bool(self.segments) and self.segments[-1].get("stopped_by") == "" and not self.segments[-1]["fault"],
-            segments=self.segments, events=self.events, reconnects=count("reconnected"),
+            segments=list(self.segments), events=list(self.events), segment_count=self.segment_count,
+            event_count=sum(self.event_counts.values()), reconnects=count("reconnected"),
             link_losses=count("link_lost"), safety_stops=count("safety_stop"),
         )
         return out

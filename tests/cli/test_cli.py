@@ -19,7 +19,9 @@ from spray_hil.cli.common import PORT, DURATION_S, SEED, Bounded
     (["drive-sim", "--port", "-1"], "spray-hil drive-sim: error: --port: -1 is outside 0..65535"),
     (["sim", "--duration", "1e9"], "spray-hil sim: error: --duration: 1e9 is outside (0, 3600]"),
     (["sim", "--duration", "nan"], "spray-hil sim: error: --duration: nan is outside (0, 3600]"),
-    (["run", "--duration", "0"], "spray-hil run: error: --duration: 0 is outside (0, 3600]"),
+    (["run", "--duration", "-1"], "spray-hil run: error: --duration: -1 is outside 0..604800"),
+    (["run", "--duration", "1e6"], "spray-hil run: error: --duration: 1e6 is outside 0..604800"),
+    (["demo", "--duration", "0"], "spray-hil demo: error: --duration: 0 is outside (0, 604800]"),
     (["sim", "--seed", "4294967296"], "spray-hil sim: error: --seed: 4294967296 is outside 0..4294967295"),
     (["analyze", "--rate", "0.5"], "spray-hil analyze: error: --rate: 0.5 is outside 1..10000"),
     (["run", "--telemetry-port", "x"], "spray-hil run: error: --telemetry-port: expected an integer, got 'x'"),
@@ -58,6 +60,15 @@ def test_every_numeric_argument_documents_its_range() -> None:
 def test_a_value_inside_the_range_is_accepted() -> None:
     args = build_parser().parse_args(["run", "--port", "65535", "--duration", "3600", "--seed", "0"])
     assert (args.port, args.duration, args.seed) == (65535, 3600.0, 0)
+
+
+def test_run_duration_zero_or_omitted_means_until_stopped() -> None:
+    parser = build_parser()
+    assert parser.parse_args(["run"]).duration == 0.0
+    assert parser.parse_args(["run", "--duration", "0"]).duration == 0.0
+    assert parser.parse_args(["run", "--duration", "28800"]).duration == 28800.0  # a shift
+    assert "until SIGINT/SIGTERM" in next(a.help for a in parser._subparsers._group_actions[0].choices["run"]._actions
+                                           if a.dest == "duration")
 
 
 @given(st.integers())

@@ -184,3 +184,32 @@ def test_sigterm_zeroes_and_disables_the_drives_before_exit(hub: int, tmp_path: 
     # disabled on purpose, not by the watchdog: no fault latched, and nothing driven
     assert drive["states"] == ["DISABLED", "DISABLED"] and drive["output_voltage_v"] == [0.0, 0.0]
     assert not any("WATCHDOG" in f for f in drive["faults"])
+
+
+def test_run_without_duration_runs_until_sigint_and_the_mcap_holds_every_cycle(hub: int, tmp_path: Path) -> None:
+    """`spray-hil run` with no --duration: until SIGINT; summary with the streamed metrics, full record on disk."""
+    from spray_hil.runtime.logread import read_log
+
+    cfg_path = config_with_hil("asr", {"loop": {"time_mode": "lockstep", "lockstep_feedback_timeout_s": 10.0,
+                                                "trace_window_s": 1.0}}, tmp_path)
+    drives = start_drives(hub, "lockstep", config=cfg_path)
+    log = tmp_path / "run.mcap"
+    try:
+        ctrl = start_controller(hub, "lockstep", "--no-telemetry", "--log", str(log), "--out", str(tmp_path / "fig"),
+                                config=cfg_path)
+        # more than the 1 s window (500 cycles) recorded: the loop is well under way
+        wait_until(lambda: not ctrl.running() or (log.exists() and log.stat().st_size > 600_000), 120, "the log to grow")
+        assert ctrl.running(), ctrl.stop()
+        ctrl.send_signal(signal.SIGINT)
+        run = ctrl.wait(60)
+    finally:
+        drives.stop()
+    summary = last_json(run.stdout)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert summary["stopped_by"] == "SIGINT" and summary["fault"] == ""
+    cycles = summary["timing"]["cycles"]
+    assert cycles > 500
+    assert {"rms_position_error_m", "control_total_variation_v_per_s", "peak_current_a"} <= summary.keys()
+    assert summary["figures"]  # drawn from the last second
+    states = read_log(log).states
+    assert len(states) == cycles and [s.cycle for s in states] == list(range(cycles))

@@ -41,3 +41,28 @@ def test_an_undercounted_buffer_grows_and_keeps_every_row() -> None:
 def test_empty_recorder_gives_an_empty_trace() -> None:
     tr = TraceRecorder(10).trace()
     assert tr.t_s.size == 0 and tr.pose.shape == (0, 3)
+
+
+def test_window_keeps_the_latest_rows_in_time_order_in_fixed_memory() -> None:
+    from spray_hil.trace import TraceWindow
+
+    win = TraceWindow(4)
+    before = win.nbytes
+    for k in range(3):
+        win.add(*_row(k))
+    assert np.array_equal(win.trace().t_s, [0.0, 1e-3, 2e-3])
+    for k in range(3, 11):
+        win.add(*_row(k))
+    tr = win.trace()
+    assert win.n == 11 and win.nbytes == before and win.capacity == 4
+    assert np.array_equal(tr.voltage_v[:, 0], [k + 0.7 for k in range(7, 11)])
+    assert np.array_equal(tr.motor_speed_rad_s[:, 1], [k + 1.4 for k in range(7, 11)])
+
+
+def test_window_needs_a_row() -> None:
+    import pytest
+
+    from spray_hil.trace import TraceWindow
+
+    with pytest.raises(ValueError):
+        TraceWindow(0)
