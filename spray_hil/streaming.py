@@ -53,7 +53,8 @@ class LogHistogram:
         self.relative_error = relative_error
         self._gamma = (1.0 + relative_error) / (1.0 - relative_error)
         self._inv_log_gamma = 1.0 / math.log(self._gamma)
-        self._counts = np.zeros(int(math.ceil(math.log(max_value) * self._inv_log_gamma)) + 2, dtype=np.int64)
+        # filled, not lazily mapped (np.zeros): resident from the start, like the trace window
+        self._counts = np.full(int(math.ceil(math.log(max_value) * self._inv_log_gamma)) + 2, 0, dtype=np.int64)
         self._last = self._counts.size - 1
         self.count = 0
         self.max: float = math.nan
@@ -145,7 +146,7 @@ class _Blocks:
 
     # columns: count, Σpos², max pos, Σpath², Σhead²
     def __init__(self, blocks: int = BLOCKS) -> None:
-        self._a = np.zeros((blocks, 5))
+        self._a = np.full((blocks, 5), 0.0)
         self._full = 0
         self.size = 1  # cycles per block
         self._open = _Tail()
