@@ -17,8 +17,9 @@ def _drives(port: int, *extra: str) -> rig.Child:
     return rig.start_drives(port, "lockstep", *extra, config=CONFIG, scenario="straight")
 
 
-@pytest.mark.xfail(strict=True, reason="the interim voltage→torque bridge does not track yet (docs/cia402.md, 'What is left')")
-def test_controller_brings_the_drives_up_and_tracks_the_line() -> None:
+def test_controller_brings_the_drives_up_to_operation_enabled_and_back_to_a_safe_state() -> None:
+    # tracking is not asserted: the interim voltage→torque bridge does not track yet
+    # (docs/cia402.md, "What is left"); bring-up, the cyclic exchange and the safe stop are
     hub, port = rig.start_hub()
     try:
         drives = _drives(port)
@@ -28,7 +29,7 @@ def test_controller_brings_the_drives_up_and_tracks_the_line() -> None:
             done = ctl.wait(300)
             summary = rig.last_json(done.stdout)
             assert done.returncode == 0, done.stderr
-            assert summary["fault"] == "" and summary["max_position_error_m"] < 0.06
+            assert summary["fault"] == "" and summary["timing"]["cycles"] >= 3000
         finally:
             sim = rig.last_json(drives.stop().stdout)
         assert sim["family"] == "cia402" and sim["syncs"] >= 3000 and sim["emcy"] == []

@@ -81,14 +81,14 @@ def test_failures_are_judged_as_documented() -> None:
 
 def test_summary_quantiles_and_failure_rate() -> None:
     cfg = load_builtin_config("paper")
-    r = run_study(cfg, "straight", 6, 11, ("ssmc", "pid"), workers=1, duration_s=0.5)
+    r = run_study(cfg, "straight", 6, 11, ("ssmc", "pid"), workers=1, duration_s=0.2)
     assert [o.index for o in r.outcomes] == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     for kind in ("ssmc", "pid"):
         s = r.summaries[kind]
         rms = sorted(o.rms_position_error_m for o in r.outcomes if o.controller == kind)
         assert s["rms_position_error_m"]["max"] == rms[-1]
         assert s["rms_position_error_m"]["p50"] == pytest.approx((rms[2] + rms[3]) / 2)
-        # 0.5 s is too short to settle from P(0): every run fails, every settling quantile is "never"
+        # 0.2 s is too short to settle from P(0) (1 m from the line at 24 V): every run fails, every settling quantile is "never"
         assert s["failure_rate"] == 1.0 and s["failures"]["never settles"] == 6
         assert s["settling_time_s"]["p50"] == float("inf")
 
