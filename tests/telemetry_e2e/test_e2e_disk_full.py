@@ -44,7 +44,7 @@ def test_realtime_run_on_a_full_disk_completes_its_duration(
         assert math.isfinite(summary[key])
     assert summary["final_position_error_m"] < summary["max_position_error_m"]  # it steered
     assert summary["telemetry"]["faults_published"] == 1  # the recorder fault, published live
-    assert last_json(drive_out)["syncs"] == timing["cycles"] + 1
+    assert last_json(drive_out)["syncs"] == timing["cycles"] + timing["startup_syncs"]
 
 
 def _status_once_faulted(endpoint: str) -> dict[str, Any]:

@@ -15,8 +15,12 @@ DURATION_S = 2.0
 
 
 def _same(a: object, b: object) -> bool:
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) and math.isnan(b):
+            return True
+        # the loop streams its sums (RMS, total variation) cycle by cycle, the replay sums the
+        # recorded arrays: the same terms in another order (spray_hil/streaming.py: < 1e-9 relative)
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
     return a == b
 
 
