@@ -381,7 +381,9 @@ class CanDrivePair(DrivePair):
             self._tap("tx", frame)
 
     def _recv(self, timeout_ns: int) -> CanFrame | None:
-        self._check_link()
+        # a dead link shows as an error from recv() or, on socketcand, as a None that is then
+        # checked below; asking the socket before every read would cost a syscall per frame
+        self._raise_if_link_down()
         try:
             msg = self._bus.recv(timeout=min(timeout_ns, self._poll_slice_ns) / 1e9)
         except (can.CanError, OSError) as exc:
