@@ -40,13 +40,12 @@ from spray_hil.cia402 import (
 )
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drivers.cia402_net import Cia402Network, load_object_dictionary
-from spray_hil.drivers.transport import link_dead_reason
 from spray_hil.errors import BusError
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
+from spray_hil.virtual_bus.serving import serve_bus
 
-_RECV_SLICE_S = 0.005
 _SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
 _STOPPED_RAD_S = 2.0  # motor speed below which a quick stop has ended
 _COMM_REGISTER_BIT, _GENERIC_REGISTER_BIT, _CURRENT_REGISTER_BIT = 0x10, 0x01, 0x02
@@ -359,22 +358,12 @@ class VirtualCia402Drives:
 
     def serve(self, duration_s: float | None = None) -> None:
         end = None if duration_s is None else self._clock() + int(duration_s * 1e9)
-        while not self._stop.is_set():
-            now = self._clock()
-            if end is not None and now >= end:
-                return
-            try:
-                msg = self._bus.recv(timeout=_RECV_SLICE_S)
-            except (can.CanError, OSError) as exc:
-                raise BusError(f"virtual CiA 402 drives: receive failed: {exc}") from exc
-            now = self._clock()
-            if msg is None:
-                dead = link_dead_reason(self._bus)
-                if dead is not None:
-                    raise BusError(f"virtual CiA 402 drives: bus link lost: {dead}")
-            else:
-                self.step_message(msg, now)
-            self.housekeeping(now)
+        serve_bus(self._bus, who="virtual CiA 402 drives", stop=self._stop, clock=self._clock, end_ns=end,
+                  on_message=self._on_message, housekeeping=self.housekeeping)
+
+    def _on_message(self, msg: can.Message, now_ns: int) -> bool:
+        self.step_message(msg, now_ns)
+        return True
 
     def close(self) -> None:
         """Stop and shut the bus down; safe to call twice."""

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from spray_hil.drivers.transport import batched, frame_to_message, link_dead_reason, message_to_frame
+from spray_hil.drivers.transport import batched, frame_to_message, message_to_frame
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.errors import BusError, FrameError
@@ -67,8 +67,9 @@ from spray_hil.protocol import (
 )
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
+from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
+from spray_hil.virtual_bus.serving import serve_bus
 
-_RECV_SLICE_S = 0.005
 _RECONNECT_INTERVAL_S = 0.1
 _EVENTS_KEPT = 1000
 
@@ -269,27 +270,17 @@ class VirtualDrives:
     def _serve_until(self, end: int | None) -> None:
         if self._bus is None:
             raise BusError("virtual drives: no bus attached")
-        while not self._stop.is_set():
-            now = self._clock()
-            if end is not None and now >= end:
-                return
-            try:
-                msg = self._bus.recv(timeout=_RECV_SLICE_S)
-            except (can.CanError, OSError) as exc:
-                raise BusError(f"virtual drives: receive failed: {exc}") from exc
-            now = self._clock()
-            if msg is None:
-                dead = link_dead_reason(self._bus)
-                if dead is not None:
-                    raise BusError(f"virtual drives: bus link lost: {dead}")
-            else:
-                try:
-                    frame = message_to_frame(msg, now)
-                except FrameError:
-                    self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
-                    continue
-                self.step_frame(frame, now)
-            self.housekeeping(now)
+        serve_bus(self._bus, who="virtual drives", stop=self._stop, clock=self._clock, end_ns=end,
+                  on_message=self._on_message, housekeeping=self.housekeeping)
+
+    def _on_message(self, msg: can.Message, now_ns: int) -> bool:
+        try:
+            frame = message_to_frame(msg, now_ns)
+        except FrameError:
+            self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
+            return False
+        self.step_frame(frame, now_ns)
+        return True
 
     def serve_reconnecting(
         self, open_bus: Callable[[], can.BusABC], duration_s: float | None = None,

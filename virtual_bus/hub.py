@@ -278,22 +278,6 @@ class SocketcandHub:
                 "fault_seed": self.faults.seed if self.faults is not None else None,
                 "totals": totals, "channels": chans, "clients": active + list(self._closed)}
 
-    def _snapshot(self) -> dict[str, Any]:
-        uptime_s = self.elapsed_ns() / NS_PER_S
-        chans = {name: ch.snapshot(uptime_s) for name, ch in sorted(self._bus.items())}
-        totals = dict(self._closed_totals)
-        active = [c.snapshot() for c in self._clients]
-        for snap in active:
-            for key in CLIENT_KEYS:
-                totals[key] += snap[key]
-        totals.update(self._hub_counts, clients_active=len(active),
-                      frames_routed=sum(c["frames_routed"] for c in chans.values()),
-                      bus_bits=sum(c["bus_bits"] for c in chans.values()))
-        return {"schema": STATS_SCHEMA, "host": self.host, "port": self.port, "uptime_s": uptime_s,
-                "bitrate_bps": self.bitrate_bps, "emulate_bitrate": self.emulate_bitrate,
-                "fault_seed": self.faults.seed if self.faults is not None else None,
-                "totals": totals, "channels": chans, "clients": active + list(self._closed)}
-
     # -- the sessions' host (loop thread) ---------------------------------------------
     def _make_session(self) -> ClientSession:
         self._next_id += 1

@@ -200,6 +200,10 @@ def test_traffic_that_is_not_a_valid_command_does_not_feed_the_watchdog(rig, tmp
         # every command the drive accepted came from the controller; no replay got through
         assert node["accepted_commands"] == sent_by_controller[node["node"]]
         rejected = node["rejected"]
-        for reason in ("repeated_counter", "stale_counter", "bad_crc", "wrong_dlc"):
+        # replayed commands are refused for their counter: the last one itself as repeated, older
+        # ones as stale (which of the two depends on whether the very last in-flight command
+        # reached the sniffer before the kill)
+        assert rejected.get("repeated_counter", 0) + rejected.get("stale_counter", 0) > 0, rejected
+        for reason in ("bad_crc", "wrong_dlc"):
             assert rejected.get(reason, 0) > 0, (reason, rejected)
     assert summary["syncs"] > sent["sync"]  # the SYNC-only "polls" did arrive
