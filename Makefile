@@ -1,7 +1,7 @@
 # Two commands for a fresh machine with Python 3.11+ and make:
 #   make demo        run the main job on its embedded default and show the result
 #   make test        run the test suite (two workers; then the real-time rigs alone, see tests/conftest.py)
-#   make test-fast   only the pure and in-process tests (no child processes)
+#   make test-fast   only the quick pure and in-process tests (no child processes, nothing slow)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -30,7 +30,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -m realtime
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) -m "not processes"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not processes and not slow"
 
 bench: $(STAMP)
 	$(BIN)/spray-hil bench sim

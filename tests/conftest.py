@@ -1,7 +1,8 @@
 """Test lanes and parallel groups, in one place.
 
 - ``processes``: the test starts child processes (hub, drives, controller, viewers, writers).
-  ``make test-fast`` runs everything else (``-m "not processes"``): the pure and in-process tests.
+  ``make test-fast`` runs everything else that is quick (``-m "not processes and not slow"``): the
+  pure and in-process tests, without the long grids, fuzzers and kernel matrices (``slow``).
 - ``realtime``: the test runs a real-time rig whose timing limits (a drive silent for 1.5
   heartbeat periods, a stall of 250 ms) a heavy test on the other core could break. ``make test``
   runs everything else on two pytest-xdist workers, then these alone, one after another.
@@ -46,6 +47,28 @@ _PROCESS_TESTS = {
     },
     "cli/test_cli.py": {"test_module_entry_point_runs_in_a_child"},
 }
+# in-process but long (seconds each: grids against scikit-fuzzy, the compiled kernel against the
+# Python loop on every law × scenario × config, fuzzers, real-time waits): the full suite only
+_SLOW_MODULES = {
+    "spray_hil/test_fuzzy_skfuzzy.py",
+    "spray_hil/test_offline_kernel.py",
+    "safety/test_safety_fuzz.py",
+    "runtime/test_loop_memory.py",
+    "drivers/test_cia402_driver.py",
+}
+_SLOW_TESTS = {
+    "runtime/test_foxglove.py": {"test_realtime_log_times_are_the_wall_clock"},
+    "drivers/test_can_drive.py": {"test_heartbeat_timeout_follows_the_configured_period"},
+    "runtime/test_recorder.py": {
+        "test_recover_reads_every_prefix_to_its_last_complete_message", "test_truncated_prefixes_read_cleanly",
+        "test_sigkilled_controller_still_gets_a_complete_file", "test_sigkilled_process_group_leaves_a_prefix_that_recovers",
+    },
+    "spray_hil/test_config.py": {
+        "test_sim_refuses_a_bad_hil_section_exactly_as_run", "test_command_line_overrides_name_the_option",
+        "test_an_empty_config_file_fails_the_command",
+    },
+    "study/test_montecarlo.py": {"test_dask_cluster_gives_the_same_result_as_the_local_run"},
+}
 # real-time rigs: run alone, after the parallel part
 _REALTIME_MODULES = {
     "runtime/test_hil.py",
@@ -63,3 +86,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.processes)
         if rel in _REALTIME_MODULES:
             item.add_marker(pytest.mark.realtime)
+        if rel in _SLOW_MODULES or name in _SLOW_TESTS.get(rel, ()):
+            item.add_marker(pytest.mark.slow)
