@@ -44,7 +44,7 @@ from spray_hil.errors import BusError
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
-from spray_hil.virtual_bus.serving import serve_bus
+from spray_hil.virtual_bus.serving import SyncClock, serve_bus
 
 _SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
 _STOPPED_RAD_S = 2.0  # motor speed below which a quick stop has ended
@@ -105,8 +105,8 @@ class VirtualCia402Drives:
         self.emcy_sent: list[dict[str, Any]] = []
         self.syncs = self.physics_steps = self.frames_rx = 0
         self._first_sync = True
-        self._t0_ns: int | None = None
-        self._free_steps = 0
+        # the current loop keeps regulating while free-running (a quick stop keeps braking)
+        self._sync_clock = SyncClock(self.period_ns, self._physics_step, self._latch_all)
         for node_id in self.cia.node_ids:
             local = LocalNode(node_id, load_object_dictionary(node_id, self.cia.eds))
             modes = local.object_dictionary[SUPPORTED_DRIVE_MODES].default if supported_modes is None else supported_modes
@@ -215,22 +215,6 @@ class VirtualCia402Drives:
         self.plant.step(*(n.voltage_v for n in self.nodes))
         self.physics_steps += 1
 
-    def _advance_on_sync(self, now_ns: int) -> None:
-        if self._t0_ns is None:
-            self._t0_ns = now_ns
-            return
-        periods = max(1, round((now_ns - self._t0_ns) / self.period_ns))
-        for _ in range(periods - self._free_steps):
-            self._physics_step()
-        self._t0_ns, self._free_steps = now_ns, 0
-
-    def _free_run(self, now_ns: int) -> None:
-        assert self._t0_ns is not None
-        while now_ns - self._t0_ns > (self._free_steps + 1.5) * self.period_ns:
-            self._physics_step()
-            self._free_steps += 1
-            self._latch_all()  # the current loop keeps regulating (a quick stop keeps braking)
-
     # ------------------------------------------------------------------- sync
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
@@ -240,7 +224,7 @@ class VirtualCia402Drives:
             if not self._first_sync:
                 self._physics_step()
         else:
-            self._advance_on_sync(now)
+            self._sync_clock.on_sync(now)
         self._first_sync = False
         for i, node in enumerate(self.nodes):
             if node.local.nmt.state != "OPERATIONAL":
@@ -341,8 +325,8 @@ class VirtualCia402Drives:
                     self._note(node, before)
                     node.voltage_v = 0.0
         self.net.poll(now_ns)
-        if self._time_mode == "realtime" and self._t0_ns is not None:
-            self._free_run(now_ns)
+        if self._time_mode == "realtime":
+            self._sync_clock.free_run(now_ns)
 
     # ----------------------------------------------------------------- serve
 

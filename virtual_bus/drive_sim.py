@@ -68,7 +68,7 @@ from spray_hil.protocol import (
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
-from spray_hil.virtual_bus.serving import serve_bus
+from spray_hil.virtual_bus.serving import SyncClock, serve_bus
 
 _RECONNECT_INTERVAL_S = 0.1
 _EVENTS_KEPT = 1000
@@ -125,8 +125,7 @@ class VirtualDrives:
         )
         self.stats = DriveSimStats()
         self._first_sync = True
-        self._t0_ns: int | None = None  # realtime: when the last SYNC came
-        self._free_steps = 0  # realtime: periods free-run since then
+        self._sync_clock = SyncClock(self.period_ns, self._physics_step)  # real time only
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         self._last_state = [n.state for n in self.nodes]
@@ -145,21 +144,6 @@ class VirtualDrives:
     def _physics_step(self) -> None:
         self.plant.step(*self._voltages())
         self.stats.physics_steps += 1
-
-    def _advance_on_sync(self, now_ns: int) -> None:
-        if self._t0_ns is None:  # the first SYNC is t_0
-            self._t0_ns = now_ns
-            return
-        periods = max(1, round((now_ns - self._t0_ns) / self.period_ns))
-        for _ in range(periods - self._free_steps):
-            self._physics_step()
-        self._t0_ns, self._free_steps = now_ns, 0
-
-    def _free_run(self, now_ns: int) -> None:
-        assert self._t0_ns is not None
-        while now_ns - self._t0_ns > (self._free_steps + 1.5) * self.period_ns:
-            self._physics_step()
-            self._free_steps += 1
 
     # ------------------------------------------------------------------- io
 
@@ -210,7 +194,7 @@ class VirtualDrives:
             if not self._first_sync:
                 self._physics_step()
         else:
-            self._advance_on_sync(now_ns)
+            self._sync_clock.on_sync(now_ns)
         self._first_sync = False
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
@@ -256,8 +240,8 @@ class VirtualDrives:
             self._note(i, None, now_ns)
             if not self._silent(i, now_ns):
                 self._heartbeat_if_due(i, now_ns)
-        if self._time_mode == "realtime" and self._t0_ns is not None:
-            self._free_run(now_ns)
+        if self._time_mode == "realtime":
+            self._sync_clock.free_run(now_ns)
 
     def stop(self) -> None:
         self._stop.set()

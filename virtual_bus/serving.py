@@ -41,3 +41,37 @@ def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callab
         elif not on_message(msg, now):
             continue
         housekeeping(now)
+
+
+class SyncClock:
+    """Real-time physics paced by SYNC: one plant period per SYNC, free-running between them.
+
+    The drives' physics must advance with the wall clock even when SYNCs stop (a dead
+    controller's robot keeps rolling until its watchdog trips), yet a SYNC that arrives a little
+    late or early must not add or drop a period of motion: each SYNC advances to its own time in
+    whole periods, counting the periods already free-run since the last one.
+    """
+
+    def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None) -> None:
+        self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
+        self.t0_ns: int | None = None  # when the last SYNC came
+        self.free_steps = 0  # periods free-run since then
+
+    def on_sync(self, now_ns: int) -> None:
+        if self.t0_ns is None:  # the first SYNC is t_0
+            self.t0_ns = now_ns
+            return
+        periods = max(1, round((now_ns - self.t0_ns) / self.period_ns))
+        for _ in range(periods - self.free_steps):
+            self._step()
+        self.t0_ns, self.free_steps = now_ns, 0
+
+    def free_run(self, now_ns: int) -> None:
+        """Between SYNCs: advance while more than 1.5 periods have gone by without one."""
+        if self.t0_ns is None:
+            return
+        while now_ns - self.t0_ns > (self.free_steps + 1.5) * self.period_ns:
+            self._step()
+            self.free_steps += 1
+            if self._after_free is not None:
+                self._after_free()
