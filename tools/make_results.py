@@ -254,6 +254,13 @@ def main() -> int:
     lines += fronts(front)
     lines += claims(results, cfgs)
     lines += robustness(results)
+    lines += [
+        "## Monte-Carlo robustness", "",
+        "N = 500 drawn robots per scenario and configuration (each wheel's motor constants ±20 %, body mass, "
+        "tank fill, soil roughness, disturbance seeds), every controller on the same samples: the p50 / p95 / "
+        "max of the errors, settling, total variation and peak current, the failure rates and the CDF figures "
+        "are in [montecarlo.md](montecarlo.md) (`spray-hil montecarlo`, 3.5 min for all 16 000 runs).", "",
+    ]
     lines += eigen()
     (DOCS / "results.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {DOCS / 'results.md'} and {FIG}/ in {time.monotonic() - t0:.0f} s")
