@@ -35,6 +35,8 @@ def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callab
             raise BusError(f"{who}: receive failed: {exc}") from exc
         now = clock()
         if msg is None:
+            if stop.is_set():  # closed while we waited: the shut-down bus is ours, not a lost link
+                return
             dead = link_dead_reason(bus)
             if dead is not None:
                 raise BusError(f"{who}: bus link lost: {dead}")
