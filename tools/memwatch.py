@@ -17,41 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def _children(pid: int) -> list[int]:
-    out: list[int] = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
-def _descendants(pid: int) -> list[int]:
-    todo, seen = [pid], []
-    while todo:
-        p = todo.pop()
-        seen.append(p)
-        todo += _children(p)
-    return seen
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
-def _rss_kib(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
+from spray_hil.bench.procfs import cmdline, descendants, rss_kib
 
 
 def main() -> int:
@@ -69,8 +35,8 @@ def main() -> int:
     with args.csv.open("w") as f:
         f.write("elapsed_s,pid,rss_kib\n")
         while proc.poll() is None:
-            for pid in _descendants(proc.pid)[1:]:
-                if args.match in _cmdline(pid) and (rss := _rss_kib(pid)) is not None:
+            for pid in descendants(proc.pid):
+                if args.match in cmdline(pid) and (rss := rss_kib(pid)) is not None:
                     s = (time.monotonic() - t0, pid, rss)
                     samples.append(s)
                     f.write(f"{s[0]:.1f},{s[1]},{s[2]}\n")

@@ -15,7 +15,6 @@ rate (a list when several rates are given).
 from __future__ import annotations
 
 import json
-import os
 import sys
 import tempfile
 import threading
@@ -27,43 +26,10 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from spray_hil.bench.procfs import cpu_s, descendants
 from spray_hil.config import resolve_config
 from spray_hil.errors import SprayHilError
 from spray_hil.runtime import rig
-
-_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
-
-
-def _proc_cpu_s(pid: int) -> float | None:
-    """utime + stime of one process in seconds (None once it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            stat = f.read()
-    except OSError:
-        return None
-    fields = stat[stat.rindex(b")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) * _TICK_S
-
-
-def _descendants(pid: int) -> list[int]:
-    out: list[int] = []
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tasks = os.listdir(f"/proc/{p}/task")
-        except OSError:
-            continue
-        for tid in tasks:
-            try:
-                with open(f"/proc/{p}/task/{tid}/children") as f:
-                    kids = [int(x) for x in f.read().split()]
-            except OSError:
-                continue
-            out.extend(kids)
-            todo.extend(kids)
-    return out
-
 
 @dataclass
 class CpuSampler:
@@ -79,11 +45,11 @@ class CpuSampler:
         now = time.monotonic()
         cpu: dict[str, float] = {}
         for name, pid in self.pids.items():
-            value = _proc_cpu_s(pid)
+            value = cpu_s(pid)
             if value is not None:
                 cpu[name] = value
-        for kid in _descendants(self.pids["controller"]):
-            value = _proc_cpu_s(kid)
+        for kid in descendants(self.pids["controller"]):
+            value = cpu_s(kid)
             if value is not None:
                 self._children[kid] = value  # a child that exits keeps its last reading
         cpu["controller_children"] = sum(self._children.values())

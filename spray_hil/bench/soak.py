@@ -53,6 +53,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from spray_hil.bench.procfs import rss_kib
 from spray_hil.errors import SprayHilError
 from spray_hil.frames import CanFrame
 from spray_hil.runtime import rig
@@ -186,17 +187,6 @@ def controller_client(stats: dict[str, Any], ids_before: set[int], channel: str 
 
 
 # ------------------------------------------------------------------------ memory
-
-def rss_kib(pid: int) -> int | None:
-    """VmRSS of ``pid`` in KiB (None once it has gone)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
 
 def mcap_index_kib_per_min(log_path: Path, duration_s: float) -> float:
     """Growth the MCAP writer's in-memory chunk index explains: chunks × bytes per index entry."""

@@ -12,6 +12,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -123,20 +124,25 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: drives.stop())
     realtime = _apply_realtime(hil, "drive-sim")
     print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids}", flush=True)
+    if args.reconnect:
+        # a drive outlives its bus: short connect attempts so SIGTERM is honoured promptly
+        retry = hil.transport.model_copy(update={"connect_timeout_ns": 50_000_000})
+        return _serve_drives(drives, lambda: drives.serve_reconnecting(lambda: open_bus(retry), args.duration),
+                             realtime, args.json)
+    return _serve_drives(drives, lambda: drives.serve(args.duration), realtime, args.json)
+
+
+def _serve_drives(drives: Any, serve: Callable[[], None], realtime: dict[str, Any], as_json: bool) -> int:
+    """Serve until stopped or the bus dies (exit 1), close, and print the summary JSON if asked."""
     code = 0
     try:
-        if args.reconnect:
-            # a drive outlives its bus: short connect attempts so SIGTERM is honoured promptly
-            retry = hil.transport.model_copy(update={"connect_timeout_ns": 50_000_000})
-            drives.serve_reconnecting(lambda: open_bus(retry), args.duration)
-        else:
-            drives.serve(args.duration)
+        serve()
     except BusError as exc:
         print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
         code = 1
     finally:
         drives.close()
-    if args.json:
+    if as_json:
         print(json.dumps({**drives.summary(), "realtime": realtime}), flush=True)
     return code
 
@@ -157,17 +163,7 @@ def _serve_cia402(cfg: Config, args: argparse.Namespace, faults: Any) -> int:
     realtime = _apply_realtime(hil, "drive-sim")
     print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.cia402.node_ids} family=cia402",
           flush=True)
-    code = 0
-    try:
-        drives.serve(args.duration)
-    except BusError as exc:
-        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        drives.close()
-    if args.json:
-        print(json.dumps({**drives.summary(), "realtime": realtime}), flush=True)
-    return code
+    return _serve_drives(drives, lambda: drives.serve(args.duration), realtime, args.json)
 
 
 def _modes_arg(text: str) -> int:

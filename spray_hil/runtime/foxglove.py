@@ -46,6 +46,7 @@ import pydantic
 
 from spray_hil.errors import ConfigError
 from spray_hil.frames import CanFrame
+from spray_hil.runtime.handoff import drain_until_closed
 from spray_hil.runtime.recorder_proc import TOPICS, pose_json, recorder_schemas, transform_json
 from spray_hil.state import FaultEvent, LoopState, dumps_compact, fault_to_json_dict, to_json_bytes
 
@@ -202,13 +203,7 @@ class FoxgloveSink:
     # ------------------------------------------------------- background side
 
     def _run(self) -> None:
-        while True:
-            self._wake.wait(0.5)
-            self._wake.clear()
-            self._drain()
-            if self._closing:
-                self._drain()
-                return
+        drain_until_closed(self._wake, self._drain, lambda: self._closing)
 
     def _drain(self) -> None:
         while self._faults:

@@ -61,6 +61,7 @@ import zenoh
 from spray_hil.errors import ConfigError
 from spray_hil.frames import CanFrame
 from spray_hil.hil_config import TelemetryConfig
+from spray_hil.runtime.handoff import drain_until_closed
 from spray_hil.schemas import SCHEMA_FILES, schema_bytes
 from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, dumps_compact, to_json_bytes
 from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
@@ -346,13 +347,7 @@ class TelemetryPublisher:
     # ------------------------------------------------------- background side
 
     def _run(self) -> None:
-        while True:
-            self._wake.wait(0.5)
-            self._wake.clear()
-            self._drain()
-            if self._closing:
-                self._drain()
-                return
+        drain_until_closed(self._wake, self._drain, lambda: self._closing)
 
     def _drain(self) -> None:
         while self._faults:
