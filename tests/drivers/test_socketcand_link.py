@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 
 import pytest
 
@@ -61,6 +62,9 @@ class MiniSocketcand:
             conn.sendall(b"< ok >")
             assert conn.recv(256) == b"< rawmode >"
             conn.sendall(b"< ok >")
+            # python-can's stock client reads that "< ok >" with one recv() and fails if a frame
+            # arrives in the same read: hold the first frames as the hub does (handshake_grace_s)
+            time.sleep(0.2)
             for node in self.protocol.node_ids:  # the drives announce their sessions (here: 0)
                 hb = encode_heartbeat(Heartbeat(node, DriveState.DISABLED, FaultFlags.NONE), self.protocol)
                 conn.sendall(f"< frame {hb.arbitration_id:03X} 0.000000 {hb.data.hex().upper()} >".encode())
