@@ -15,12 +15,13 @@ from __future__ import annotations
 import socket
 import time
 from contextlib import AbstractContextManager, nullcontext
+from collections.abc import Iterable
 from typing import Any, Final, Protocol, runtime_checkable
 
 import can
 
 from spray_hil.errors import BusError, ConfigError, FrameError
-from spray_hil.frames import CanFrame
+from spray_hil.frames import CanFrame, RawFrame
 from spray_hil.hil_config import ALLOWED_INTERFACES, TransportConfig
 
 __all__ = [
@@ -176,3 +177,24 @@ class ReportsLink(Protocol):
     """A bus that can tell a dead link from a quiet one (the ``sprayhub`` interface)."""
 
     def link_dead_reason(self) -> str | None: ...
+
+
+@runtime_checkable
+class SupportsRawFrames(Protocol):
+    """A bus with a fast path that builds no ``can.Message`` per frame (the ``sprayhub`` interface).
+
+    ``send_raw`` takes standard-id data frames ``(arbitration_id, data)`` the caller's codec
+    made, all in one write; ``recv_raw`` returns every frame already received as
+    :data:`~spray_hil.frames.RawFrame` tuples, waiting up to ``timeout`` s for the first.
+    On a per-cycle path each ``can.Message`` and its conversion cost microseconds that a small
+    ARM computer does not have; the frames and their order are the same either way.
+    """
+
+    def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None: ...
+
+    def recv_raw(self, timeout: float | None) -> list[RawFrame]: ...
+
+
+def supports_raw(bus: can.BusABC | None) -> bool:
+    """Whether ``bus`` offers the raw-frame fast path (answer kept per class)."""
+    return bus is not None and _has(bus, SupportsRawFrames)

@@ -21,6 +21,13 @@ EXT_ID_MAX = 0x1FFF_FFFF
 MAX_DLC = 8
 #: SocketCAN marks error frames with this bit in the (extended) id; candump prints it.
 CAN_ERR_FLAG = 0x2000_0000
+#: SocketCAN's other id-word flags (``linux/can.h``): 29-bit id, remote frame.
+CAN_EFF_FLAG = 0x8000_0000
+CAN_RTR_FLAG = 0x4000_0000
+#: A received frame without an object per frame, as the raw-frame fast path carries it:
+#: ``(id_word, dlc, timestamp_ns, data)`` with SocketCAN's flag bits in ``id_word`` and ``data``
+#: padded to 8 bytes (the order of ``struct can_frame`` and of the hub's binary records).
+RawFrame = tuple[int, int, int, bytes]
 
 _CANDUMP_RE = re.compile(
     r"^\((?P<sec>\d+)\.(?P<usec>\d{6})\)\s+(?P<chan>\S+)\s+"

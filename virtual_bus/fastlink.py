@@ -23,13 +23,13 @@ import struct
 from typing import Final
 
 from spray_hil.errors import FrameError
-from spray_hil.frames import EXT_ID_MAX, CanFrame
+from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, EXT_ID_MAX, CanFrame
 
 RECORD: Final = struct.Struct("<IB3xq8s")
 RECORD_SIZE: Final = RECORD.size  # 24
-EFF_FLAG: Final = 0x8000_0000
-RTR_FLAG: Final = 0x4000_0000
-ERR_FLAG: Final = 0x2000_0000
+EFF_FLAG: Final = CAN_EFF_FLAG
+RTR_FLAG: Final = CAN_RTR_FLAG
+ERR_FLAG: Final = CAN_ERR_FLAG
 #: the socketcand command that switches a session to records
 BINARY_COMMAND: Final = b"< sprayhub-binary >"
 _ID_MASK: Final = EXT_ID_MAX

@@ -14,11 +14,12 @@ import contextlib
 import select
 import socket
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import can
 
+from spray_hil.frames import RawFrame
 from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
 from spray_hil.virtual_bus.fastlink import (
     BINARY_COMMAND,
@@ -104,6 +105,60 @@ class SprayHubBus(can.BusABC):
             if records:
                 self._write(b"".join(records))
 
+    # -------------------------------------------------------------- raw-frame fast path
+    def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Standard-id data frames ``(arbitration_id, data)``, in order, in one write.
+
+        The caller vouches for them (11-bit id, at most 8 bytes: the protocol codec made them);
+        no ``can.Message`` is built. Inside :meth:`batch` they join the batch.
+        """
+        pack = RECORD.pack
+        records = [pack(can_id, len(data), 0, data) for can_id, data in frames]
+        if self._batch is not None:
+            self._batch.extend(records)
+        elif records:
+            self._write(b"".join(records))
+
+    def recv_raw(self, timeout: float | None) -> list[RawFrame]:
+        """Every whole frame already received, waiting up to ``timeout`` s for the first.
+
+        Each is ``(id_word, dlc, timestamp_ns, data8)`` (:data:`spray_hil.frames.RawFrame`);
+        ``[]`` on a timeout. Raises ``can.CanOperationError`` when the link fails or the hub closes it.
+        """
+        out: list[RawFrame] = []
+        while self._queue:  # frames already turned into messages by recv(): keep the order
+            msg = self._queue.popleft()
+            flags = (EFF_FLAG if msg.is_extended_id else 0) | (RTR_FLAG if msg.is_remote_frame else 0) | (
+                ERR_FLAG if msg.is_error_frame else 0)
+            out.append((msg.arbitration_id | flags, msg.dlc, round(msg.timestamp * 1e9), bytes(msg.data).ljust(8, b"\0")))
+        if len(self._pending) < RECORD_SIZE:
+            if not out and not self._fill(timeout):
+                return out
+        usable = len(self._pending) - len(self._pending) % RECORD_SIZE
+        if usable:
+            out.extend(RECORD.iter_unpack(memoryview(self._pending)[:usable]))
+            del self._pending[:usable]
+        return out
+
+    def _fill(self, timeout: float | None) -> bool:
+        """Wait up to ``timeout`` for bytes and append them to the pending buffer; False on a timeout."""
+        try:
+            ready, _, _ = select.select([self._sock], [], [], timeout)
+        except (OSError, ValueError) as exc:
+            raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+        if not ready:
+            return False
+        try:
+            chunk = self._sock.recv(_RECV_BYTES)
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+        if not chunk:
+            raise can.CanOperationError(f"{self.channel_info}: the hub closed the connection")
+        self._pending += chunk
+        return True
+
     def _write(self, payload: bytes) -> None:
         view = memoryview(payload)
         try:
@@ -120,22 +175,8 @@ class SprayHubBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._queue:
             return self._queue.popleft(), False
-        if len(self._pending) < RECORD_SIZE:
-            try:
-                ready, _, _ = select.select([self._sock], [], [], timeout)
-            except (OSError, ValueError) as exc:
-                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
-            if not ready:
-                return None, False
-            try:
-                chunk = self._sock.recv(_RECV_BYTES)
-            except BlockingIOError:
-                return None, False
-            except OSError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
-            if not chunk:
-                raise can.CanOperationError(f"{self.channel_info}: the hub closed the connection")
-            self._pending += chunk
+        if len(self._pending) < RECORD_SIZE and not self._fill(timeout):
+            return None, False
         usable = len(self._pending) - len(self._pending) % RECORD_SIZE
         if usable == 0:
             return None, False

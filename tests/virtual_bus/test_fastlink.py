@@ -126,3 +126,56 @@ def test_close_is_safe_twice(hub: SocketcandHub) -> None:
 def test_connect_refused_is_an_initialization_error() -> None:
     with pytest.raises(can.CanInitializationError, match="cannot connect"):
         SprayHubBus(channel="can0", host="127.0.0.1", port=1, connect_timeout=0.5)
+
+
+def _drain_raw(bus: SprayHubBus, n: int) -> list[tuple[int, int, int, bytes]]:
+    got: list[tuple[int, int, int, bytes]] = []
+    while len(got) < n:
+        batch = bus.recv_raw(5.0)
+        assert batch, f"only {len(got)} of {n} frames arrived"
+        got.extend(batch)
+    return got
+
+
+def test_raw_fast_path_carries_the_same_frames(hub: SocketcandHub, fast_factory: object,
+                                               bus_factory: BusFactory) -> None:
+    sender, fast_rx = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    ascii_rx = bus_factory(hub)
+    hub.wait_for_clients(3)
+    frames = [(0x201, bytes(range(8))), (0x202, b"\x01\x02"), (0x080, b"\x07")]
+    sender.send_raw(frames)
+    got = _drain_raw(fast_rx, 3)
+    assert [(w, dlc, data[:dlc]) for w, dlc, _ts, data in got] == [(i, len(d), d) for i, d in frames]
+    assert all(len(data) == 8 and ts > 1_600_000_000 * 10**9 for _w, _dlc, ts, data in got)
+    # a stock client sees exactly the same frames, in the same order
+    assert [(m.arbitration_id, bytes(m.data)) for m in _drain(ascii_rx, 3)] == frames
+    assert fast_rx.recv_raw(0.01) == []  # a timeout is an empty list
+
+
+def test_raw_receive_keeps_order_after_a_message_receive(hub: SocketcandHub, fast_factory: object) -> None:
+    a, b = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    hub.wait_for_clients(2)
+    a.send_raw([(0x10 + i, bytes([i])) for i in range(4)])
+    first = b.recv(5.0)  # decodes the whole read into messages; the rest must not be lost
+    assert first is not None and first.arbitration_id == 0x10
+    rest = _drain_raw(b, 3)
+    assert [w for w, *_ in rest] == [0x11, 0x12, 0x13]
+    assert [data[:1] for *_, data in rest] == [b"\x01", b"\x02", b"\x03"]
+
+
+def test_raw_send_joins_an_open_batch(hub: SocketcandHub, fast_factory: object) -> None:
+    a, b = fast_factory(hub), fast_factory(hub)  # type: ignore[operator]
+    hub.wait_for_clients(2)
+    with a.batch():
+        a.send(can.Message(arbitration_id=0x7, data=b"\x01", is_extended_id=False))
+        a.send_raw([(0x8, b"\x02")])
+    assert [w for w, *_ in _drain_raw(b, 2)] == [0x7, 0x8]
+
+
+def test_raw_receive_reports_a_closed_hub(hub: SocketcandHub, fast_factory: object) -> None:
+    a = fast_factory(hub)  # type: ignore[operator]
+    hub.wait_for_clients(1)
+    hub.close()
+    with pytest.raises(can.CanOperationError, match="closed"):
+        for _ in range(100):
+            a.recv_raw(0.05)
