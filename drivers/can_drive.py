@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from types import MappingProxyType
 from typing import Any
@@ -36,6 +36,7 @@ from spray_hil.drivers.transport import (
     link_dead_reason,
     message_to_frame,
     open_bus,
+    supports_raw,
 )
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
@@ -127,11 +128,16 @@ class CanDrivePair(DrivePair):
         self._send_lock = threading.Lock()  # estop() may come from another thread than cycle()
         self._lock = threading.Lock()  # guards the health bookkeeping below
         self._heartbeats: dict[int, tuple[Heartbeat, int]] = {}
+        self._sessions: dict[int, int] = {}  # node -> session of its newest heartbeat (read without the lock)
         self._feedback_rx_ns: dict[int, int] = {}
         self._rejected: Counter[str] = Counter()
         self._timeouts = 0
         self._cycles = 0
         self._link_error: str | None = None
+        # buses with the raw-frame fast path (the hub's sprayhub link) skip python-can's
+        # per-frame Message; a batch read at once is handed out frame by frame from here
+        self._raw = supports_raw(bus)
+        self._rx: deque[CanFrame] = deque()
 
     @classmethod
     def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> CanDrivePair:
@@ -226,23 +232,21 @@ class CanDrivePair(DrivePair):
         self._raise_if_link_down()
         frames: list[CanFrame] = []
         if command is not None:
-            self._await_sessions(self._nodes, max(deadline_ns, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns)
-                                 if any(self.session(n) is None for n in self._nodes) else deadline_ns,
-                                 f"cycle {cycle_index}: no command sent")
-            alive = dict(self._alive)
+            sessions = self._sessions
+            if len(sessions) < len(self._nodes):  # a heartbeat not yet heard: wait for it (boundedly)
+                self._await_sessions(self._nodes, max(deadline_ns, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns),
+                                     f"cycle {cycle_index}: no command sent")
+            alive = self._alive.copy()
+            protocol, now = self._protocol, self._clock()
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
                 alive[node] = (alive[node] + 1) % ALIVE_MODULUS
-                session = self.session(node)
-                assert session is not None
-                msg = VoltageCommand(node, volts, command.enable, alive[node], session)
-                frames.append(encode_command(msg, self._protocol, self._clock()))
+                frames.append(encode_command(VoltageCommand(node, volts, command.enable, alive[node], sessions[node]),
+                                             protocol, now))
             self._alive = alive  # only after both encoded: a rejected voltage sends nothing
         echo = cycle_index % SYNC_MODULUS
         sync_sent_ns = self._clock()
         frames.append(encode_sync(Sync(echo), self._protocol, sync_sent_ns))
-        with batched(self._bus):  # commands, then SYNC: one write where the bus allows it
-            for frame in frames:
-                self._send(frame)
+        self._send_all(frames)  # commands, then SYNC: one write where the bus allows it
 
         got: dict[int, Feedback] = {}
         received_ns = sync_sent_ns
@@ -356,6 +360,7 @@ class CanDrivePair(DrivePair):
                     self._rejected["stale_heartbeat"] += 1
                 else:
                     self._heartbeats[msg.node_id] = (msg, frame.timestamp_ns)
+                    self._sessions[msg.node_id] = msg.session
         elif isinstance(msg, Feedback):
             if msg.cycle_echo != echo:
                 reason = "stale_feedback"
@@ -369,6 +374,22 @@ class CanDrivePair(DrivePair):
             with self._lock:
                 self._rejected[reason] += 1
         return False  # our own commands/SYNC/NMT (echo or another master) need nothing
+
+    def _send_all(self, frames: list[CanFrame]) -> None:
+        if not self._raw:
+            with batched(self._bus):
+                for frame in frames:
+                    self._send(frame)
+            return
+        try:
+            with self._send_lock:
+                self._bus.send_raw([(f.arbitration_id, f.data) for f in frames])  # type: ignore[attr-defined]
+        except (can.CanError, OSError) as exc:
+            self._mark_down(f"send failed: {exc}")
+            raise BusError(f"sending {', '.join(map(str, frames))} on {self._bus.channel_info}: {exc}") from exc
+        if self._tap is not None:
+            for frame in frames:
+                self._tap("tx", frame)
 
     def _send(self, frame: CanFrame) -> None:
         try:
@@ -384,6 +405,8 @@ class CanDrivePair(DrivePair):
         # a dead link shows as an error from recv() or, on socketcand, as a None that is then
         # checked below; asking the socket before every read would cost a syscall per frame
         self._raise_if_link_down()
+        if self._raw:
+            return self._recv_raw(timeout_ns)
         try:
             msg = self._bus.recv(timeout=min(timeout_ns, self._poll_slice_ns) / 1e9)
         except (can.CanError, OSError) as exc:
@@ -398,6 +421,30 @@ class CanDrivePair(DrivePair):
             with self._lock:
                 self._rejected[str(RejectReason.INVALID_FRAME)] += 1
             return None
+        if self._tap is not None:
+            self._tap("rx", frame)
+        return frame
+
+    def _recv_raw(self, timeout_ns: int) -> CanFrame | None:
+        if not self._rx:
+            try:
+                batch = self._bus.recv_raw(min(timeout_ns, self._poll_slice_ns) / 1e9)  # type: ignore[attr-defined]
+            except (can.CanError, OSError) as exc:
+                self._mark_down(f"receive failed: {exc}")
+                raise BusError(f"receiving on {self._bus.channel_info}: {exc}") from exc
+            if not batch:
+                self._check_link()
+                return None
+            now = self._clock()
+            for id_word, dlc, _ts, data in batch:
+                try:
+                    self._rx.append(CanFrame.from_raw(id_word, dlc, data, now))
+                except FrameError:
+                    with self._lock:
+                        self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+            if not self._rx:
+                return None
+        frame = self._rx.popleft()
         if self._tap is not None:
             self._tap("rx", frame)
         return frame

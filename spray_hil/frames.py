@@ -81,6 +81,25 @@ class CanFrame:
     def dlc(self) -> int:
         return len(self.data)
 
+    @classmethod
+    def from_raw(cls, id_word: int, dlc: int, data: bytes, timestamp_ns: int) -> CanFrame:
+        """The frame of a :data:`RawFrame`'s fields (SocketCAN flag bits in ``id_word``).
+
+        Raises :class:`FrameError` for what classical CAN cannot carry (a DLC above 8, an
+        11-bit frame with a larger id, a negative time).
+        """
+        if not 0 <= dlc <= MAX_DLC:
+            raise FrameError(f"raw frame 0x{id_word:08X}: dlc {dlc} outside 0..8")
+        error = bool(id_word & CAN_ERR_FLAG)
+        remote = bool(id_word & CAN_RTR_FLAG)
+        extended = bool(id_word & CAN_EFF_FLAG)
+        can_id = id_word & EXT_ID_MAX
+        if not extended and not error and can_id > STD_ID_MAX:
+            raise FrameError(f"raw frame: standard id 0x{can_id:X} has more than 11 bits")
+        if timestamp_ns < 0:
+            raise FrameError(f"raw frame 0x{can_id:X}: negative timestamp {timestamp_ns}")
+        return cls(can_id, b"" if remote else bytes(data[:dlc]), extended and not error, remote, error, timestamp_ns)
+
     def __str__(self) -> str:
         return format_candump(self)
 

@@ -22,8 +22,7 @@ from __future__ import annotations
 import struct
 from typing import Final
 
-from spray_hil.errors import FrameError
-from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, EXT_ID_MAX, CanFrame
+from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, CanFrame
 
 RECORD: Final = struct.Struct("<IB3xq8s")
 RECORD_SIZE: Final = RECORD.size  # 24
@@ -32,7 +31,6 @@ RTR_FLAG: Final = CAN_RTR_FLAG
 ERR_FLAG: Final = CAN_ERR_FLAG
 #: the socketcand command that switches a session to records
 BINARY_COMMAND: Final = b"< sprayhub-binary >"
-_ID_MASK: Final = EXT_ID_MAX
 
 
 def pack_fields(can_id: int, data: bytes, extended: bool, remote: bool, error: bool, timestamp_ns: int = 0,
@@ -48,19 +46,6 @@ def encode_record(frame: CanFrame, remote_dlc: int = 0) -> bytes:
                        frame.is_error_frame, frame.timestamp_ns, remote_dlc)
 
 
-def unpack_fields(raw_id: int, dlc: int) -> tuple[int, bool, bool, bool]:
-    """(arbitration id, extended, remote, error) of a record's id word; refuses what CAN cannot carry."""
-    if dlc > 8:
-        raise FrameError(f"binary record: dlc {dlc} > 8")
-    extended = bool(raw_id & EFF_FLAG)
-    error = bool(raw_id & ERR_FLAG)
-    remote = bool(raw_id & RTR_FLAG)
-    can_id = raw_id & _ID_MASK
-    if not extended and not error and can_id > 0x7FF:
-        raise FrameError(f"binary record: standard id 0x{can_id:X} has more than 11 bits")
-    return can_id, extended, remote, error
-
-
 def decode_record(record: bytes | memoryview, timestamp_ns: int | None = None) -> tuple[CanFrame, int]:
     """One record as ``(frame, dlc)`` (``timestamp_ns`` overrides the record's stamp)."""
     raw_id, dlc, ts, data = RECORD.unpack(record)
@@ -69,17 +54,7 @@ def decode_record(record: bytes | memoryview, timestamp_ns: int | None = None) -
 
 def frame_of(raw_id: int, dlc: int, timestamp_ns: int, data: bytes) -> CanFrame:
     """The :class:`CanFrame` of one unpacked record; :class:`FrameError` for what CAN cannot carry."""
-    can_id, extended, remote, error = unpack_fields(raw_id, dlc)
-    if timestamp_ns < 0:
-        raise FrameError(f"binary record: negative timestamp {timestamp_ns}")
-    return CanFrame(
-        arbitration_id=can_id,
-        data=b"" if remote else bytes(data[:dlc]),
-        is_extended_id=extended and not error,
-        is_remote_frame=remote,
-        is_error_frame=error,
-        timestamp_ns=timestamp_ns,
-    )
+    return CanFrame.from_raw(raw_id, dlc, data, timestamp_ns)
 
 
 def split_records(buffer: bytes | bytearray) -> tuple[list[tuple[int, int, int, bytes]], int]:

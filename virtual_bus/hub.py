@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
+from spray_hil.virtual_bus.attached import AttachedNode, LocalPort
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
 from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
@@ -120,6 +121,7 @@ class SocketcandHub:
         self.stats_interval_s = stats_interval_s
         self._start_ns = time.monotonic_ns()
         self._clients: dict[ClientSession, None] = {}
+        self._ports: list[LocalPort] = []  # in-process nodes (attached drives)
         self._closed: deque[dict[str, Any]] = deque(maxlen=_CLOSED_KEPT)
         self._closed_totals = dict.fromkeys(CLIENT_KEYS, 0)
         self._hub_counts = dict.fromkeys(("connections", "clients_rejected", "handshake_timeouts"), 0)
@@ -195,6 +197,8 @@ class SocketcandHub:
             server.close()
             if ticker is not None:
                 ticker.cancel()
+            for port in self._ports:
+                port.detach()
             for channel in self._bus.values():
                 channel.close()
             for session in list(self._clients):
@@ -296,6 +300,23 @@ class SocketcandHub:
             for key in CLIENT_KEYS:
                 self._closed_totals[key] += session.c[key]
             self._closed.append(session.snapshot())
+
+    def attach(self, port: LocalPort, node: AttachedNode, timeout_s: float = 10.0) -> None:
+        """Put ``node`` on the bus through ``port`` (:mod:`~spray_hil.virtual_bus.attached`); any thread, once started.
+
+        The node then runs on the hub's loop thread until the hub stops.
+        """
+        loop = self._aloop
+        if loop is None or loop.is_closed():
+            raise BusError("SocketcandHub.attach: the hub is not serving")
+
+        async def join() -> None:
+            channel = self.open_channel(port.channel_name)
+            if channel is None:
+                raise BusError(f"SocketcandHub.attach: bus {port.channel_name!r} is not allowed on this hub")
+            port.attach(channel, node)
+            self._ports.append(port)
+        asyncio.run_coroutine_threadsafe(join(), loop).result(timeout=timeout_s)
 
     def open_channel(self, name: str) -> Channel | None:
         if not CHANNEL_RE.match(name) or (self.channels is not None and name not in self.channels):

@@ -2,7 +2,9 @@
 
 For each rate: first the floor (:mod:`spray_hil.bench.floor`, a bare loop that only sleeps to
 the same deadlines under the same ``hil.realtime`` settings), then the rig — hub, virtual drives
-(real time) and the controller as three processes, with the shipped safety limits (``--relaxed``:
+(real time) and the controller; by default (``--layout attached``) the drives run on the hub's
+own bus in one process (``drive-sim --host-bus``: its CPU is reported as ``drives``, ``hub`` is
+null), with ``--layout separate`` as three processes; with the shipped safety limits (``--relaxed``:
 the rig's relaxed ones, :data:`spray_hil.runtime.rig.RELAXED_HIL`), telemetry and the flight
 recorder on, exactly as ``spray-hil run`` runs on the robot.
 
@@ -95,7 +97,7 @@ def _floor(config: str, rate: float, duration_s: float) -> dict[str, Any]:
 
 
 def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: bool = False,
-               faults: str | None = None, out_dir: Path | None = None) -> dict[str, Any]:
+               faults: str | None = None, out_dir: Path | None = None, attached: bool = True) -> dict[str, Any]:
     """Floor, then the rig at ``rate`` for ``duration_s``: one result object (see the module doc)."""
     cfg = resolve_config(config)
     floor = _floor(config, rate, min(duration_s, 20.0))
@@ -104,11 +106,12 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
     fault_args = ["--faults", faults] if faults else []
     hub_args = [*rig.hub_realtime_args(cfg, "realtime"), *fault_args, *(["--emulate-bitrate"] if emulate_bitrate else [])]
     common = ["--config", config, "--rate", str(rate)]
-    with rig.hub_and_drives("realtime", [*common, *fault_args], hub_args) as (hub, drives, port):
+    with rig.hub_and_drives("realtime", [*common, *fault_args], hub_args, attached=attached) as (hub, drives, port):
         telemetry_port = rig.free_port()
         with rig.start_controller(port, "realtime", "--duration", str(duration_s), "--log", str(log),
                                   "--telemetry-port", str(telemetry_port), *common) as ctrl:
-            sampler = CpuSampler({"controller": ctrl.pid, "drives": drives.pid, "hub": hub.pid}).start()
+            pids = {"controller": ctrl.pid, "drives": drives.pid, **({} if attached else {"hub": hub.pid})}
+            sampler = CpuSampler(pids).start()
             started = time.monotonic()
             try:
                 run = ctrl.wait(duration_s * 10 + 60)
@@ -120,15 +123,18 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
     if not summary:
         raise SprayHilError(f"bench hil: the controller printed no summary (exit {run.returncode}): "
                             f"{run.stderr.strip()[-600:]}")
-    stats = hub.last_json()
+    stats, _ = rig.bus_summary(hub, drives, attached)
     ch = (stats.get("channels") or {}).get("can0", {})
     timing = summary.get("timing", {})
     # the steady part: after start-up (imports, Zenoh, the first SYNC) and before the summary
     warm = min(3.0, duration_s / 4)
     loop_end = min(ended, started + warm + duration_s) - 0.5
     cpu = sampler.per_cycle_us(started + warm, loop_end, rate)
+    # attached: the hub and the drives are one process, reported as "drives" ("hub" is then null)
     cpu_out = {"controller": cpu.get("controller"), "drives": cpu.get("drives"), "hub": cpu.get("hub"),
                "recorder": cpu.get("controller_children")}
+    parts = [cpu_out["controller"], cpu_out["drives"], cpu_out["hub"] if not attached else 0.0]
+    cpu_out["total"] = None if any(v is None for v in parts) else sum(v for v in parts if v is not None)
     return {
         "rate_hz": rate, "duration_s": duration_s, "cycles": timing.get("cycles"),
         "achieved_rate_hz": timing.get("achieved_rate_hz"), "overruns": timing.get("overruns"),
@@ -140,22 +146,27 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "realtime": {"controller": summary.get("realtime"), "floor": floor.get("realtime")},
         "bus_load": ch.get("bus_load"), "bus_bitrate_bps": stats.get("bitrate_bps"),
         "frames_routed": ch.get("frames_routed"), "emulate_bitrate": emulate_bitrate, "faults": faults,
-        "interface": cfg.hil.transport.interface,
+        "interface": cfg.hil.transport.interface, "layout": "attached" if attached else "separate",
         "telemetry": {k: (summary.get("telemetry") or {}).get(k) for k in ("offered", "published", "dropped")},
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
     }
 
 
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool, *,
-              relaxed: bool = False, emulate_bitrate: bool = False, faults: str | None = None) -> int:
+              relaxed: bool = False, emulate_bitrate: bool = False, faults: str | None = None,
+              layout: str | None = None) -> int:
     """Run the benchmark at each of ``rates``; a table, or JSON (one object, or a list for several rates)."""
     source = rig.config_with_hil(config, rig.RELAXED_HIL if relaxed else {})
+    cfg = resolve_config(str(source))
+    layout = layout or rig.default_layout(cfg)
+    rig.check_layout(cfg, layout)
     rows: list[dict[str, Any]] = []
     console = Console(stderr=True)
     for rate in rates:
         if not as_json:
             console.print(f"bench hil: floor, then the rig at {rate:g} Hz for {duration_s:g} s …")
-        rows.append(bench_once(str(source), rate, duration_s, emulate_bitrate=emulate_bitrate, faults=faults))
+        rows.append(bench_once(str(source), rate, duration_s, emulate_bitrate=emulate_bitrate, faults=faults,
+                               attached=layout == "attached"))
     if as_json:
         print(json.dumps(rows[0] if len(rows) == 1 else rows))
         return 0

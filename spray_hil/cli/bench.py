@@ -19,7 +19,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from spray_hil.bench.hil import bench_hil
 
         return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json,
-                         relaxed=args.relaxed, emulate_bitrate=args.emulate_bitrate, faults=args.faults)
+                         relaxed=args.relaxed, emulate_bitrate=args.emulate_bitrate, faults=args.faults,
+                         layout=args.layout)
     return subprocess.call([sys.executable, "-m", "spray_hil.bench.telemetry", *(["--json"] if args.json else [])])
 
 
@@ -35,5 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--faults", metavar="FILE|NAME", help="hil: run under a fault script (realistic, harsh or a file)")
     p.add_argument("--relaxed", action="store_true",
                    help="hil: the rig's relaxed safety limits (stalls counted, not stopping the run)")
+    p.add_argument("--layout", choices=("attached", "separate"),
+                   help="hil: the drives on the hub's own bus in one process (default where the drive family "
+                        "allows it), or hub and drives as two processes")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

@@ -118,6 +118,12 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
         return _serve_cia402(cfg, args, faults)
     if args.cia402_modes is not None or args.cia402_fault:
         raise ConfigError("drive-sim: --cia402-modes/--cia402-fault need a config with hil.loop.driver: cia402")
+    if args.host_bus:
+        if args.reconnect:
+            raise ConfigError("drive-sim: --reconnect makes no sense with --host-bus (the bus lives in this process)")
+        return _serve_on_own_hub(cfg, args, faults)
+    if args.emulate_bitrate:
+        raise ConfigError("drive-sim: --emulate-bitrate is a setting of the bus: give it with --host-bus or to the hub")
     bus = open_bus(hil.transport)
     drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -130,6 +136,57 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
         return _serve_drives(drives, lambda: drives.serve_reconnecting(lambda: open_bus(retry), args.duration),
                              realtime, args.json)
     return _serve_drives(drives, lambda: drives.serve(args.duration), realtime, args.json)
+
+
+def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int:
+    """``drive-sim --host-bus``: the hub in this process, the drives attached to its bus (virtual_bus/attached.py).
+
+    Clients (the controller, sniffers, ``spray-hil bus`` tools) connect to this process as to
+    a hub (same handshake, same ready line); the drives skip the hub->drives hop and its
+    wake-up. The fault script applies to both, as when hub and drives run apart.
+    """
+    import threading
+
+    from spray_hil.virtual_bus.attached import LocalPort
+    from spray_hil.virtual_bus.client import READY_PREFIX
+    from spray_hil.virtual_bus.drive_sim import VirtualDrives
+    from spray_hil.virtual_bus.hub import SocketcandHub
+
+    hil = cfg.hil
+    t = hil.transport
+    if t.interface not in ("sprayhub", "socketcand"):
+        raise ConfigError(f"drive-sim --host-bus serves the hub's protocols: --interface must be sprayhub or "
+                          f"socketcand, got {t.interface!r}")
+    port = LocalPort(t.channel)
+    drives = VirtualDrives(port, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
+    # before the hub's thread starts: it inherits this thread's scheduling policy and priority
+    realtime = _apply_realtime(hil, "drive-sim")
+    listen = t.port if args.bus_port is None else args.bus_port
+    hub = SocketcandHub(t.host, listen, bitrate_bps=t.bitrate_bps,
+                        emulate_bitrate=args.emulate_bitrate, faults=faults, channels=[t.channel])
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    code = 0
+    try:
+        hub.start()
+        hub.attach(port, drives)
+        print(f"{READY_PREFIX} host={hub.host} port={hub.port} pid={os.getpid()}", flush=True)
+        print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids} "
+              f"bus=attached", flush=True)
+        stop.wait(args.duration)
+    except BusError as exc:
+        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        hub.close()
+        drives.close()
+    if port.errors:
+        print(f"spray-hil drive-sim: {port.errors} failure(s) of the attached drives (logged above)", file=sys.stderr)
+        code = code or 1
+    if args.json:
+        print(json.dumps({**drives.summary(), "realtime": realtime, "hub": hub.stats()}), flush=True)
+    return code
 
 
 def _serve_drives(drives: Any, serve: Callable[[], None], realtime: dict[str, Any], as_json: bool) -> int:
@@ -423,8 +480,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     common = ["--config", args.config] if args.config else []
     faults = ["--faults", args.faults] if args.faults else []
     console = Console(stderr=True)
+    layout = args.layout or rig.default_layout(cfg)
+    rig.check_layout(cfg, layout)
+    attached = layout == "attached"
     with rig.hub_and_drives(args.time_mode, ["--scenario", args.scenario, *common, *faults],
-                            [*faults, *rig.hub_realtime_args(cfg, args.time_mode)]) as (hub, drives, port):
+                            [*faults, *rig.hub_realtime_args(cfg, args.time_mode)],
+                            attached=attached) as (hub, drives, port):
         log = out_dir / "demo.mcap"
         run_args = ["--scenario", args.scenario, "--controller", args.controller, "--duration", str(args.duration),
                     "--log", str(log), "--out", str(out_dir), *common]
@@ -433,7 +494,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if args.foxglove is not None:
             run_args += ["--foxglove", str(args.foxglove), "--foxglove-host", args.foxglove_host]
         if not args.json:
-            console.print(f"[bold]spray-hil demo[/]: hub on 127.0.0.1:{port}, virtual drives, controller "
+            where = "hub with the virtual drives on its bus" if attached else "hub and virtual drives"
+            console.print(f"[bold]spray-hil demo[/]: {where} on 127.0.0.1:{port}, controller "
                           f"({args.controller}, {args.scenario}, {args.duration:g} s, {args.time_mode}); "
                           f"{_viewer_hint(cfg, args)}")
         with rig.start_controller(port, args.time_mode, *run_args) as ctrl:
@@ -444,9 +506,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     summary = rig.last_json(run.stdout)
     if not summary:
         raise SprayHilError(f"demo: the controller process printed no summary (exit {run.returncode}): {run.stderr.strip()[-800:]}")
-    summary["bus"] = hub.last_json()
-    summary["drives"] = drives.last_json()
-    summary["processes"] = {"controller_exit": run.returncode}
+    summary["bus"], summary["drives"] = rig.bus_summary(hub, drives, attached)
+    summary["processes"] = {"controller_exit": run.returncode, "layout": layout}
     if args.json:
         print(json.dumps(summary, default=str))
     else:
@@ -470,6 +531,12 @@ def _add_foxglove_args(p: argparse.ArgumentParser) -> None:
                    help="address the Foxglove server binds (default 127.0.0.1: this machine only)")
 
 
+def _add_layout_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--layout", choices=("attached", "separate"),
+                   help="attached (default for the protocol-2 drives): the virtual drives on the hub's own bus in "
+                        "one process, one hop less per cycle; separate: hub and drives as two processes")
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
     p.add_argument("--config", metavar="FILE")
@@ -479,6 +546,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help=bounded_help("serve this long in seconds (default: until SIGTERM)", SERVE_DURATION_S))
     p.add_argument("--faults", metavar="FILE|NAME", help="fault script, a file or a built-in name (drive-level faults: silence, encoder glitches)")
     p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
+    p.add_argument("--host-bus", action="store_true",
+                   help="host the hub in this process and put the drives on its bus (one hop and one process "
+                        "wake-up less per cycle); listens on --host/--port, prints the hub's ready line too")
+    p.add_argument("--bus-port", type=PORT, metavar="PORT",
+                   help=bounded_help("with --host-bus: the port to listen on (0: the kernel picks; default --port)",
+                                     PORT))
+    p.add_argument("--emulate-bitrate", action="store_true",
+                   help="with --host-bus: serialise frames at the bus bit rate, lowest pending id first")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     p.add_argument("--cia402-modes", type=_modes_arg, metavar="BITS",
                    help="cia402 family: supported drive modes 0x6502 to advertise (default: the EDS's, CST)")
@@ -524,4 +599,5 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     _add_foxglove_args(p)
     p.add_argument("--out", default="out/demo", metavar="DIR")
     p.add_argument("--json", action="store_true")
+    _add_layout_arg(p)
     p.set_defaults(func=cmd_demo)

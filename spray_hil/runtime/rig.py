@@ -319,10 +319,76 @@ def start_controller(port: int, time_mode: str, *args: str, config: str | Path |
     return Child(argv, name="controller", log_dir=log_dir)
 
 
+def start_attached(time_mode: str, *args: str, emulate_bitrate: bool = False, config: str | Path | None = None,
+                   scenario: str | None = None, log_dir: Path | None = None) -> tuple[Child, int]:
+    """``drive-sim --host-bus``: the hub and the drives on its bus in one child; (child, its port).
+
+    Its stdout carries the hub's ready line, then the drives' one, and at the end the drives'
+    summary JSON with the hub's final stats under ``"hub"``.
+    """
+    argv = cli_argv("drive-sim", "--json", "--host-bus", "--bus-port", "0",
+                    *(["--emulate-bitrate"] if emulate_bitrate else []), *_config_args(config, scenario), *args,
+                    *bus_args(1, time_mode))  # the listening port is --bus-port; --port is only the config's
+    child = Child(argv, DRIVES_READY, name="drives+hub", log_dir=log_dir)
+    hit = child._out.find(HUB_READY, prefix=True)
+    if hit is None:
+        child.kill()
+        raise BusError(f"drive-sim --host-bus printed no {HUB_READY!r} line before its own")
+    return child, parse_hub_port(hit[1])
+
+
+LAYOUTS = ("attached", "separate")
+
+
+def default_layout(cfg: Config) -> str:
+    """``attached`` (hub and drives in one process, one hop less) where the drive family allows it.
+
+    The CiA 402 family's virtual drives run their own canopen network threads on a python-can
+    bus, so they stay a separate client of the hub.
+    """
+    return "separate" if cfg.hil.loop.driver == "cia402" else "attached"
+
+
+def check_layout(cfg: Config, layout: str) -> None:
+    if layout not in LAYOUTS:
+        raise ConfigError(f"rig layout {layout!r} is not one of {', '.join(LAYOUTS)}")
+    if layout == "attached" and cfg.hil.loop.driver == "cia402":
+        raise ConfigError("rig layout 'attached' is not available for the cia402 drive family: use 'separate'")
+
+
+def bus_summary(hub: Child, drives: Child, attached: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the hub's final stats, the drives' summary) of a finished rig, whichever the layout."""
+    if not attached:
+        return hub.last_json(), drives.last_json()
+    summary = dict(drives.last_json())
+    return summary.pop("hub", {}) or {}, summary
+
+
+#: the hub's options that ``drive-sim --host-bus`` takes itself (the rest come from the config)
+_ATTACHED_HUB_FLAGS = {"--emulate-bitrate"}
+
+
 @contextmanager
 def hub_and_drives(time_mode: str, drive_args: Sequence[str] = (), hub_args: Sequence[str] = (),
-                   log_dir: Path | None = None) -> Iterator[tuple[Child, Child, int]]:
-    """Hub, then drives on it; (hub, drives, port). Both are stopped on the way out (drives first)."""
+                   log_dir: Path | None = None, attached: bool = False) -> Iterator[tuple[Child, Child, int]]:
+    """Hub, then drives on it; (hub, drives, port). Both are stopped on the way out (drives first).
+
+    ``attached``: one ``drive-sim --host-bus`` child that is both (returned twice). Of
+    ``hub_args`` it takes ``--emulate-bitrate``; its real-time settings come from the config
+    and its fault script from ``drive_args`` (``--faults``), which the callers give both.
+    """
+    if attached:
+        unknown = [a for a in hub_args if a.startswith("--") and a not in _ATTACHED_HUB_FLAGS
+                   and a not in ("--realtime-priority", "--faults")]
+        if unknown:
+            raise ConfigError(f"rig: hub options {unknown} have no attached-drives equivalent")
+        both, port = start_attached(time_mode, *drive_args, emulate_bitrate="--emulate-bitrate" in hub_args,
+                                    log_dir=log_dir)
+        try:
+            yield both, both, port
+        finally:
+            both.stop()
+        return
     hub, port = start_hub(*hub_args, log_dir=log_dir)
     try:
         drives = start_drives(port, time_mode, *drive_args, log_dir=log_dir)

@@ -21,6 +21,7 @@ from spray_hil.runtime.rig import (
     Child,
     config_with_hil,
     last_json,
+    start_attached,
     start_controller,
     start_drives,
     start_hub,
@@ -56,6 +57,28 @@ def test_lockstep_hil_matches_the_offline_simulator(hub: int, tmp_path: Path) ->
     assert u_hil.shape == sim.trace.voltage_v.shape
     assert np.array_equal(u_hil, sim.trace.voltage_v)
     assert np.abs(u_hil).max() > 1.0  # the robot really moved
+
+
+def test_lockstep_hil_with_the_drives_on_the_hubs_bus_matches_offline(tmp_path: Path) -> None:
+    """``drive-sim --host-bus`` (drives attached to the hub in one process): the same bits as simulate()."""
+    cfg_path = config_with_hil("asr", {"loop": {"time_mode": "lockstep", "lockstep_feedback_timeout_s": 10.0}}, tmp_path)
+    both, port = start_attached("lockstep", config=cfg_path, scenario="curve")
+    try:
+        cfg = load_config_file(cfg_path)
+        hil = cfg.hil
+        transport = TransportConfig(interface="sprayhub", host="127.0.0.1", port=port, channel="can0")
+        with BusSniffer(port) as sniffer:  # a stock socketcand client sees the whole bus
+            with CanDrivePair.open(transport=transport, protocol=hil.protocol) as pair:
+                res = ControlLoop(cfg, hil, "curve", pair, duration_s=1.5, keep_history=True,
+                                  install_signal_handlers=False).run()
+    finally:
+        done = both.stop()
+    sim = simulate(cfg, "curve", 1.5)
+    assert np.array_equal(np.array(res.commands), sim.trace.voltage_v)
+    summary = last_json(done.stdout)
+    assert summary["syncs"] == res.cycles + 1 and summary["hub"]["channels"]["can0"]["frames_routed"] > 4 * res.cycles
+    ids = {f.arbitration_id for f in sniffer.frames}
+    assert {PROTO.sync_id, PROTO.command_id(1), PROTO.feedback_id(2), PROTO.heartbeat_id(1)} <= ids
 
 
 def _heartbeats(sniffer: BusSniffer, since_ns: int = 0) -> list[tuple[int, Heartbeat]]:

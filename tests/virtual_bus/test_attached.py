@@ -1,0 +1,123 @@
+"""Drives attached to an in-process hub's bus (virtual_bus/attached.py): real hub, real python-can clients."""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+
+from spray_hil.config import load_builtin_config
+from spray_hil.drivers.base import WheelCommand
+from spray_hil.drivers.can_drive import CanDrivePair
+from spray_hil.drivers.transport import TransportConfig, message_to_frame
+from spray_hil.errors import BusError
+from spray_hil.frames import CanFrame
+from spray_hil.protocol import DriveState, ProtocolConfig
+from spray_hil.runtime.rig import wait_until
+from spray_hil.virtual_bus.attached import LocalPort
+from spray_hil.virtual_bus.drive_sim import VirtualDrives
+from spray_hil.virtual_bus.hub import SocketcandHub
+
+from typing import Any as BusFactory, Any as HubFactory  # the fixtures of conftest.py
+
+CFG = load_builtin_config("asr")
+PROTO: ProtocolConfig = CFG.hil.protocol
+
+
+def _attached_drives(hub: SocketcandHub) -> tuple[LocalPort, VirtualDrives]:
+    port = LocalPort("can0")
+    drives = VirtualDrives(port, CFG, "straight", PROTO, CFG.hil.drive_logic, "lockstep")
+    hub.attach(port, drives)
+    return port, drives
+
+
+def _pair(hub: SocketcandHub) -> CanDrivePair:
+    transport = TransportConfig(interface="sprayhub", host=hub.host, port=hub.port, channel="can0")
+    return CanDrivePair.open(transport=transport, protocol=PROTO)
+
+
+def test_attached_drives_answer_a_client_and_a_sniffer_sees_sync_before_feedback(
+        hub_factory: HubFactory, bus_factory: BusFactory) -> None:
+    hub = hub_factory()
+    port, drives = _attached_drives(hub)
+    sniffer = bus_factory(hub)
+    hub.wait_for_clients(2)  # the attached port and the sniffer
+    time.sleep(0.3)  # the hub holds a stock client's first frames for its handshake grace
+    with _pair(hub) as pair:
+        pair.clear_fault()
+        pair.enable()
+        fb = None
+        for k in range(1, 40):
+            fb = pair.cycle(WheelCommand(6.0, 6.0), k, 2_000_000_000)
+        assert fb is not None and fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
+        assert fb.counts[0] > 0 and fb.counts[1] > 0  # the plant moved under the commands
+    assert drives.stats.syncs >= 39 and port.errors == 0
+    seen: list[CanFrame] = []
+    end = time.monotonic() + 5.0  # heartbeats go on: read what the sniffer holds, boundedly
+    while time.monotonic() < end and len(seen) < 39 * 5:
+        msg = sniffer.recv(1.0)
+        if msg is not None:
+            seen.append(message_to_frame(msg, 0))
+    kinds = [f.arbitration_id for f in seen if f.arbitration_id in (PROTO.sync_id, PROTO.feedback_id(1))]
+    first_sync = kinds.index(PROTO.sync_id)
+    # every feedback the sniffer saw follows the SYNC it answers: the node runs after the SYNC was routed
+    assert kinds[first_sync:first_sync + 2] == [PROTO.sync_id, PROTO.feedback_id(1)]
+    # and never two feedbacks of node 1 without a SYNC between them (each answers its own SYNC)
+    assert all(not (a == b == PROTO.feedback_id(1)) for a, b in zip(kinds, kinds[1:]))
+    routed = hub.stats()["channels"]["can0"]["frames_routed"]
+    assert routed >= 39 * 5  # commands, SYNC and both feedbacks of each cycle went over the channel
+
+
+def test_a_failing_node_is_counted_and_the_bus_keeps_routing(hub_factory: HubFactory, bus_factory: BusFactory) -> None:
+    class Broken:
+        calls = 0
+
+        def step_frame(self, frame: CanFrame, now_ns: int) -> None:
+            Broken.calls += 1
+            raise RuntimeError("firmware bug")
+
+        def housekeeping(self, now_ns: int) -> None:
+            pass
+
+    hub = hub_factory()
+    port = LocalPort("can0")
+    hub.attach(port, Broken())
+    a, b = bus_factory(hub), bus_factory(hub)
+    hub.wait_for_clients(3)
+    a.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+    msg = b.recv(5.0)
+    assert msg is not None and msg.arbitration_id == 0x123
+    wait_until(lambda: port.errors >= 1, 5.0, "the node's failure counted")
+    assert Broken.calls >= 1
+
+
+def test_port_refuses_misuse(hub_factory: HubFactory) -> None:
+    port = LocalPort("can0")
+    with pytest.raises(can.CanOperationError, match="not attached"):
+        port.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    with pytest.raises(can.CanOperationError, match="pushed"):
+        port.recv(0.01)
+    hub = hub_factory(channels=["can1"])
+    with pytest.raises(BusError, match="not allowed"):
+        hub.attach(LocalPort("can0"), _Quiet())
+    port.shutdown()
+    port.shutdown()  # safe twice
+    assert port.link_dead_reason() is not None
+
+
+def test_the_node_is_ticked_between_frames(hub_factory: HubFactory) -> None:
+    """Heartbeats need no traffic: the loop's timer serves the node's housekeeping."""
+    hub = hub_factory()
+    _, drives = _attached_drives(hub)
+    t0 = time.monotonic()
+    wait_until(lambda: drives.stats.frames_tx >= 4, 5.0, "heartbeats from a quiet bus")
+    assert time.monotonic() - t0 < 5.0
+
+
+class _Quiet:
+    def step_frame(self, frame: CanFrame, now_ns: int) -> None:
+        pass
+
+    def housekeeping(self, now_ns: int) -> None:
+        pass

@@ -1,0 +1,166 @@
+"""Drives on the hub's own bus: a node that lives in the hub's process and runs on its event loop.
+
+Why: on a small computer every process wake-up and every socket hop costs tens of
+microseconds of CPU and of latency. With the virtual drives as a separate client of the
+hub, one control cycle crosses two round trips (controller → hub → drives → hub →
+controller) and wakes three processes; attached here it crosses one (controller → hub with
+its drives → controller) and wakes two. The bus is the same bus: the drives see every frame
+routed on their channel except their own, their frames go through the channel's routing,
+bit-rate emulation and fault injection like any client's, sniffers see all of it, and the
+stats count them. The drive code is the same object too (:class:`~spray_hil.virtual_bus.
+drive_sim.VirtualDrives`): it is pushed each frame (``step_frame``) and ticked
+(``housekeeping``) by the loop instead of pulling frames from a python-can bus.
+
+:class:`LocalPort` is both sides of that attachment: for the channel it is a
+:class:`~spray_hil.virtual_bus.channel.Receiver` (binary records in), for the drives it is
+their python-can bus (``send`` puts a frame on the channel). Everything runs on the hub's
+loop thread; frames routed to the port are handed to the node one loop iteration later, so
+a SYNC reaches every receiver before the feedback it causes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import can
+
+from spray_hil.drivers.transport import message_to_frame
+from spray_hil.errors import BusError, FrameError
+from spray_hil.frames import CanFrame
+from spray_hil.virtual_bus.channel import Channel
+from spray_hil.virtual_bus.fastlink import RECORD
+
+__all__ = ["AttachedNode", "LocalPort"]
+
+log = logging.getLogger(__name__)
+
+
+class AttachedNode(Protocol):
+    """What runs on a :class:`LocalPort`: the virtual drives' push surface."""
+
+    def step_frame(self, frame: CanFrame, now_ns: int) -> None: ...
+
+    def housekeeping(self, now_ns: int) -> None: ...
+
+
+class LocalPort(can.BusABC):
+    """A node's attachment to one channel of an in-process hub (see the module docstring).
+
+    Built unattached (so the node can be built around it first, off the loop), then
+    :meth:`attach`\\ ed on the loop thread. ``tick_s`` is how often the node's timers
+    (watchdog, heartbeats, free-running physics) are served between frames.
+    ``clock_ns`` stamps received frames, as the node's own clock.
+    """
+
+    binary = True  # the channel hands it 24-byte records
+
+    def __init__(self, channel_name: str, *, tick_s: float = 0.005,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.channel_info = f"in-process port on {channel_name}"
+        self.channel_name = channel_name
+        self._tick_s = tick_s
+        self._clock = clock_ns
+        self._channel: Channel | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._node: AttachedNode | None = None
+        self._pending: list[bytes] = []
+        self._scheduled = False
+        self._tick: asyncio.TimerHandle | None = None
+        self._closed = False
+        self.errors = 0  # node exceptions caught on the loop (logged): the bus must survive a node bug
+        super().__init__(channel=channel_name)
+
+    # ---------------------------------------------------------------- lifecycle (loop thread)
+    def attach(self, channel: Channel, node: AttachedNode) -> None:
+        if self._closed:
+            raise BusError(f"{self.channel_info}: attach after close")
+        self._channel, self._node = channel, node
+        self._loop = asyncio.get_running_loop()
+        channel.join(self)
+        self._tick = self._loop.call_later(self._tick_s, self._on_tick)
+
+    def detach(self) -> None:
+        if self._tick is not None:
+            self._tick.cancel()
+            self._tick = None
+        if self._channel is not None:
+            self._channel.leave(self)
+        self._channel = self._node = None
+
+    # ---------------------------------------------------------------- the channel's Receiver
+    def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool:
+        if self._node is None:
+            return False
+        self._pending.append(line)
+        if not self._scheduled:
+            self._scheduled = True
+            assert self._loop is not None
+            self._loop.call_soon(self._deliver)
+        return True
+
+    def pause_reading(self) -> None:  # a node on the bus itself has no transmit queue to hold back
+        pass
+
+    def resume_reading(self) -> None:
+        pass
+
+    def _deliver(self) -> None:
+        self._scheduled = False
+        records, self._pending = self._pending, []
+        node = self._node
+        if node is None:
+            return
+        now = self._clock()
+        for record in records:
+            raw_id, dlc, _ts, data = RECORD.unpack(record)
+            try:
+                frame = CanFrame.from_raw(raw_id, dlc, data, now)
+            except FrameError:  # the channel only routes valid frames; kept for a future source
+                continue
+            self._guarded(node.step_frame, frame, now)
+        self._guarded(node.housekeeping, now)
+
+    def _on_tick(self) -> None:
+        node, loop = self._node, self._loop
+        if node is None or loop is None:
+            return
+        self._guarded(node.housekeeping, self._clock())
+        self._tick = loop.call_later(self._tick_s, self._on_tick)
+
+    def _guarded(self, call: Callable[..., None], *args: Any) -> None:
+        try:
+            call(*args)
+        except Exception:  # noqa: BLE001 - one node bug must not take the hub's loop down
+            self.errors += 1
+            log.exception("%s: the attached node failed", self.channel_info)
+
+    # ---------------------------------------------------------------- the node's python-can bus
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        channel = self._channel
+        if channel is None or self._closed:
+            raise can.CanOperationError(f"{self.channel_info}: not attached")
+        try:
+            frame = message_to_frame(msg, 0)
+        except FrameError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: {exc}") from exc
+        channel.transmit(frame, msg.dlc if msg.is_remote_frame else len(frame.data), self)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError(f"{self.channel_info}: frames are pushed to the attached node, not received")
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def link_dead_reason(self) -> str | None:
+        return "the in-process port was closed" if self._closed else None
