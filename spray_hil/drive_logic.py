@@ -79,6 +79,10 @@ class DriveLogicConfig(BaseModel):
     heartbeat_period_ns: int = Field(100_000_000, gt=0, description="period the endpoint sends heartbeats at")
 
 
+#: what :meth:`DriveNode.next_due_ns` returns when something is due whatever the time
+DUE_NOW = -(1 << 63)
+
+
 def _check_ns(now_ns: int) -> int:
     if isinstance(now_ns, bool) or not isinstance(now_ns, int):
         raise TypeError(f"now_ns must be an int of nanoseconds, got {type(now_ns).__name__}")
@@ -248,6 +252,21 @@ class DriveNode:
         self._last_hb_ns = now_ns
         self._announced = (self._state, self._faults, self._session)
         return hb
+
+    def next_due_ns(self) -> int:
+        """The earliest time at which :meth:`tick` or :meth:`heartbeat_due` can act without an input.
+
+        Before it, ``tick`` changes nothing and no heartbeat is due, so an endpoint serving
+        many frames per period can skip its timers until then; :data:`DUE_NOW` (below any
+        time) while a change of state, fault flags or session has not been announced yet.
+        Valid until the next input or heartbeat.
+        """
+        if self._last_hb_ns is None or self._announced != (self._state, self._faults, self._session):
+            return DUE_NOW
+        due = self._last_hb_ns + self._config.heartbeat_period_ns
+        if self._state is DriveState.ENABLED:  # tick trips once now − ref > timeout, i.e. at ref + timeout + 1
+            due = min(due, self._watchdog_ref_ns + self._config.watchdog_timeout_ns + 1)
+        return due
 
     def heartbeat_due(self, now_ns: int) -> bool:
         """Periodic, or at once after a change of state, fault flags or session."""

@@ -46,11 +46,11 @@ from dataclasses import dataclass, field
 
 import can
 
-from spray_hil.drivers.transport import batched, frame_to_message, message_to_frame
+from spray_hil.drivers.transport import batched, frame_to_message, message_to_frame, supports_raw
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.errors import BusError, FrameError
-from spray_hil.frames import CanFrame
+from spray_hil.frames import STD_ID_MAX, CanFrame, RawFrame
 from spray_hil.plant import RobotPlant
 from spray_hil.protocol import (
     DriveState,
@@ -66,6 +66,7 @@ from spray_hil.protocol import (
     encode_heartbeat,
 )
 from spray_hil.trajectories import make_trajectory
+from spray_hil.virtual_bus.fastlink import frame_of
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
 from spray_hil.virtual_bus.serving import SyncClock, serve_bus
@@ -135,6 +136,11 @@ class VirtualDrives:
         self._start_ns: int | None = None
         self._glitches = [list(faults.encoder_glitches_for(n.node_id)) if faults else [] for n in self.nodes]
         self._glitch_offset = [0, 0]
+        self._all, self._none = (True,) * len(self.nodes), (False,) * len(self.nodes)
+        self._only = {n.node_id: tuple(j == i for j in range(len(self.nodes))) for i, n in enumerate(self.nodes)}
+        # frames for a raw-capable bus (sprayhub) wait here and leave in one send_raw
+        self._outbox: list[tuple[int, bytes]] = []
+        self._raw = supports_raw(bus)
 
     # ----------------------------------------------------------------- time
 
@@ -163,11 +169,29 @@ class VirtualDrives:
         if self._bus is None:
             self.stats.tx_offline += 1
             return
+        if self._raw:  # our codec made it: a standard data frame, as send_raw takes them
+            self._outbox.append((frame.arbitration_id, frame.data))
+            return
         try:
             self._bus.send(frame_to_message(frame))
         except (can.CanError, OSError) as exc:
             raise BusError(f"virtual drives: send failed: {exc}") from exc
         self.stats.frames_tx += 1
+
+    def _flush(self) -> None:
+        """Everything :meth:`_send` queued for the raw path, in order, in one write."""
+        out = self._outbox
+        if not out:
+            return
+        self._outbox = []
+        if self._bus is None:  # detached meanwhile
+            self.stats.tx_offline += len(out)
+            return
+        try:
+            self._bus.send_raw(out)  # type: ignore[attr-defined]
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"virtual drives: send failed: {exc}") from exc
+        self.stats.frames_tx += len(out)
 
     def _note(self, i: int, msg: object, now_ns: int) -> None:
         """Book the node's watchdog feeds and state transitions after an input."""
@@ -199,17 +223,58 @@ class VirtualDrives:
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
         self._apply_glitches(now_ns)
+        if self._raw:  # the outbox is the batch; it leaves below, before anything else is done
+            self._answer_sync(msg.counter, counts, currents, now_ns)
+            self._flush()
+            return
         with batched(self._bus):  # both feedbacks in one write where the bus allows it
-            for i, node in enumerate(self.nodes):
-                node.on_sync(msg.counter, now_ns)
-                if self._silent(i, now_ns):
-                    continue
-                self._heartbeat_if_due(i, now_ns)  # a change is announced before the feedback that shows it
-                fb = node.feedback(msg.counter, counts[i] + self._glitch_offset[i], currents[i])
-                self._send(encode_feedback(fb, self._protocol, now_ns))
+            self._answer_sync(msg.counter, counts, currents, now_ns)
+
+    def _answer_sync(self, counter: int, counts: tuple[int, int], currents: tuple[float, float], now_ns: int) -> None:
+        for i, node in enumerate(self.nodes):
+            node.on_sync(counter, now_ns)
+            if self._faults is not None and self._silent(i, now_ns):
+                continue
+            if now_ns >= node.next_due_ns():  # a change is announced before the feedback that shows it
+                self._heartbeat_if_due(i, now_ns)
+            fb = node.feedback(counter, counts[i] + self._glitch_offset[i], currents[i])
+            self._send(encode_feedback(fb, self._protocol, now_ns))
 
     def step_frame(self, frame: CanFrame, now_ns: int) -> None:
         """Feed one received frame to both drives (SYNC: physics, feedback)."""
+        self._step_frame(frame, now_ns)
+        self._flush()
+
+    def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
+        """Every frame of one wake-up of the raw-frame fast path, in order; what they cause leaves in one write.
+
+        The same firmware steps as :meth:`step_frame` per frame; a frame CAN cannot carry is
+        counted as undecodable, as the python-can path counts it.
+        """
+        for id_word, dlc, _ts, data in frames:
+            if id_word <= STD_ID_MAX and dlc <= 8:  # a standard data frame: no flag to interpret
+                frame = CanFrame(id_word, data[:dlc], timestamp_ns=now_ns)
+            else:
+                try:
+                    frame = frame_of(id_word, dlc, now_ns, data)
+                except FrameError:
+                    self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
+                    continue
+            self._step_frame(frame, now_ns)
+        self._flush()
+
+    def _concerned(self, decoded: Message | FrameRejected) -> tuple[bool, ...]:
+        """Per node, whether it must see this frame; for any other its on_frame would only tick."""
+        kind = type(decoded)
+        if kind is VoltageCommand:
+            return self._only.get(decoded.node_id, self._none)  # type: ignore[union-attr]
+        if kind is Sync or isinstance(decoded, FrameRejected):  # a rejection is counted by every node
+            return self._all
+        if kind is NmtCommand:
+            return tuple(decoded.targets(n.node_id) for n in self.nodes)  # type: ignore[union-attr]
+        return self._none  # feedback and heartbeats of drives: nothing for a drive to do
+
+    def _step_frame(self, frame: CanFrame, now_ns: int) -> None:
         if self._start_ns is None:
             self._start_ns = now_ns
         self.stats.frames_rx += 1
@@ -218,7 +283,10 @@ class VirtualDrives:
             decoded: Message | FrameRejected = decode(frame, self._protocol)
         except FrameRejected as exc:
             decoded = exc
+        concerned = self._concerned(decoded)
         for i, node in enumerate(self.nodes):
+            if not concerned[i] and now_ns < node.next_due_ns():
+                continue  # its watchdog and heartbeat are not due: the frame would change nothing
             msg = node.on_frame(frame, now_ns, decoded)
             self._note(i, msg, now_ns)
             if isinstance(msg, Sync):
@@ -242,6 +310,21 @@ class VirtualDrives:
                 self._heartbeat_if_due(i, now_ns)
         if self._time_mode == "realtime":
             self._sync_clock.free_run(now_ns)
+        self._flush()
+
+    def next_due_ns(self) -> int:
+        """The first time :meth:`housekeeping` can do anything (a watchdog, a heartbeat, free-run physics)."""
+        due = min(node.next_due_ns() for node in self.nodes)
+        if self._time_mode == "realtime":
+            free = self._sync_clock.next_due_ns()
+            if free is not None and free < due:
+                due = free
+        return due
+
+    def housekeeping_if_due(self, now_ns: int) -> None:
+        """:meth:`housekeeping` where it can act: the serving loops call it after every wake-up."""
+        if now_ns >= self.next_due_ns():
+            self.housekeeping(now_ns)
 
     def stop(self) -> None:
         self._stop.set()
@@ -254,8 +337,9 @@ class VirtualDrives:
     def _serve_until(self, end: int | None) -> None:
         if self._bus is None:
             raise BusError("virtual drives: no bus attached")
+        self._raw = supports_raw(self._bus)
         serve_bus(self._bus, who="virtual drives", stop=self._stop, clock=self._clock, end_ns=end,
-                  on_message=self._on_message, housekeeping=self.housekeeping)
+                  on_message=self._on_message, housekeeping=self.housekeeping_if_due, on_raw=self.serve_raw_batch)
 
     def _on_message(self, msg: can.Message, now_ns: int) -> bool:
         try:
@@ -302,6 +386,8 @@ class VirtualDrives:
     def detach(self) -> None:
         """Drop the bus (shut down, errors ignored: it is already broken)."""
         bus, self._bus = self._bus, None
+        self.stats.tx_offline += len(self._outbox)
+        self._outbox = []
         if bus is not None:
             try:
                 bus.shutdown()

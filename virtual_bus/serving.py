@@ -7,24 +7,34 @@ a quiet bus from a dead link (python-can's socketcand client returns None for bo
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 
 import can
 
-from spray_hil.drivers.transport import link_dead_reason
+from spray_hil.drivers.transport import link_dead_reason, supports_raw
 from spray_hil.errors import BusError
+from spray_hil.frames import RawFrame
 
 RECV_SLICE_S = 0.005
 
 
 def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callable[[], int], end_ns: int | None,
-              on_message: Callable[[can.Message, int], bool], housekeeping: Callable[[int], None]) -> None:
+              on_message: Callable[[can.Message, int], bool], housekeeping: Callable[[int], None],
+              on_raw: Callable[[list[RawFrame], int], None] | None = None) -> None:
     """Receive until ``stop`` is set, ``end_ns`` passes or the link dies (:class:`BusError` naming ``who``).
 
     ``on_message(msg, now_ns)`` handles one frame and returns False when the frame was refused
     before it reached the firmware (the timers then wait for the next one).
+    ``on_raw(frames, now_ns)``, where given and the bus has the raw-frame fast path
+    (:func:`~spray_hil.drivers.transport.supports_raw`), handles every frame of one wake-up at
+    once instead (a control cycle's commands and SYNC arrive in one write); ``housekeeping``
+    then runs once per wake-up, not once per frame.
     """
+    if on_raw is not None and supports_raw(bus):
+        _serve_raw(bus, who=who, stop=stop, clock=clock, end_ns=end_ns, on_raw=on_raw, housekeeping=housekeeping)
+        return
     while not stop.is_set():
         now = clock()
         if end_ns is not None and now >= end_ns:
@@ -42,6 +52,31 @@ def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callab
                 raise BusError(f"{who}: bus link lost: {dead}")
         elif not on_message(msg, now):
             continue
+        housekeeping(now)
+
+
+def _serve_raw(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callable[[], int], end_ns: int | None,
+               on_raw: Callable[[list[RawFrame], int], None], housekeeping: Callable[[int], None]) -> None:
+    recv_raw = bus.recv_raw  # type: ignore[attr-defined]
+    while not stop.is_set():
+        now = clock()
+        if end_ns is not None and now >= end_ns:
+            return
+        try:
+            frames = recv_raw(RECV_SLICE_S)
+        except (can.CanError, OSError) as exc:
+            if stop.is_set():
+                return
+            raise BusError(f"{who}: receive failed: {exc}") from exc
+        now = clock()
+        if frames:
+            on_raw(frames, now)
+        elif stop.is_set():
+            return
+        else:
+            dead = link_dead_reason(bus)
+            if dead is not None:
+                raise BusError(f"{who}: bus link lost: {dead}")
         housekeeping(now)
 
 
@@ -67,6 +102,13 @@ class SyncClock:
         for _ in range(periods - self.free_steps):
             self._step()
         self.t0_ns, self.free_steps = now_ns, 0
+
+    def next_due_ns(self) -> int | None:
+        """The first time :meth:`free_run` would step (None before the first SYNC)."""
+        if self.t0_ns is None:
+            return None
+        # the smallest integer time t with t − t0 > (free_steps + 1.5)·period, as free_run compares
+        return self.t0_ns + math.floor((self.free_steps + 1.5) * self.period_ns) + 1
 
     def free_run(self, now_ns: int) -> None:
         """Between SYNCs: advance while more than 1.5 periods have gone by without one."""
