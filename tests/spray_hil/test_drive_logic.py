@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spray_hil.drive_logic import DriveLogicConfig, DriveNode
+from spray_hil.drive_logic import DUE_NOW, DriveLogicConfig, DriveNode
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
     DriveState,
@@ -386,3 +386,62 @@ def test_a_drive_in_fault_always_says_why(steps) -> None:
             n.on_frame(cmd(1.0, i) if i % 2 else CanFrame(0x201, bytes(7)), t + i)
         hb = n.heartbeat(t + 5)
         assert (hb.state is DriveState.FAULT) == bool(hb.faults)
+
+
+# ------------------------------------------------------------ next_due_ns
+_INPUTS = st.lists(
+    st.tuples(
+        st.sampled_from(["cmd", "sync", "enable", "disable", "clear", "estop", "heartbeat", "junk"]),
+        st.integers(0, 3 * WD),  # time step to the input
+    ),
+    max_size=30,
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_INPUTS, st.integers(1, 4 * WD))
+def test_next_due_is_exactly_when_the_timers_can_act(inputs: list[tuple[str, int]], probe: int) -> None:
+    """Before next_due_ns the timers change nothing; at it something is due (the endpoint skips its timers on this)."""
+    n = node(heartbeat_period_ns=3 * WD)
+    now, alive = 0, 0
+    for kind, gap in inputs:
+        now += gap
+        if kind == "cmd":
+            alive = (alive + 1) % 4096
+            n.on_frame(cmd(2.0, alive), now)
+        elif kind == "sync":
+            n.on_frame(encode(Sync(alive % 256), P), now)
+            n.on_sync(alive % 256, now)
+        elif kind == "heartbeat":
+            n.heartbeat(now)
+        elif kind == "junk":
+            n.on_frame(sealed(P.command_id(1), b"\xff" * 6), now)
+        else:
+            code = {"enable": NmtCommandCode.ENABLE, "disable": NmtCommandCode.DISABLE,
+                    "clear": NmtCommandCode.CLEAR_FAULT, "estop": NmtCommandCode.ESTOP}[kind]
+            n.on_frame(nmt(code), now)
+            if kind == "enable":
+                alive = 0
+                n.on_frame(cmd(2.0, alive), now)
+    due = n.next_due_ns()
+    if due == DUE_NOW:
+        assert n.heartbeat_due(now)
+        return
+    t = min(max(now, due - probe), due - 1)
+    before = (n.state, n.faults, n.session)
+    assert not n.heartbeat_due(t)
+    n.tick(t)
+    assert (n.state, n.faults, n.session) == before  # nothing happened before the deadline
+    n.tick(due)
+    assert n.heartbeat_due(due) or n.state is DriveState.FAULT  # and something at it
+
+
+def test_next_due_counts_an_unannounced_change_as_due_now() -> None:
+    n = node()
+    assert n.next_due_ns() == DUE_NOW  # nothing announced yet
+    n.heartbeat(0)
+    assert n.next_due_ns() == DriveLogicConfig().heartbeat_period_ns
+    n.on_frame(nmt(NmtCommandCode.ENABLE), 5)  # a new session and state, not yet announced
+    assert n.next_due_ns() == DUE_NOW
+    n.heartbeat(5)
+    assert n.next_due_ns() == 5 + WD + 1  # the watchdog, before the next heartbeat
