@@ -8,8 +8,8 @@ its drives → controller) and wakes two. The bus is the same bus: the drives se
 routed on their channel except their own, their frames go through the channel's routing,
 bit-rate emulation and fault injection like any client's, sniffers see all of it, and the
 stats count them. The drive code is the same object too (:class:`~spray_hil.virtual_bus.
-drive_sim.VirtualDrives`): it is pushed each frame (``step_frame``) and ticked
-(``housekeeping``) by the loop instead of pulling frames from a python-can bus.
+drive_sim.VirtualDrives`): it is pushed the frames of each turn (``serve_raw_batch``) and
+ticked (``housekeeping_if_due``) by the loop instead of pulling frames from a python-can bus.
 
 :class:`LocalPort` is both sides of that attachment: for the channel it is a
 :class:`~spray_hil.virtual_bus.channel.Receiver` (binary records in), for the drives it is
@@ -23,14 +23,14 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
 import can
 
 from spray_hil.drivers.transport import message_to_frame
 from spray_hil.errors import BusError, FrameError
-from spray_hil.frames import CanFrame
+from spray_hil.frames import STD_ID_MAX, CanFrame, RawFrame
 from spray_hil.virtual_bus.channel import Channel
 from spray_hil.virtual_bus.fastlink import RECORD
 
@@ -40,11 +40,15 @@ log = logging.getLogger(__name__)
 
 
 class AttachedNode(Protocol):
-    """What runs on a :class:`LocalPort`: the virtual drives' push surface."""
+    """What runs on a :class:`LocalPort`: the virtual drives' push surface.
 
-    def step_frame(self, frame: CanFrame, now_ns: int) -> None: ...
+    ``serve_raw_batch`` gets every frame routed to the node since its last turn, as
+    :data:`~spray_hil.frames.RawFrame` tuples; ``housekeeping_if_due`` serves its timers.
+    """
 
-    def housekeeping(self, now_ns: int) -> None: ...
+    def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None: ...
+
+    def housekeeping_if_due(self, now_ns: int) -> None: ...
 
 
 class LocalPort(can.BusABC):
@@ -115,20 +119,15 @@ class LocalPort(can.BusABC):
         if node is None:
             return
         now = self._clock()
-        for record in records:
-            raw_id, dlc, _ts, data = RECORD.unpack(record)
-            try:
-                frame = CanFrame.from_raw(raw_id, dlc, data, now)
-            except FrameError:  # the channel only routes valid frames; kept for a future source
-                continue
-            self._guarded(node.step_frame, frame, now)
-        self._guarded(node.housekeeping, now)
+        unpack = RECORD.unpack
+        self._guarded(node.serve_raw_batch, [unpack(record) for record in records], now)
+        self._guarded(node.housekeeping_if_due, now)
 
     def _on_tick(self) -> None:
         node, loop = self._node, self._loop
         if node is None or loop is None:
             return
-        self._guarded(node.housekeeping, self._clock())
+        self._guarded(node.housekeeping_if_due, self._clock())
         self._tick = loop.call_later(self._tick_s, self._on_tick)
 
     def _guarded(self, call: Callable[..., None], *args: Any) -> None:
@@ -148,6 +147,19 @@ class LocalPort(can.BusABC):
         except FrameError as exc:
             raise can.CanOperationError(f"{self.channel_info}: {exc}") from exc
         channel.transmit(frame, msg.dlc if msg.is_remote_frame else len(frame.data), self)
+
+    def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """The raw-frame fast path (:class:`~spray_hil.drivers.transport.SupportsRawFrames`): standard data frames."""
+        channel = self._channel
+        if channel is None or self._closed:
+            raise can.CanOperationError(f"{self.channel_info}: not attached")
+        for can_id, data in frames:
+            if not 0 <= can_id <= STD_ID_MAX:
+                raise can.CanOperationError(f"{self.channel_info}: send_raw takes 11-bit ids, got 0x{can_id:X}")
+            channel.transmit(CanFrame(can_id, data), len(data), self)
+
+    def recv_raw(self, timeout: float | None) -> list[RawFrame]:
+        raise can.CanOperationError(f"{self.channel_info}: frames are pushed to the attached node, not received")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         raise can.CanOperationError(f"{self.channel_info}: frames are pushed to the attached node, not received")

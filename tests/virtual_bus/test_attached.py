@@ -12,7 +12,7 @@ from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig, message_to_frame
 from spray_hil.errors import BusError
-from spray_hil.frames import CanFrame
+from spray_hil.frames import CanFrame, RawFrame
 from spray_hil.protocol import DriveState, ProtocolConfig
 from spray_hil.runtime.rig import wait_until
 from spray_hil.virtual_bus.attached import LocalPort
@@ -73,11 +73,11 @@ def test_a_failing_node_is_counted_and_the_bus_keeps_routing(hub_factory: HubFac
     class Broken:
         calls = 0
 
-        def step_frame(self, frame: CanFrame, now_ns: int) -> None:
+        def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
             Broken.calls += 1
             raise RuntimeError("firmware bug")
 
-        def housekeeping(self, now_ns: int) -> None:
+        def housekeeping_if_due(self, now_ns: int) -> None:
             pass
 
     hub = hub_factory()
@@ -116,8 +116,8 @@ def test_the_node_is_ticked_between_frames(hub_factory: HubFactory) -> None:
 
 
 class _Quiet:
-    def step_frame(self, frame: CanFrame, now_ns: int) -> None:
+    def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
         pass
 
-    def housekeeping(self, now_ns: int) -> None:
+    def housekeeping_if_due(self, now_ns: int) -> None:
         pass
