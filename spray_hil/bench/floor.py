@@ -1,10 +1,15 @@
-"""The machine's floor for a real-time loop: a bare loop that only sleeps to periodic deadlines.
+"""The machine's floor for a real-time loop: a bare loop that only sleeps to periodic deadlines,
+and the bare round trip to another process.
 
-It wakes exactly as :class:`~spray_hil.runtime.loop.ControlLoop` does
+The loop wakes exactly as :class:`~spray_hil.runtime.loop.ControlLoop` does
 (:func:`~spray_hil.runtime.loop.sleep_until`), under the same ``hil.realtime`` settings, and does
 nothing else: its lateness and CPU per cycle are what any loop at that rate pays on this machine
 at this moment. ``spray-hil bench hil`` runs it in the same invocation as the rig and reports
-the rig beside it. ``python -m spray_hil.bench.floor --rate HZ --duration S [--config C]`` prints
+the rig beside it. :func:`round_trip` is the other floor of a HIL cycle: at each deadline a
+cycle's worth of bytes (three 24-byte records) goes over a TCP loopback connection to a child
+process that answers at once with two records, as the hub with its attached drives does with
+no work in between; its round trip and CPU are what one hop with a wake-up on each side costs
+here. ``python -m spray_hil.bench.floor --rate HZ --duration S [--config C]`` prints
 one JSON object.
 """
 
@@ -46,6 +51,68 @@ def bare_loop(rate_hz: float, duration_s: float, spin_ns: int = 0) -> dict[str, 
     }
 
 
+def round_trip(rate_hz: float, duration_s: float, realtime: Any = None) -> dict[str, Any]:
+    """Deadline-paced ping-pong with a forked echo process over TCP loopback (see the module docstring)."""
+    import os
+    import socket
+
+    period_ns = int(round(1e9 / rate_hz))
+    n = max(1, int(duration_s * rate_hz))
+    server = socket.create_server(("127.0.0.1", 0))
+    pid = os.fork()
+    if pid == 0:  # the echo: one read, one write, nothing else
+        try:
+            if realtime is not None:
+                apply_realtime(realtime)
+            conn, _ = server.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            answer = bytes(48)
+            while conn.recv(4096):
+                conn.send(answer)
+        finally:
+            os._exit(0)
+    try:
+        return _ping(pid, server, n, period_ns)
+    finally:
+        server.close()
+
+
+def _ping(pid: int, server: Any, n: int, period_ns: int) -> dict[str, Any]:
+    import os
+    import socket
+
+    from spray_hil.bench.procfs import cpu_s
+
+    sock = socket.create_connection(server.getsockname())
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    rtt = np.full(n, 0, dtype=np.int64)
+    request = bytes(72)
+    for _ in range(50):  # the connection, the echo's first wake-ups and page faults are start-up
+        sock.send(request)
+        got = 0
+        while got < 48:
+            got += len(sock.recv(4096))
+    try:
+        t0 = time.monotonic_ns() + period_ns
+        child0, cpu0 = cpu_s(pid), time.process_time_ns()
+        for k in range(n):
+            sleep_until(t0 + k * period_ns)
+            sent = time.monotonic_ns()
+            sock.send(request)
+            got = 0
+            while got < 48:
+                got += len(sock.recv(4096))
+            rtt[k] = time.monotonic_ns() - sent
+        cpu_ns, child_s = time.process_time_ns() - cpu0, cpu_s(pid)
+    finally:
+        sock.close()
+        os.waitpid(pid, 0)
+    us = rtt / 1e3
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max()),
+            "cpu_us_per_cycle": {"caller": cpu_ns / n / 1e3,
+                                 "echo": None if child_s is None or child0 is None else (child_s - child0) / n * 1e6}}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m spray_hil.bench.floor", description=__doc__.splitlines()[0])
     p.add_argument("--rate", type=float, required=True)
@@ -62,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = apply_realtime(cfg.hil.realtime)
     result = bare_loop(args.rate, args.duration, cfg.hil.loop.spin_us * 1000)
+    result["round_trip_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime)
     result["realtime"] = report.as_dict()
     print(json.dumps(result))
     return 0

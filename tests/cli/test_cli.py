@@ -103,3 +103,17 @@ def test_module_entry_point_runs_in_a_child() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "--duration S" in out.stdout and out.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize(("argv", "line"), [
+    (["drive-sim", "--host-bus", "--reconnect"],
+     "spray-hil drive-sim: error: drive-sim: --reconnect makes no sense with --host-bus (the bus lives in this process)"),
+    (["drive-sim", "--emulate-bitrate"],
+     "spray-hil drive-sim: error: drive-sim: --emulate-bitrate is a setting of the bus: give it with --host-bus or to the hub"),
+    (["demo", "--layout", "attached", "--config", "asr-cia402"],
+     "spray-hil demo: error: rig layout 'attached' is not available for the cia402 drive family: use 'separate'"),
+])
+def test_a_layout_that_cannot_be_is_refused_in_one_line(argv: list[str], line: str,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    assert capsys.readouterr().err.splitlines() == [line]

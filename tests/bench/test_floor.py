@@ -1,0 +1,35 @@
+"""The machine's floors of ``bench hil`` (spray_hil/bench/floor.py) and the rig layouts it accepts."""
+
+from __future__ import annotations
+
+import pytest
+
+from spray_hil.bench.floor import bare_loop, round_trip
+from spray_hil.config import load_builtin_config
+from spray_hil.errors import ConfigError
+from spray_hil.runtime import rig
+
+
+def test_bare_loop_reports_every_period() -> None:
+    out = bare_loop(1000.0, 0.05)
+    assert out["cycles"] == 50
+    lat = out["lateness_us"]
+    assert 0 <= lat["p50"] <= lat["p99"] <= lat["max"]
+    assert 0 <= out["late_periods"] <= 50 and out["cpu_us_per_cycle"] > 0
+
+
+def test_round_trip_reaches_a_real_echo_process() -> None:
+    out = round_trip(500.0, 0.1)
+    assert 0 < out["p50"] <= out["p99"] <= out["max"]
+    assert out["cpu_us_per_cycle"]["caller"] > 0
+    assert out["cpu_us_per_cycle"]["echo"] is not None  # read from the child's /proc entry before it exited
+
+
+def test_layouts() -> None:
+    asr, cia = load_builtin_config("asr"), load_builtin_config("asr-cia402")
+    assert rig.default_layout(asr) == "attached" and rig.default_layout(cia) == "separate"
+    rig.check_layout(asr, "separate")
+    with pytest.raises(ConfigError, match="cia402"):
+        rig.check_layout(cia, "attached")
+    with pytest.raises(ConfigError, match="not one of"):
+        rig.check_layout(asr, "sideways")
