@@ -254,13 +254,18 @@ def _run_rig(args: argparse.Namespace, out: Path, duration_s: float) -> dict[str
     common = ["--config", str(args.config)] if args.config else []
     common += ["--rate", str(args.rate)] if args.rate else []
     host = rig.LOOPBACK
-    hub, port = rig.start_hub("--faults", str(args.faults), log_dir=out)
-    drives: rig.Child | None = None
+    attached = getattr(args, "layout", "attached") == "attached"
+    drive_args = ["--scenario", args.scenario, "--faults", str(args.faults), *common]
+    if attached:  # the drives on the hub's own bus, in one process (drive-sim --host-bus)
+        hub, port = rig.start_attached("realtime", *drive_args, log_dir=out)
+    else:
+        hub, port = rig.start_hub("--faults", str(args.faults), log_dir=out)
+    drives: rig.Child | None = hub if attached else None
     try:
         with BusSniffer(port) as sniffer:
             sniffer_ids = {c["id"] for c in query_stats(host, port)["clients"] if c["channel"] == rig.CHANNEL}
-            drives = rig.start_drives(port, "realtime", "--scenario", args.scenario, "--faults", str(args.faults),
-                                      *common, log_dir=out)
+            if not attached:
+                drives = rig.start_drives(port, "realtime", *drive_args, log_dir=out)
             ids_before = {c["id"] for c in query_stats(host, port)["clients"]}
             log = out / "soak.mcap"
             ctrl = rig.start_controller(port, "realtime", "--scenario", args.scenario, "--duration", str(duration_s),
@@ -277,18 +282,23 @@ def _run_rig(args: argparse.Namespace, out: Path, duration_s: float) -> dict[str
             ran = ctrl.stop(timeout_s=30.0)
             sampler.stop()
             with_ctrl_gone = query_stats(host, port)
-            drive_rc = drives.stop(timeout_s=30.0).returncode
+            assert drives is not None
+            # attached, the drives are the hub: its counts are read before it stops
+            drive_rc = 0 if attached else drives.stop(timeout_s=30.0).returncode
             final = query_stats(host, port)
             sniff = next(c for c in final["clients"] if c["id"] in sniffer_ids)
             expected = sniff["frames_out"] + sniff["error_frames_out"]
             settled = sniffer.settle(expected)
             sniffed = list(sniffer.frames)
+        if attached:
+            drive_rc = drives.stop(timeout_s=30.0).returncode
     finally:
         if drives is not None:
             drives.stop()
         hub.stop()
+    _, drive_summary = rig.bus_summary(hub, drives, attached) if drives else ({}, {})
     return {"log": log, "summary": rig.last_json(ran.stdout), "controller_rc": ran.returncode,
-            "drives": drives.last_json() if drives else {}, "drive_rc": drive_rc, "hub": final,
+            "drives": drive_summary, "drive_rc": drive_rc, "hub": final,
             "ctrl_client": controller_client(with_ctrl_gone, ids_before), "sniffer_client": sniff,
             "sniffer_settled": settled, "sniffed": sniffed, "rss": sampler.samples}
 
@@ -423,6 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--relaxed", action="store_true",
                    help="loop/watchdog timing of the real-time tests (feedback wait 2 periods, 50 missed, 250 ms "
                         "stall, 300 ms watchdog): for a shared, noisy machine; the default is the config's own")
+    p.add_argument("--layout", choices=rig.LAYOUTS, default="attached",
+                   help="attached (default): the drives on the hub's own bus in one process; separate: two processes")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true", help="print the report JSON instead of text")
     args = p.parse_args(argv)
