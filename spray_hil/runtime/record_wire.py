@@ -39,6 +39,7 @@ STAMP_BY_CYCLE: Final = -1
 
 HEADER: Final = struct.Struct("<BIq")
 _FRAME_BODY: Final = struct.Struct("<BQIBB8s")
+FRAME_BODY: Final = _FRAME_BODY
 _FRAME_RECORD: Final = struct.Struct("<BIqBQIBB8s")
 FRAME_RECORD_SIZE: Final = _FRAME_RECORD.size
 _COUNTS_BODY: Final = struct.Struct("<5Q")
@@ -126,15 +127,46 @@ def _read_strings(body: bytes, offset: int, n: int) -> list[str]:
     return out
 
 
-def unpack_state(body: bytes) -> LoopState:
+#: where each field sits in :func:`unpack_state_values`'s numbers: loop fields by name,
+#: wheel fields as ``left.NAME`` / ``right.NAME``
+STATE_NUMBER_INDEX: Final = {
+    **{LOOP_FIELDS[i][0]: j for j, i in enumerate(_LOOP_NUM)},
+    **{f"left.{WHEEL_FIELDS[i][0]}": len(_LOOP_NUM) + j for j, i in enumerate(_WHEEL_NUM)},
+    **{f"right.{WHEEL_FIELDS[i][0]}": len(_LOOP_NUM) + len(_WHEEL_NUM) + j
+       for j, i in enumerate(_WHEEL_NUM)},
+}
+#: where each string sits in :func:`unpack_state_values`'s strings, named as above
+STATE_STRING_INDEX: Final = {
+    **{LOOP_FIELDS[i][0]: j for j, i in enumerate(_LOOP_STR)},
+    **{f"left.{WHEEL_FIELDS[i][0]}": len(_LOOP_STR) + j for j, i in enumerate(_WHEEL_STR)},
+    **{f"right.{WHEEL_FIELDS[i][0]}": len(_LOOP_STR) + len(_WHEEL_STR) + j
+       for j, i in enumerate(_WHEEL_STR)},
+}
+
+
+def unpack_state_values(body: bytes) -> tuple[tuple[Any, ...], list[str]]:
+    """A STATE body as its numbers and strings, no objects (:data:`STATE_NUMBER_INDEX` says where).
+
+    ValueError (UnicodeDecodeError) or struct.error for a body that is not a state's.
+    """
     values = _STATE_NUMS.unpack_from(body)
-    lengths = values[-_N_STR:]
     offset = _STATE_NUMS.size
     strings = []
-    for length in lengths:
+    for length in values[-_N_STR:]:
         strings.append(body[offset:offset + length].decode())
         offset += length
-    nums = iter(values[:-_N_STR])
+    if offset != len(body):
+        raise ValueError(f"STATE body of {len(body)} bytes, its fields take {offset}")
+    return values[:-_N_STR], strings
+
+
+def unpack_state(body: bytes) -> LoopState:
+    return state_from_values(*unpack_state_values(body))
+
+
+def state_from_values(values: tuple[Any, ...], strings: list[str]) -> LoopState:
+    """The LoopState of :func:`unpack_state_values`'s numbers and strings."""
+    nums = iter(values)
     texts = iter(strings)
     loop_names = [n for n, _ in LOOP_FIELDS]
     fields: dict[str, Any] = {}

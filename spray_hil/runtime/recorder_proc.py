@@ -17,8 +17,11 @@ goes to STATUS_FD after every flush and at the end.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
+from json.encoder import encode_basestring_ascii  # type: ignore[attr-defined]
+from operator import itemgetter
 import os
 import select
 import signal
@@ -27,13 +30,15 @@ import time
 from collections.abc import Callable
 from typing import IO, Any, Final
 
-from mcap.writer import CompressionType, Writer
+import msgspec
+from mcap.writer import CompressionType
 
 from spray_hil import __version__
-from spray_hil.frames import CanFrame
+from spray_hil.frames import EXT_ID_MAX, MAX_DLC, STD_ID_MAX, CanFrame
 from spray_hil.runtime import record_wire as wire
+from spray_hil.runtime.mcap_writer import FastWriter
 from spray_hil.schemas import generate_schemas, record_only_schemas
-from spray_hil.state import dumps_compact, fault_to_json_dict, to_json_bytes
+from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, dumps_compact, fault_to_json_dict, to_json_bytes
 
 COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                       "none": CompressionType.NONE}
@@ -120,6 +125,72 @@ def can_frame_json(direction: str, t_ns: int, frame: CanFrame) -> bytes:
     ).encode()
 
 
+_FRAME_JSON: Final = (
+    '{"schema":"spray_hil.CanFrame","schema_version":1,"t_ns":%d,"direction":"%s","id":%d,'
+    '"extended":%s,"rtr":%s,"error":%s,"dlc":%d,"data":"%s"}')
+_JSON_BOOL: Final = ("false", "true")
+_DIRECTION_NAMES: Final = ("tx", "rx")
+
+
+def frame_record_json(body: bytes) -> bytes:
+    """:func:`can_frame_json` of a FRAME record's body, without building a CanFrame.
+
+    The same checks as :class:`~spray_hil.frames.CanFrame` on what a record can hold
+    (ValueError for a body no CanFrame packs to).
+    """
+    direction, ts, can_id, flags, dlc, data = wire.FRAME_BODY.unpack(body)
+    if (direction > 1 or dlc > MAX_DLC or flags > 7 or flags & 6 == 6 or (flags & 2 and dlc)
+            or can_id > (EXT_ID_MAX if flags & 1 else STD_ID_MAX)):
+        raise ValueError("FRAME record holds no valid CAN frame")
+    return (_FRAME_JSON % (ts, _DIRECTION_NAMES[direction], can_id, _JSON_BOOL[flags & 1],
+                           _JSON_BOOL[(flags >> 1) & 1], _JSON_BOOL[flags >> 2], dlc,
+                           data[:dlc].hex())).encode()
+
+
+def _state_template() -> tuple[str, Callable[[list[str]], tuple[str, ...]]]:
+    """The LoopState JSON as one %-format of pre-encoded members, built from the field tables in
+    the key order of :func:`spray_hil.state.to_json_dict`; and the getter that orders the texts
+    of :func:`record_wire.unpack_state_values`'s numbers, then its strings, into its arguments."""
+    n_numbers = len(wire.STATE_NUMBER_INDEX)
+    order: list[int] = []
+
+    def members(fields: tuple[tuple[str, str], ...], prefix: str) -> str:
+        out = []
+        for name, kind in fields:
+            if kind == "wheel":
+                out.append(f'"{name}":{{{members(WHEEL_FIELDS, name + ".")}}}')
+                continue
+            key = prefix + name
+            order.append(n_numbers + wire.STATE_STRING_INDEX[key] if kind == "str"
+                         else wire.STATE_NUMBER_INDEX[key])
+            out.append(f'"{name}":%s')
+        return ",".join(out)
+
+    template = '{"schema":"spray_hil.LoopState",' + members(LOOP_FIELDS, "") + "}"
+    return template, itemgetter(*order)
+
+
+_STATE_JSON, _state_arguments = _state_template()
+_encode_numbers: Final = msgspec.json.Encoder().encode
+
+
+def state_values_json(numbers: tuple[Any, ...], strings: list[str]) -> bytes:
+    """The ``spray_hil.LoopState`` JSON of what :func:`record_wire.unpack_state_values` returned,
+    without building the LoopState or its dicts.
+
+    The numbers are written by msgspec in one call (shortest round-trip floats, ~10x faster
+    than ``repr`` per float; the text may differ from :func:`spray_hil.state.to_json_bytes`'s,
+    e.g. ``0.00001`` for ``1e-05``, the values never), the strings by json's own escaper. A
+    non-finite float (msgspec writes ``null``) takes the slow path, which leaves it out.
+    """
+    text = _encode_numbers(numbers)
+    if b"null" in text:
+        return to_json_bytes(wire.state_from_values(numbers, strings))
+    parts = text[1:-1].decode().split(",")  # numbers hold no comma; strings are added after
+    parts.extend(map(encode_basestring_ascii, strings))
+    return (_STATE_JSON % _state_arguments(parts)).encode()
+
+
 def _stamp(t_ns: int) -> dict[str, int]:
     sec, nsec = divmod(max(0, t_ns), 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
@@ -143,6 +214,11 @@ def transform_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
                           "rotation": _quaternion(yaw_rad)})
 
 
+_T_NS: Final = wire.STATE_NUMBER_INDEX["t_ns"]
+_pose_numbers: Final = itemgetter(*(wire.STATE_NUMBER_INDEX[n] for n in (
+    "x_m", "y_m", "theta_rad", "ref_x_m", "ref_y_m", "ref_theta_rad")))
+
+
 class McapRecordWriter:
     """Turns struct records into MCAP messages on one time base; raises OSError on write errors."""
 
@@ -152,8 +228,8 @@ class McapRecordWriter:
         self._lockstep = settings["time_mode"] == "lockstep"
         self._start_unix_ns = int(settings["start_unix_ns"])
         self._settings = settings
-        self._writer = Writer(stream, chunk_size=int(settings["chunk_size"]),
-                              compression=COMPRESSION[settings["compression"]])
+        self._writer = FastWriter(stream, chunk_size=int(settings["chunk_size"]),
+                                  compression=COMPRESSION[settings["compression"]])
         self._channels: dict[str, int] = {}
         self.written = [0, 0, 0, 0]
         self.loop_dropped = [0, 0, 0, 0]
@@ -194,9 +270,8 @@ class McapRecordWriter:
         self._stream.flush()
 
     def _add(self, topic: str, t_ns: int, payload: bytes) -> None:
-        t = max(0, t_ns)
-        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
-                                 data=payload)
+        t = t_ns if t_ns > 0 else 0
+        self._writer.add_message(self._channels[topic], t, payload, t)
 
     def record(self, kind: int, log_time_ns: int, body: bytes) -> None:
         """One record from the loop; a record that does not decode is counted, not fatal."""
@@ -214,21 +289,22 @@ class McapRecordWriter:
 
     def _state(self, log_time_ns: int, body: bytes) -> None:
         try:
-            state = wire.unpack_state(body)
-            t = self._start_unix_ns + state.t_ns if log_time_ns == wire.STAMP_BY_CYCLE else log_time_ns
-            payload = to_json_bytes(state)
+            numbers, strings = wire.unpack_state_values(body)
+            t = self._start_unix_ns + numbers[_T_NS] if log_time_ns == wire.STAMP_BY_CYCLE else log_time_ns
+            payload = state_values_json(numbers, strings)
         except Exception:  # noqa: BLE001 - a bad record is skipped; nothing was written yet
             self.encode_errors += 1
             return
-        self._release_pending(t)
+        if self._pending:
+            self._release_pending(t)
         self._last_t = t
         self._add("/state", t, payload)
         self._states_seen += 1
         if self._states_seen % self._pose_every == 1 or self._pose_every == 1:
-            self._add("/pose", t, pose_json(t, state.x_m, state.y_m, state.theta_rad))
-            self._add("/reference_pose", t,
-                      pose_json(t, state.ref_x_m, state.ref_y_m, state.ref_theta_rad))
-            self._add("/tf", t, transform_json(t, state.x_m, state.y_m, state.theta_rad))
+            x, y, theta, ref_x, ref_y, ref_theta = _pose_numbers(numbers)
+            self._add("/pose", t, pose_json(t, x, y, theta))
+            self._add("/reference_pose", t, pose_json(t, ref_x, ref_y, ref_theta))
+            self._add("/tf", t, transform_json(t, x, y, theta))
         self.written[wire.STATE] += 1
 
     def _release_pending(self, t_ns: int) -> None:
@@ -239,8 +315,7 @@ class McapRecordWriter:
     def _other(self, kind: int, t_ns: int, body: bytes) -> None:
         try:
             if kind == wire.FRAME:
-                direction, frame = wire.unpack_frame(body)
-                topic, payload = "/can/frames", can_frame_json(direction, frame.timestamp_ns, frame)
+                topic, payload = "/can/frames", frame_record_json(body)
             elif kind == wire.FAULT:
                 topic, payload = "/faults", dumps_compact(fault_to_json_dict(wire.unpack_fault(body)))
             elif kind == wire.EVENT:
@@ -287,22 +362,43 @@ class McapRecordWriter:
                 "bytes": self._stream.tell(), "failed": failed, "final": final}
 
 
+#: the recorder process reads the pipe at most this often while it keeps up: one wake-up per
+#: 1 kHz cycle cost more CPU than the cycle's records (docs/performance.md "Recorder"); the
+#: pipe holds seconds of records, the file is flushed every flush_interval_s anyway
+READ_INTERVAL_S: Final = 0.02
+_READ_SIZE: Final = 1 << 20
+_F_GETPIPE_SZ: Final = 1032  # Linux fcntl: a pipe's buffer size
+
+
+def _pipe_capacity(fd: int) -> int:
+    try:
+        return int(fcntl.fcntl(fd, _F_GETPIPE_SZ))
+    except OSError:
+        return 1 << 16  # not a pipe (a test's file) or not Linux: the kernel's default size
+
+
 def serve(records_fd: int, stream: IO[bytes], report: Callable[[dict[str, Any]], None],
           parent_pid: int | None = None, close_stream: bool = True) -> None:
     """Read records from ``records_fd`` until EOF, write them to ``stream``; report status."""
     buf = bytearray()
     writer: McapRecordWriter | None = None
     failed: str | None = None
+    # one buffer for every read: os.read(fd, 1 MiB) would allocate (mmap) a fresh MiB each time
+    scratch = memoryview(bytearray(_READ_SIZE))
+    pipe = open(records_fd, "rb", buffering=0, closefd=False)  # noqa: SIM115 - the fd is the caller's
     try:
+        # a read that leaves less than this in the pipe lets the next wait for more (see READ_INTERVAL_S)
+        unhurried = _pipe_capacity(records_fd) // 4
         flush_s = stats_s = 1.0
         next_flush = next_stats = 0.0
         eof = False
         while not eof:
             ready, _, _ = select.select([records_fd], [], [], 0.05)
+            n = 0
             if ready:
-                chunk = os.read(records_fd, 1 << 20)
-                eof = not chunk
-                buf += chunk
+                n = pipe.readinto(scratch) or 0
+                eof = n == 0
+                buf += scratch[:n]
             elif parent_pid is not None and os.getppid() != parent_pid:
                 eof = True  # a child of the parent's (forked) may hold the pipe open; the parent is gone
             offset = 0
@@ -334,6 +430,8 @@ def serve(records_fd: int, stream: IO[bytes], report: Callable[[dict[str, Any]],
                     writer.flush()
                     next_flush = now + flush_s
                     report(writer.status(final=False))
+            if 0 < n < unhurried:
+                time.sleep(READ_INTERVAL_S)
         if writer is not None:
             writer.end()
     except OSError as exc:
@@ -341,6 +439,7 @@ def serve(records_fd: int, stream: IO[bytes], report: Callable[[dict[str, Any]],
     except Exception as exc:  # noqa: BLE001 - the loop must keep controlling; say why
         failed = f"recorder internal error: {type(exc).__name__}: {exc}"
     finally:
+        pipe.close()  # closefd=False: the descriptor stays the caller's
         status = {"written": writer.written if writer else [0, 0, 0, 0],
                   "encode_errors": writer.encode_errors if writer else 0,
                   "bytes": 0, "failed": failed, "final": True}

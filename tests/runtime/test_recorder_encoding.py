@@ -1,0 +1,134 @@
+"""The recorder process's fast paths against the straightforward ones they replace.
+
+Frames and states are encoded from the struct records without building objects, and MCAP
+messages are written by FastWriter: each must give what its slow twin gives (the same bytes
+for frames and for the MCAP file, the same values for states).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import random
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from spray_hil.frames import EXT_ID_MAX, STD_ID_MAX, CanFrame
+from spray_hil.runtime import record_wire as wire
+from spray_hil.runtime.mcap_writer import FastWriter
+from spray_hil.runtime.recorder_proc import can_frame_json, frame_record_json, state_values_json
+from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, example_state, to_json_bytes
+
+
+def _body(record: bytes) -> bytes:
+    return record[wire.HEADER.size:]
+
+
+@st.composite
+def frames(draw: st.DrawFn) -> CanFrame:
+    kind = draw(st.sampled_from(["std", "ext", "rtr", "err"]))
+    ext = kind == "ext" or (kind == "err" and draw(st.booleans()))
+    return CanFrame(arbitration_id=draw(st.integers(0, EXT_ID_MAX if ext else STD_ID_MAX)),
+                    data=b"" if kind == "rtr" else draw(st.binary(max_size=8)), is_extended_id=ext,
+                    is_remote_frame=kind == "rtr", is_error_frame=kind == "err",
+                    timestamp_ns=draw(st.integers(0, 2**64 - 1)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames(), st.sampled_from(["tx", "rx"]))
+def test_frame_record_json_is_can_frame_json_byte_for_byte(frame: CanFrame, direction: str) -> None:
+    body = _body(wire.pack_frame(123, direction, frame, frame.timestamp_ns))
+    assert frame_record_json(body) == can_frame_json(direction, frame.timestamp_ns, frame)
+
+
+@pytest.mark.parametrize("direction, can_id, flags, dlc", [
+    (2, 0x100, 0, 1),            # no such direction
+    (0, 0x800, 0, 1),            # a standard id past 11 bits
+    (0, EXT_ID_MAX + 1, 1, 1),   # an extended id past 29 bits
+    (0, 0x100, 0, 9),            # more than 8 data bytes
+    (0, 0x100, 2, 3),            # a remote frame with data
+    (0, 0x100, 6, 0),            # remote and error at once
+    (0, 0x100, 8, 0),            # an unknown flag
+])
+def test_frame_record_json_refuses_what_no_can_frame_packs_to(direction: int, can_id: int, flags: int,
+                                                              dlc: int) -> None:
+    body = wire.FRAME_BODY.pack(direction, 1, can_id, flags, dlc, bytes(8))
+    with pytest.raises(ValueError):
+        frame_record_json(body)
+
+
+_FLOAT_NAMES = [n for n, k in LOOP_FIELDS if k == "float"]
+_WHEEL_FLOATS = [n for n, k in WHEEL_FIELDS if k == "float"]
+_any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+_text = st.text(max_size=12)  # commas, quotes, escapes, non-ASCII: all must survive
+
+
+@st.composite
+def states(draw: st.DrawFn):  # noqa: ANN201 - a LoopState
+    base = example_state(cycle=draw(st.integers(0, 2**40)), t_ns=draw(st.integers(0, 2**62)))
+    wheels = [dataclasses.replace(w, **{n: draw(_any_float) for n in _WHEEL_FLOATS},
+                                  drive_state=draw(_text), fault_flags=draw(st.integers(0, 2**64 - 1)))
+              for w in (base.left, base.right)]
+    return dataclasses.replace(
+        base, **{n: draw(_any_float) for n in _FLOAT_NAMES}, left=wheels[0], right=wheels[1],
+        robot=draw(_text), controller=draw(_text), scenario=draw(_text), fault=draw(_text),
+        jitter_ns=draw(st.integers(-2**63, 2**63 - 1)), safe_state=draw(st.booleans()))
+
+
+def _same(a: object, b: object) -> bool:
+    """Equal JSON values, floats compared exactly (NaN never appears: it is left out)."""
+    if isinstance(a, float) or isinstance(b, float):
+        return type(a) is type(b) and a == b and math.copysign(1, a) == math.copysign(1, b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)
+    return type(a) is type(b) and a == b
+
+
+@settings(max_examples=300, deadline=None)
+@given(states())
+def test_state_values_json_reads_as_the_states_own_json(state) -> None:  # noqa: ANN001
+    body = _body(wire.pack_state(1, state))
+    fast = json.loads(state_values_json(*wire.unpack_state_values(body)))
+    slow = json.loads(to_json_bytes(wire.unpack_state(body)))
+    assert _same(fast, slow)
+
+
+def test_a_state_body_of_the_wrong_length_is_refused() -> None:
+    body = _body(wire.pack_state(1, example_state()))
+    with pytest.raises(ValueError):
+        wire.unpack_state_values(body + b"x")
+
+
+def _write(cls: type[Writer], messages: list[tuple[int, int, bytes]], compression: CompressionType) -> bytes:
+    out = io.BytesIO()
+    w = cls(out, chunk_size=4096, compression=compression)
+    w.start(profile="", library="test")
+    schema = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+    channels = [w.register_channel(topic=f"/t{i}", message_encoding="json", schema_id=schema)
+                for i in range(3)]
+    w.add_metadata("m", {"k": "v"})
+    for i, (channel, t, data) in enumerate(messages):
+        w.add_message(channel_id=channels[channel], log_time=t, data=data, publish_time=t + 1,
+                      sequence=i % 5)
+        if i == len(messages) // 2:
+            w.flush()  # a chunk cut by a flush, as the recorder's periodic flush does
+    w.finish()
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_fast_writer_writes_the_librarys_file_byte_for_byte(compression: CompressionType) -> None:
+    rng = random.Random(7)
+    # out-of-order times and sizes that cross many 4 KiB chunk boundaries
+    messages = [(rng.randrange(3), rng.randrange(10**12), rng.randbytes(rng.randrange(600)))
+                for _ in range(800)]
+    fast = _write(FastWriter, messages, compression)
+    assert fast == _write(Writer, messages, compression)
+    read = [(m.log_time, m.data) for _, _, m in make_reader(io.BytesIO(fast)).iter_messages(log_time_order=False)]
+    assert read == [(t, d) for _, t, d in messages]
