@@ -137,12 +137,7 @@ def in_process(args: argparse.Namespace) -> dict[str, float]:
             profile = cProfile.Profile(time.process_time)
             profile.enable()
         t0 = time.process_time()
-        offset, view = 0, memoryview(stream)
-        while offset < len(stream):
-            kind, length, log_time = wire.HEADER.unpack_from(stream, offset)
-            start = offset + wire.HEADER.size
-            offset = start + length
-            writer.record(kind, log_time, bytes(view[start:offset]))
+        writer.records(stream)
         writer.end()
         results.append((time.process_time() - t0) * 1e6 / n)
         if profile is not None:

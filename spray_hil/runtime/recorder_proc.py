@@ -42,6 +42,9 @@ from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, dumps_compact, fault_to_j
 
 COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                       "none": CompressionType.NONE}
+#: zstd level of the chunks: 1 costs ~60 % of the library's 3 and, on these records, is no
+#: larger (docs/performance.md "Recorder")
+ZSTD_LEVEL: Final = 1
 ODOM_FRAME: Final = "odom"
 BASE_FRAME: Final = "base_link"
 TOPICS: Final = {
@@ -229,7 +232,7 @@ class McapRecordWriter:
         self._start_unix_ns = int(settings["start_unix_ns"])
         self._settings = settings
         self._writer = FastWriter(stream, chunk_size=int(settings["chunk_size"]),
-                                  compression=COMPRESSION[settings["compression"]])
+                                  compression=COMPRESSION[settings["compression"]], zstd_level=ZSTD_LEVEL)
         self._channels: dict[str, int] = {}
         self.written = [0, 0, 0, 0]
         self.loop_dropped = [0, 0, 0, 0]
@@ -272,6 +275,35 @@ class McapRecordWriter:
     def _add(self, topic: str, t_ns: int, payload: bytes) -> None:
         t = t_ns if t_ns > 0 else 0
         self._writer.add_message(self._channels[topic], t, payload, t)
+
+    def records(self, buf: bytearray, offset: int = 0) -> int:
+        """Every complete record of ``buf`` from ``offset``; returns where the incomplete rest starts.
+
+        A real-time frame, 5 of every 6 records, is written here directly; the rest go to
+        :meth:`record`.
+        """
+        header, size, end_of_data = wire.HEADER, wire.HEADER.size, len(buf)
+        add, frames, written = self._writer.add_message, self._channels["/can/frames"], self.written
+        while end_of_data - offset >= size:
+            kind, length, log_time = header.unpack_from(buf, offset)
+            end = offset + size + length
+            if end > end_of_data:
+                break
+            body = bytes(buf[offset + size:end])
+            offset = end
+            if kind == wire.FRAME and log_time >= 0:
+                try:
+                    payload = frame_record_json(body)
+                except Exception:  # noqa: BLE001 - a bad record is skipped; nothing was written yet
+                    self.encode_errors += 1
+                    continue
+                if log_time > self._last_t:
+                    self._last_t = log_time
+                add(frames, log_time, payload, log_time)
+                written[wire.FRAME] += 1
+            else:
+                self.record(kind, log_time, body)
+        return offset
 
     def record(self, kind: int, log_time_ns: int, body: bytes) -> None:
         """One record from the loop; a record that does not decode is counted, not fatal."""
@@ -402,24 +434,20 @@ def serve(records_fd: int, stream: IO[bytes], report: Callable[[dict[str, Any]],
             elif parent_pid is not None and os.getppid() != parent_pid:
                 eof = True  # a child of the parent's (forked) may hold the pipe open; the parent is gone
             offset = 0
-            while len(buf) - offset >= wire.HEADER.size:
-                kind, length, log_time = wire.HEADER.unpack_from(buf, offset)
-                end = offset + wire.HEADER.size + length
-                if end > len(buf):
-                    break
-                body = bytes(buf[offset + wire.HEADER.size:end])
-                offset = end
-                if writer is None:
-                    if kind != wire.HELLO:
-                        raise ValueError("record stream does not start with HELLO")
-                    settings = json.loads(body)
+            if writer is None and len(buf) >= wire.HEADER.size:
+                kind, length, _ = wire.HEADER.unpack_from(buf)
+                if kind != wire.HELLO:
+                    raise ValueError("record stream does not start with HELLO")
+                if len(buf) >= wire.HEADER.size + length:
+                    offset = wire.HEADER.size + length
+                    settings = json.loads(bytes(buf[wire.HEADER.size:offset]))
                     writer = McapRecordWriter(stream, settings)
                     writer.begin()
                     flush_s, stats_s = settings["flush_interval_s"], settings["stats_interval_s"]
                     next_flush = time.monotonic() + flush_s
                     next_stats = time.monotonic() + stats_s
-                else:
-                    writer.record(kind, log_time, body)
+            if writer is not None:
+                offset = writer.records(buf, offset)
             del buf[:offset]
             if writer is not None:
                 now = time.monotonic()

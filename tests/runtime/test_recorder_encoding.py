@@ -105,9 +105,10 @@ def test_a_state_body_of_the_wrong_length_is_refused() -> None:
         wire.unpack_state_values(body + b"x")
 
 
-def _write(cls: type[Writer], messages: list[tuple[int, int, bytes]], compression: CompressionType) -> bytes:
+def _write(cls: type[Writer], messages: list[tuple[int, int, bytes]], compression: CompressionType,
+           **kw: int) -> bytes:
     out = io.BytesIO()
-    w = cls(out, chunk_size=4096, compression=compression)
+    w = cls(out, chunk_size=4096, compression=compression, **kw)
     w.start(profile="", library="test")
     schema = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
     channels = [w.register_channel(topic=f"/t{i}", message_encoding="json", schema_id=schema)
@@ -131,4 +132,18 @@ def test_fast_writer_writes_the_librarys_file_byte_for_byte(compression: Compres
     fast = _write(FastWriter, messages, compression)
     assert fast == _write(Writer, messages, compression)
     read = [(m.log_time, m.data) for _, _, m in make_reader(io.BytesIO(fast)).iter_messages(log_time_order=False)]
+    assert read == [(t, d) for _, t, d in messages]
+
+
+def test_fast_writer_at_another_zstd_level_reads_back_the_same() -> None:
+    rng = random.Random(8)
+    messages = [(rng.randrange(3), rng.randrange(10**12), rng.randbytes(rng.randrange(600)))
+                for _ in range(400)]
+    data = _write(FastWriter, messages, CompressionType.ZSTD, zstd_level=1)
+    assert data != _write(Writer, messages, CompressionType.ZSTD)  # really another compression
+    reader = make_reader(io.BytesIO(data))
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics.message_count == len(messages)
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    read = [(m.log_time, m.data) for _, _, m in reader.iter_messages(log_time_order=False)]
     assert read == [(t, d) for _, t, d in messages]
