@@ -57,10 +57,12 @@ _N_STR: Final = len(_LOOP_STR) + 2 * len(_WHEEL_STR)
 _STATE_NUMS: Final = struct.Struct(
     "<" + "".join(_CODES[LOOP_FIELDS[i][1]] for i in _LOOP_NUM)
     + 2 * "".join(_CODES[WHEEL_FIELDS[i][1]] for i in _WHEEL_NUM) + "I" * _N_STR)
-_get_loop_num: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_NUM))
-_get_loop_str: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_STR))
-_get_wheel_num: Final = attrgetter(*(WHEEL_FIELDS[i][0] for i in _WHEEL_NUM))
-_get_wheel_str: Final = attrgetter(*(WHEEL_FIELDS[i][0] for i in _WHEEL_STR))
+_STATE_HEAD: Final = struct.Struct(HEADER.format + _STATE_NUMS.format[1:])
+# the struct's order: loop numbers, each wheel's numbers; loop strings, each wheel's strings
+_get_numbers: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_NUM), *(
+    f"{wheel}.{WHEEL_FIELDS[i][0]}" for wheel in ("left", "right") for i in _WHEEL_NUM))
+_get_strings: Final = attrgetter(*(LOOP_FIELDS[i][0] for i in _LOOP_STR), *(
+    f"{wheel}.{WHEEL_FIELDS[i][0]}" for wheel in ("left", "right") for i in _WHEEL_STR))
 
 
 def pack_frame(log_time_ns: int, direction: str, frame: CanFrame, timestamp_ns: int) -> bytes:
@@ -72,17 +74,30 @@ def pack_frame(log_time_ns: int, direction: str, frame: CanFrame, timestamp_ns: 
 
 def pack_state(log_time_ns: int, state: LoopState) -> bytes:
     """One STATE record (struct.error or AttributeError for something that is not a LoopState)."""
-    left, right = state.left, state.right
-    strings = [*_as_tuple(_get_loop_str(state)), *_as_tuple(_get_wheel_str(left)),
-               *_as_tuple(_get_wheel_str(right))]
-    encoded = [s.encode() for s in strings]
-    body = _STATE_NUMS.pack(*_get_loop_num(state), *_get_wheel_num(left), *_get_wheel_num(right),
-                            *map(len, encoded)) + b"".join(encoded)
-    return HEADER.pack(STATE, len(body), log_time_ns) + body
+    return StatePacker().pack(log_time_ns, state)
 
 
-def _as_tuple(v: Any) -> tuple[Any, ...]:
-    return v if isinstance(v, tuple) else (v,)
+class StatePacker:
+    """:func:`pack_state` that encodes the state's strings only when they change.
+
+    They are the robot, controller and scenario names, the fault and the drive states: the
+    same for thousands of cycles, so the loop's per-cycle cost is one attrgetter and one pack.
+    """
+
+    __slots__ = ("_strings", "_lengths", "_tail")
+
+    def __init__(self) -> None:
+        self._strings: tuple[str, ...] | None = None
+        self._lengths: tuple[int, ...] = ()
+        self._tail = b""
+
+    def pack(self, log_time_ns: int, state: LoopState) -> bytes:
+        strings = _get_strings(state)
+        if strings != self._strings:
+            encoded = [s.encode() for s in strings]
+            self._strings, self._lengths, self._tail = strings, tuple(map(len, encoded)), b"".join(encoded)
+        return _STATE_HEAD.pack(STATE, _STATE_NUMS.size + len(self._tail), log_time_ns,
+                                *_get_numbers(state), *self._lengths) + self._tail
 
 
 def _strings(*texts: str) -> bytes:

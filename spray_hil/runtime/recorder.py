@@ -50,6 +50,7 @@ import fcntl
 import io
 import json
 import os
+import struct
 import subprocess
 import sys
 import threading
@@ -78,6 +79,9 @@ from spray_hil.state import LoopState, dumps_compact
 
 KINDS: Final = wire.KINDS
 _FRAME, _STATE, _FAULT, _EVENT = range(4)
+_DIRECTION: Final = {"tx": 0, "rx": 1}
+_pack_frame: Final = struct.Struct("<BIqBQIBB8s").pack  # record_wire's FRAME record
+_FRAME_BODY_SIZE: Final = wire.FRAME_BODY.size
 _F_SETPIPE_SZ: Final = 1031  # Linux fcntl: resize a pipe's buffer
 #: pipe bytes per record of ``queue_size`` (a cycle is ~600 bytes: a state and 5 frames)
 _BYTES_PER_RECORD: Final = 64
@@ -152,6 +156,7 @@ class FlightRecorder:
         self._clock_ns = clock_ns
         self._wait_when_full = on_full == "wait"
         self._batch: list[bytes] = []
+        self._pack_state = wire.StatePacker().pack
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
         self._tail = b""  # the rest of a batch the pipe took only in part
@@ -215,18 +220,23 @@ class FlightRecorder:
         """Record one CAN frame; ``direction`` is "tx" or "rx"."""
         if self._stopped:
             return
-        if direction != "tx" and direction != "rx":
+        code = _DIRECTION.get(direction)
+        if code is None:
             raise FrameError(f"recorder: frame direction must be 'tx' or 'rx', got {direction!r}")
         try:
-            record = wire.pack_frame(self._stamp(), direction, frame,
-                                     frame.timestamp_ns or self._clock_ns())
+            # the body of wire.pack_frame, inlined: 5 frames a cycle on the loop's thread
+            record = _pack_frame(wire.FRAME, _FRAME_BODY_SIZE, self._stamp(), code,
+                                 frame.timestamp_ns or self._clock_ns(), frame.arbitration_id,
+                                 (frame.is_extended_id and 1) | (frame.is_remote_frame and 2)
+                                 | (frame.is_error_frame and 4), len(frame.data), frame.data)
         except Exception:  # noqa: BLE001 - counted; the loop goes on
             self._encode_errors += 1
             self._counts_sent = False
             return
-        self._batch.append(record)
+        batch = self._batch
+        batch.append(record)
         self._batch_counts[_FRAME] += 1
-        if len(self._batch) >= self._batch_limit:
+        if len(batch) >= self._batch_limit:
             self._send()
 
     def log_state(self, state: LoopState) -> None:
@@ -234,7 +244,7 @@ class FlightRecorder:
         if self._stopped:
             return
         try:
-            self._batch.append(wire.pack_state(self._stamp(), state))
+            self._batch.append(self._pack_state(self._stamp(), state))
             self._batch_counts[_STATE] += 1
         except Exception:  # noqa: BLE001 - counted; the loop goes on
             self._encode_errors += 1
