@@ -174,7 +174,7 @@ def _state_template() -> tuple[str, Callable[[list[str]], tuple[str, ...]]]:
 
 
 _STATE_JSON, _state_arguments = _state_template()
-_encode_numbers: Final = msgspec.json.Encoder().encode
+_encode: Final = msgspec.json.Encoder().encode
 
 
 def state_values_json(numbers: tuple[Any, ...], strings: list[str]) -> bytes:
@@ -186,7 +186,7 @@ def state_values_json(numbers: tuple[Any, ...], strings: list[str]) -> bytes:
     e.g. ``0.00001`` for ``1e-05``, the values never), the strings by json's own escaper. A
     non-finite float (msgspec writes ``null``) takes the slow path, which leaves it out.
     """
-    text = _encode_numbers(numbers)
+    text = _encode(numbers)
     if b"null" in text:
         return to_json_bytes(wire.state_from_values(numbers, strings))
     parts = text[1:-1].decode().split(",")  # numbers hold no comma; strings are added after
@@ -203,15 +203,21 @@ def _quaternion(yaw_rad: float) -> dict[str, float]:
     return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
 
 
+def _dumps(obj: dict[str, Any]) -> bytes:
+    """Compact JSON by msgspec; a non-finite float (msgspec writes null) the slow way, left out."""
+    text = _encode(obj)
+    return dumps_compact(obj) if b"null" in text else text
+
+
 def pose_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
     """A foxglove.PoseInFrame in ``odom`` (planar: z = 0, rotation about z); ``t_ns`` Unix ns."""
-    return dumps_compact({"timestamp": _stamp(t_ns), "frame_id": ODOM_FRAME, "pose": {
+    return _dumps({"timestamp": _stamp(t_ns), "frame_id": ODOM_FRAME, "pose": {
         "position": {"x": x_m, "y": y_m, "z": 0.0}, "orientation": _quaternion(yaw_rad)}})
 
 
 def transform_json(t_ns: int, x_m: float, y_m: float, yaw_rad: float) -> bytes:
     """A foxglove.FrameTransform ``odom`` -> ``base_link``; ``t_ns`` Unix ns."""
-    return dumps_compact({"timestamp": _stamp(t_ns), "parent_frame_id": ODOM_FRAME,
+    return _dumps({"timestamp": _stamp(t_ns), "parent_frame_id": ODOM_FRAME,
                           "child_frame_id": BASE_FRAME,
                           "translation": {"x": x_m, "y": y_m, "z": 0.0},
                           "rotation": _quaternion(yaw_rad)})
@@ -397,7 +403,7 @@ class McapRecordWriter:
 #: the recorder process reads the pipe at most this often while it keeps up: one wake-up per
 #: 1 kHz cycle cost more CPU than the cycle's records (docs/performance.md "Recorder"); the
 #: pipe holds seconds of records, the file is flushed every flush_interval_s anyway
-READ_INTERVAL_S: Final = 0.02
+READ_INTERVAL_S: Final = 0.05
 _READ_SIZE: Final = 1 << 20
 _F_GETPIPE_SZ: Final = 1032  # Linux fcntl: a pipe's buffer size
 

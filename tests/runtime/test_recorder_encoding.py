@@ -147,3 +147,19 @@ def test_fast_writer_at_another_zstd_level_reads_back_the_same() -> None:
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
     read = [(m.log_time, m.data) for _, _, m in reader.iter_messages(log_time_order=False)]
     assert read == [(t, d) for _, t, d in messages]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**63 - 1), _any_float, _any_float, _any_float)
+def test_pose_and_transform_json_carry_the_values_and_leave_non_finite_out(t_ns: int, x: float, y: float,
+                                                                            yaw: float) -> None:
+    from spray_hil.runtime.recorder_proc import pose_json, transform_json
+
+    pose, tf = json.loads(pose_json(t_ns, x, y, yaw)), json.loads(transform_json(t_ns, x, y, yaw))
+    assert pose["timestamp"] == tf["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
+    for position in (pose["pose"]["position"], tf["translation"]):
+        assert [position.get(k) for k in "xy"] == [v if math.isfinite(v) else None for v in (x, y)]
+    if math.isfinite(yaw):
+        assert pose["pose"]["orientation"]["z"] == math.sin(yaw / 2) == tf["rotation"]["z"]
+    else:
+        assert "z" not in pose["pose"]["orientation"] and "w" not in tf["rotation"]
