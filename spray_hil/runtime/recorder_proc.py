@@ -200,6 +200,8 @@ def _stamp(t_ns: int) -> dict[str, int]:
 
 
 def _quaternion(yaw_rad: float) -> dict[str, float]:
+    if math.isinf(yaw_rad):
+        yaw_rad = math.nan  # math.sin(inf) raises and would end the recorder; NaN is left out
     return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
 
 
