@@ -117,3 +117,11 @@ def test_no_import_cycles_between_project_modules() -> None:
     mods = project_modules()
     graph = {name: imports_of(name, path, mods) for name, path in mods.items()}
     assert find_cycles(graph) == []
+
+
+def test_the_tests_import_the_real_package_not_a_namespace() -> None:
+    """tests/spray_hil has no __init__.py: without pytest's ``pythonpath`` it shadowed the package's __init__."""
+    import spray_hil
+
+    assert spray_hil.__file__ is not None and spray_hil.__file__.endswith("__init__.py")
+    assert spray_hil.__version__
