@@ -435,19 +435,22 @@ class CanDrivePair(DrivePair):
             if not batch:
                 self._check_link()
                 return None
-            now = self._clock()
+            now, tap = self._clock(), self._tap
             for id_word, dlc, _ts, data in batch:
                 try:
-                    self._rx.append(CanFrame.from_raw(id_word, dlc, data, now))
+                    frame = CanFrame.from_raw(id_word, dlc, data, now)
                 except FrameError:
                     with self._lock:
                         self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+                    continue
+                # seen (and stamped) on arrival: a frame left for the next cycle must not be
+                # recorded after that cycle's SYNC, with a time before it
+                if tap is not None:
+                    tap("rx", frame)
+                self._rx.append(frame)
             if not self._rx:
                 return None
-        frame = self._rx.popleft()
-        if self._tap is not None:
-            self._tap("rx", frame)
-        return frame
+        return self._rx.popleft()
 
     def _check_link(self) -> None:
         # socketcand's recv() returns None on EOF as on a timeout: ask the socket itself

@@ -112,6 +112,11 @@ class FlightRecorder:
     replay), never for the real-time loop. ``time_mode`` and ``start_unix_ns``
     choose the time base (default: real time, the run starting now).
     ``clock_ns`` stamps a frame whose own ``timestamp_ns`` is 0.
+    ``send_interval_s``: a cycle's records wait in the loop's process until this long after the
+    last pipe write (then all go in one write): a write per 1 ms cycle costs the loop a system
+    call each time for nothing, as the recorder process reads every 50 ms anyway. What a
+    SIGKILL of the loop's process alone loses grows by at most this much; a fault, an event and
+    :meth:`close` send at once. 0 sends with every state.
     """
 
     def __init__(
@@ -128,6 +133,7 @@ class FlightRecorder:
         compression: Literal["zstd", "lz4", "none"] = "zstd",
         on_full: Literal["drop", "wait"] = "drop",
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        send_interval_s: float = 0.005,
         time_mode: Literal["realtime", "lockstep"] = "realtime",
         start_unix_ns: int | None = None,
     ) -> None:
@@ -159,6 +165,10 @@ class FlightRecorder:
         self._pack_state = wire.StatePacker().pack
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
+        if not 0 <= send_interval_s <= 1.0:
+            raise ConfigError(f"recorder: send_interval_s must be within 0..1 s, got {send_interval_s!r}")
+        self._send_interval_ns = int(send_interval_s * 1e9)
+        self._next_send_ns = 0
         self._tail = b""  # the rest of a batch the pipe took only in part
         self._written = [0, 0, 0, 0]
         self._dropped = [0, 0, 0, 0]
@@ -249,6 +259,11 @@ class FlightRecorder:
         except Exception:  # noqa: BLE001 - counted; the loop goes on
             self._encode_errors += 1
             self._counts_sent = False
+        if self._send_interval_ns:
+            now = time.monotonic_ns()
+            if now < self._next_send_ns:
+                return
+            self._next_send_ns = now + self._send_interval_ns
         self._send()
 
     def log_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
