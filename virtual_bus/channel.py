@@ -44,7 +44,7 @@ from spray_hil.virtual_bus.codec import NS_PER_S, format_error, format_frame
 from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript
 
 __all__ = ["CHANNEL_KEYS", "FAULT_KEYS", "Channel", "ChannelLimits", "Clock", "Receiver",
-           "arbitration_key", "wire_bits"]
+           "arbitration_key", "fast_record", "wire_bits"]
 
 CHANNEL_KEYS = ("frames_in", "frames_routed", "frames_out", "error_frames_out", "bus_bits")
 FAULT_KEYS = ("dropped", "duplicated", "delayed", "reordered", "error_frames",
@@ -80,9 +80,29 @@ class Receiver(Protocol):
 
     def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool: ...
 
+    def enqueue_records(self, records: list[bytes], data_lens: list[int]) -> int:
+        """Binary receivers only: several records at once, bounded as ``enqueue``; how many were queued."""
+        ...
+
     def pause_reading(self) -> None: ...
 
     def resume_reading(self) -> None: ...
+
+
+#: worst-case wire bits by [extended][data length], for records that carry no frame object
+_BITS = tuple(tuple(frame_bits_worst_case(n, ext) for n in range(9)) for ext in (False, True))
+_STD_ID_EXTRA_BITS = 0x1FFF_F800
+
+
+def fast_record(raw_id: int, dlc: int) -> bool:
+    """Whether a record's id word and dlc are a frame :meth:`Channel.forward_records` can carry as is.
+
+    The rest (dlc > 8, an error flag, a standard id over 11 bits) takes the checked path, which
+    refuses or converts it exactly as :func:`~spray_hil.virtual_bus.fastlink.frame_of` does.
+    """
+    if dlc > 8 or raw_id & fastlink.ERR_FLAG:
+        return False
+    return bool(raw_id & fastlink.EFF_FLAG) or not raw_id & _STD_ID_EXTRA_BITS
 
 
 def wire_bits(frame: CanFrame) -> int:
@@ -266,6 +286,48 @@ class Channel:
                 payload = line
             if receiver.enqueue(payload, n):
                 self.c["frames_out"] += 1
+
+    @property
+    def direct(self) -> bool:
+        """Frames go straight to the receivers (no wire emulation, no bus faults): the records fast path."""
+        return not self.limits.emulate_bitrate and self.inj is None
+
+    def forward_records(self, records: list[tuple[int, int, int, bytes]], sender: Receiver) -> int:
+        """Records of ``sender`` on a :attr:`direct` bus, counted and routed as :meth:`transmit` would.
+
+        The caller has checked each ``(id_word, dlc, _, data)`` (dlc <= 8, no error flag, an 11-bit id
+        unless extended: :func:`fast_record`). No frame object is made for binary receivers: each
+        record is packed once with the hub's stamp and handed over as one batch, which the receiver
+        writes at once. Returns the data bytes carried (the sender's ``data_bytes_in``).
+        """
+        t_ns = self.clock.wall_ns()
+        pack = fastlink.RECORD.pack
+        out: list[bytes] = []
+        lens: list[int] = []
+        bits = 0
+        for raw_id, dlc, _ts, data in records:
+            n = 0 if raw_id & fastlink.RTR_FLAG else dlc
+            out.append(pack(raw_id, dlc, t_ns, data[:n]))
+            lens.append(n)
+            bits += _BITS[raw_id >> 31][n]
+        c = self.c
+        c["frames_in"] += len(out)
+        c["frames_routed"] += len(out)
+        c["bus_bits"] += bits
+        lines: list[bytes] | None = None
+        for receiver in list(self.receivers):
+            if receiver is sender:
+                continue
+            if receiver.binary:
+                c["frames_out"] += receiver.enqueue_records(out, lens)
+                continue
+            if lines is None:
+                lines = [format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc)
+                         for raw_id, dlc, _ts, data in records]
+            for line, n in zip(lines, lens):
+                if receiver.enqueue(line, n):
+                    c["frames_out"] += 1
+        return sum(lens)
 
     def broadcast_error(self, error_class: int) -> None:
         t_ns = self.clock.wall_ns()

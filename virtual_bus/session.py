@@ -11,7 +11,11 @@ ones are counted in ``bad_lines`` and ignored (python-can's client raises on any
 and switches the connection, both ways, to fixed-size binary records
 (:mod:`~spray_hil.virtual_bus.fastlink`, the ``sprayhub`` python-can interface): the session
 then receives frames like a raw-mode one, with no handshake hold (that client reads the
-``< ok >`` exactly), and a record the bus cannot carry is counted in ``bad_lines``.
+``< ok >`` exactly), and a record the bus cannot carry is counted in ``bad_lines``.  On a bus
+with neither wire emulation nor bus faults (:attr:`Channel.direct`) well-formed records skip the
+frame objects: checked with integer tests, counted, re-stamped and handed to each binary
+receiver as one batch that it writes at once (:meth:`Channel.forward_records`); ASCII receivers
+still get one line per frame, coalesced into one write per loop iteration.
 
 Input framing is :func:`~spray_hil.virtual_bus.codec.extract_messages`: garbage and over-long
 input is counted and discarded.  Output to the client is a bounded queue (``queue_frames``)
@@ -36,7 +40,7 @@ from pydantic import Field
 from spray_hil.config import Frozen
 from spray_hil.errors import FrameError
 from spray_hil.virtual_bus import codec, fastlink
-from spray_hil.virtual_bus.channel import Channel
+from spray_hil.virtual_bus.channel import Channel, fast_record
 
 __all__ = ["CLIENT_KEYS", "ClientSession", "SessionHost", "SessionLimits"]
 
@@ -72,8 +76,15 @@ class SessionHost(Protocol):
     def note(self, event: str) -> None: ...
 
 
-class ClientSession(asyncio.Protocol):
-    """One socketcand connection; runs on the hub's event loop only."""
+_RECV_BYTES = 256 * 1024  # asyncio's own read size: a flood is read in the same chunks as before
+
+
+class ClientSession(asyncio.BufferedProtocol):
+    """One socketcand connection; runs on the hub's event loop only.
+
+    Buffered: the transport reads into one buffer per session (``recv_into``) instead of
+    allocating a fresh 256 KiB ``bytes`` for every read, which a control cycle pays twice.
+    """
 
     def __init__(self, host: SessionHost, cid: int, limits: SessionLimits) -> None:
         self.host, self.id, self.limits = host, cid, limits
@@ -81,6 +92,8 @@ class ClientSession(asyncio.Protocol):
         self.peer, self.state = "?", "nobus"
         self.channel: Channel | None = None
         self.inbuf = bytearray()
+        self.rxbuf = bytearray(_RECV_BYTES)
+        self.rxview = memoryview(self.rxbuf)
         self.out: deque[bytes] = deque()
         self.write_paused = self.held = self.flush_scheduled = self.reading_paused = False
         self.binary = False
@@ -115,9 +128,12 @@ class ClientSession(asyncio.Protocol):
         if was_open:
             self.host.forget(self)
 
-    def data_received(self, data: bytes) -> None:
-        self.c["tcp_bytes_in"] += len(data)
-        self.inbuf += data
+    def get_buffer(self, sizehint: int) -> memoryview:
+        return self.rxview
+
+    def buffer_updated(self, nbytes: int) -> None:
+        self.c["tcp_bytes_in"] += nbytes
+        self.inbuf += self.rxview[:nbytes]
         if self.binary:
             self._records_received()
             return
@@ -218,6 +234,28 @@ class ClientSession(asyncio.Protocol):
         del self.inbuf[:used]
         channel = self.channel
         assert channel is not None
+        if channel.direct and self.state != "closed":
+            self._forward(channel, records)
+            return
+        self._transmit_records(channel, records)
+
+    def _forward(self, channel: Channel, records: list[tuple[int, int, int, bytes]]) -> None:
+        """The fast path: runs of well-formed records go to the bus as they are, the others one by one."""
+        start = 0
+        for i, (raw_id, dlc, _ts, _data) in enumerate(records):
+            if not fast_record(raw_id, dlc):
+                if i > start:
+                    self._forward_run(channel, records[start:i])
+                self._transmit_records(channel, records[i:i + 1])
+                start = i + 1
+        if start < len(records):
+            self._forward_run(channel, records[start:] if start else records)
+
+    def _forward_run(self, channel: Channel, run: list[tuple[int, int, int, bytes]]) -> None:
+        self.c["frames_in"] += len(run)
+        self.c["data_bytes_in"] += channel.forward_records(run, self)
+
+    def _transmit_records(self, channel: Channel, records: list[tuple[int, int, int, bytes]]) -> None:
         for raw_id, dlc, _ts, data in records:
             if self.state == "closed":
                 break
@@ -252,6 +290,16 @@ class ClientSession(asyncio.Protocol):
             self.flush_scheduled = True
             asyncio.get_running_loop().call_soon(self.flush)
         return True
+
+    def enqueue_records(self, records: list[bytes], data_lens: list[int]) -> int:
+        """Records routed from one read, written now (nothing else of that read is left to coalesce)."""
+        if self.held or len(self.out) + len(records) > self.limits.queue_frames:
+            return sum(self.enqueue(r, n) for r, n in zip(records, data_lens))  # the bounds, frame by frame
+        self.out.extend(records)
+        self.c["frames_out"] += len(records)
+        self.c["data_bytes_out"] += sum(data_lens)
+        self.flush()
+        return len(records)
 
     def pause_reading(self) -> None:
         if self.transport is not None and self.state != "closed" and not self.reading_paused:

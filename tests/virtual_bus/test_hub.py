@@ -416,3 +416,64 @@ def test_emulated_wire_lets_control_ids_past_a_high_id_flood(hub_factory, bus_fa
         assert flood_seen <= flood_routed + 3, (cycle, flood_seen, flood_routed)
 
 
+
+
+# -- the binary fast path (direct bus) against the checked path ---------------------------------
+
+def _mixed_records() -> bytes:
+    """Good and bad records in one write: padding garbage, RTR, extended, dlc 9, an error flag, a 12-bit id."""
+    from spray_hil.virtual_bus.fastlink import RECORD
+    recs = [RECORD.pack(0x080, 2, 0, b"\x01\x02" + b"\xff" * 6),      # non-zero padding: zeroed on the bus
+            RECORD.pack(0x1234567 | 0x8000_0000, 8, 99, bytes(range(8))),
+            RECORD.pack(0x300 | 0x4000_0000, 4, 0, b"\xee" * 8),       # remote: its data is not carried
+            RECORD.pack(0x181, 9, 0, bytes(8)),                       # dlc 9: bad
+            RECORD.pack(0x0F0 | 0x2000_0000, 1, 0, b"\x05"),          # error flag: the checked conversion
+            RECORD.pack(0x800, 1, 0, b"\x01"),                        # 12-bit standard id: bad
+            RECORD.pack(0x7FE, 0, 0, b"")]
+    return b"".join(recs)
+
+
+def _run_mixed(hub: SocketcandHub) -> tuple[list[tuple[int, int, bytes]], list[str], dict[str, int]]:
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    a = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    b = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    c = can.Bus(interface="socketcand", host=hub.host, port=hub.port, channel="can0")
+    try:
+        hub.wait_for_clients(3)
+        time.sleep(hub.handshake_grace_s + 0.1)  # the stock client's hold is over
+        a._write(_mixed_records())
+        a.send_raw([(MARKER, b"")])
+        got: list[tuple[int, int, bytes]] = []
+        while not got or got[-1][0] != MARKER:
+            batch = b.recv_raw(5.0)
+            assert batch, f"only {got} arrived"
+            got += [(w, dlc, data) for w, dlc, _ts, data in batch]
+        seen: list[str] = []  # the stock client's view (it drops the remote frame: test_remote_frames.py)
+        while not seen or not seen[-1].endswith(f":{MARKER:X}"):
+            m = c.recv(5.0)
+            assert m is not None, f"only {seen} arrived"
+            seen.append(f"{m.is_remote_frame}:{m.is_extended_id}:{bytes(m.data).hex()}:{m.arbitration_id:X}")
+        snap = hub.stats()
+        counts = {f"{k}{i}": c_[k] for i, c_ in enumerate(snap["clients"]) for k in CLIENT_COUNTS}
+        counts.update({k: snap["channels"]["can0"][k] for k in ("frames_in", "frames_routed", "frames_out", "bus_bits")})
+        return got, seen, counts
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+
+
+CLIENT_COUNTS = ("frames_in", "frames_out", "data_bytes_in", "data_bytes_out", "bad_lines")
+
+
+def test_binary_fast_path_routes_and_counts_exactly_as_the_checked_path(hub_factory) -> None:
+    direct = hub_factory()
+    checked = hub_factory(bitrate_bps=1_000_000_000, emulate_bitrate=True)  # emulation: no fast path
+    assert direct._bus == {} and checked.emulate_bitrate
+    fast = _run_mixed(direct)
+    slow = _run_mixed(checked)
+    assert direct._bus["can0"].direct and not checked._bus["can0"].direct
+    assert fast == slow
+    got = fast[0]
+    assert [w for w, _, _ in got] == [0x080, 0x1234567 | 0x8000_0000, 0x300 | 0x4000_0000, 0x0F0, 0x7FE, MARKER]
+    assert got[0][2] == b"\x01\x02" + bytes(6) and got[2][1:] == (4, bytes(8))
+    assert fast[2]["bad_lines0"] == 2
