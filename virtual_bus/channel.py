@@ -182,6 +182,12 @@ class Channel:
             sender.pause_reading()
         if self.on_wire is None:
             self._start_next(max(self.bus_free_ns, tx.arrival_ns))
+            self._arm()
+
+    def _arm(self) -> None:
+        """One timer for the end of the frame on the wire."""
+        if self.on_wire is not None:
+            self.clock.call_at_ns(self.bus_free_ns, self._end_of_frame)
 
     def _start_next(self, free_ns: int) -> None:
         """Arbitrate among the head frames pending when the wire fell free at ``free_ns``."""
@@ -197,19 +203,25 @@ class Channel:
             del self.pending[sender]
         self.on_wire = tx
         self.bus_free_ns = start_ns - (-tx.bits * NS_PER_S // self.limits.bitrate_bps)
-        self.clock.call_at_ns(self.bus_free_ns, self._end_of_frame)
 
     def _end_of_frame(self) -> None:
-        tx, self.on_wire = self.on_wire, None
-        if tx is None or self.closed:
-            return
-        sender = tx.sender
-        if sender in self.paused and len(self.pending.get(sender, ())) <= self.limits.tx_queue_frames // 2:
-            self.paused.discard(sender)
-            sender.resume_reading()  # type: ignore[union-attr]
-        self._on_bus(tx)
-        if self.on_wire is None:
-            self._start_next(self.bus_free_ns)
+        """Deliver every frame whose wire time has passed by now, in bus order, then arm one timer.
+
+        A late timer (a busy loop, a loaded machine) thus costs one callback, and the frames
+        behind it are not each held for a timer of their own.
+        """
+        now = self.clock.now_ns()
+        while (tx := self.on_wire) is not None and not self.closed and self.bus_free_ns <= now:
+            self.on_wire = None
+            sender = tx.sender
+            if sender in self.paused and len(self.pending.get(sender, ())) <= self.limits.tx_queue_frames // 2:
+                self.paused.discard(sender)
+                sender.resume_reading()  # type: ignore[union-attr]
+            self._on_bus(tx)
+            if self.on_wire is None:
+                self._start_next(self.bus_free_ns)
+        if not self.closed:
+            self._arm()
 
     def _on_bus(self, tx: _Tx) -> None:
         inj = self.inj

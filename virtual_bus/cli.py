@@ -24,7 +24,7 @@ from spray_hil.errors import BusError, ConfigError
 from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
 from spray_hil.virtual_bus.client import READY_PREFIX
 from spray_hil.virtual_bus.faults import load_fault_script
-from spray_hil.virtual_bus.hub import SocketcandHub
+from spray_hil.virtual_bus.hub import SocketcandHub, run
 
 __all__ = ["DEFAULT_PORT", "build_parser", "main"]
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{READY_PREFIX} host={h.host} port={h.port} pid={os.getpid()}", flush=True)
 
     try:
-        asyncio.run(hub.serve(ready=ready))
+        run(hub.serve(ready=ready))
     except BusError as exc:
         print(f"socketcand-hub: error: {exc}", file=sys.stderr)
         return 1

@@ -32,13 +32,15 @@ import concurrent.futures
 import json
 import logging
 import os
+import select
+import selectors
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Coroutine, Iterable
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Self, TypeVar
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
@@ -46,12 +48,49 @@ from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.session import CLIENT_KEYS, ClientSession, SessionLimits
 
-__all__ = ["STATS_SCHEMA", "LoopClock", "SocketcandHub", "main"]
+__all__ = ["STATS_SCHEMA", "FineEpollSelector", "LoopClock", "SocketcandHub", "new_event_loop", "run"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 STATS_SCHEMA = "spray_hil.virtual_bus.hub_stats/1"
 _CLOSED_KEPT = 256
+
+
+#: below this, a loop timeout is waited to the microsecond (above it a millisecond more is harmless)
+_FINE_TIMEOUT_S = 0.010
+
+
+class FineEpollSelector(selectors.EpollSelector):
+    """epoll whose short timeouts are kept to the microsecond.
+
+    ``epoll_wait`` counts whole milliseconds and Python rounds a timeout up to the next one, so
+    every asyncio timer due in less than 1 ms fires about 1 ms late: with bit-rate emulation each
+    frame's end-of-frame timer (75..160 µs at 1 Mbit/s) then took a whole millisecond, and a 500 Hz
+    cycle's five frames took longer than its period.  A short wait is done by ``select()`` on the
+    epoll descriptor itself (readable when an event is ready; microsecond timeout), then the ready
+    events are collected without waiting.
+    """
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        if timeout is not None and 0 < timeout < _FINE_TIMEOUT_S:
+            try:
+                select.select([self._selector.fileno()], [], [], timeout)  # type: ignore[attr-defined]
+            except InterruptedError:
+                pass
+            timeout = 0
+        return super().select(timeout)
+
+
+def new_event_loop() -> asyncio.AbstractEventLoop:
+    """The hub's event loop: asyncio's selector loop on :class:`FineEpollSelector`."""
+    return asyncio.SelectorEventLoop(FineEpollSelector())
+
+
+def run(coro: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run`` on the hub's own event loop (:func:`new_event_loop`)."""
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        return runner.run(coro)
 
 
 class LoopClock:
@@ -143,7 +182,7 @@ class SocketcandHub:
         """Serve from a daemon thread; returns once listening (``self.port`` is then bound)."""
         if self._thread is not None:
             raise BusError("SocketcandHub already started")
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._thread_main()),
+        self._thread = threading.Thread(target=lambda: run(self._thread_main()),
                                         name="socketcand-hub", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout_s) or self._error is not None:

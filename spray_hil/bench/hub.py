@@ -66,14 +66,14 @@ class SocketLink:
 
 def _drives(link: Link, stop: threading.Event) -> None:
     """Answer every SYNC with two feedbacks in one write (the drive endpoint's shape)."""
-    feedback = [(i, bytes(8)) for i in FEEDBACK_IDS]
     while not stop.is_set():
         try:
             frames = link.recv_raw(0.05)
         except (can.CanError, OSError):
             return
-        if any(f[0] == SYNC_ID for f in frames):
-            link.send_raw(feedback)
+        for frame in frames:
+            if frame[0] == SYNC_ID:  # the feedbacks echo the SYNC counter, as the drives do
+                link.send_raw([(i, frame[3][:1] + bytes(7)) for i in FEEDBACK_IDS])
 
 
 def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
@@ -87,7 +87,8 @@ def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
     n, warm = int(duration_s * rate_hz), int(_WARM_S * rate_hz)
     rtt = np.zeros(n, dtype=np.int64)
     missed = 0
-    cycle = [(SYNC_ID, b"\0\0"), (COMMAND_IDS[0], bytes(7)), (COMMAND_IDS[1], bytes(7))]
+    # the controller's order on the wire: the commands, then the SYNC that latches them
+    cycle = [(COMMAND_IDS[0], bytes(7)), (COMMAND_IDS[1], bytes(7)), (SYNC_ID, b"\0\0")]
     t0 = time.monotonic_ns() + period_ns
     try:
         for k in range(warm + n):
@@ -95,6 +96,8 @@ def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
                 on_steady()
             sleep_until(t0 + k * period_ns)
             sent = time.monotonic_ns()
+            echo = k & 0xFF
+            cycle[2] = (SYNC_ID, bytes((echo, 0)))
             ctl.send_raw(cycle)
             want = set(FEEDBACK_IDS)
             end = sent + round(timeout_s * 1e9)
@@ -103,7 +106,8 @@ def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
                 if left <= 0:
                     break
                 for frame in ctl.recv_raw(left / 1e9):
-                    want.discard(frame[0])
+                    if frame[3][0] == echo:  # a late answer to an earlier SYNC does not count
+                        want.discard(frame[0])
             if k >= warm:
                 if want:
                     missed += 1

@@ -209,3 +209,17 @@ def test_a_dropping_fault_script_loses_frames_but_counts_their_bits(emulate: boo
     snap = channel.snapshot(1.0)
     assert snap["faults"]["dropped"] == 1 and snap["bus_bits"] == frame_bits_worst_case(4) + 135
     channel.close()
+
+
+def test_a_late_timer_delivers_every_frame_whose_wire_time_passed_in_one_callback() -> None:
+    clock, channel, (a, _, _, rx) = make()
+    for i in range(5):
+        channel.transmit(frame(0x300 + i), 8, a)
+    assert clock.seq == 1  # one timer: the end of the frame on the wire
+    clock.run_until(3 * FRAME8_NS + FRAME8_NS // 2, late=True)  # the loop woke 3.5 frame times late
+    assert rx.ids() == [0x300, 0x301, 0x302]
+    assert clock.seq == 2 and len(clock.timers) == 1  # one callback for the three, one timer armed
+    assert channel.bus_free_ns == 4 * FRAME8_NS  # the fourth frame ends on the bus clock
+    clock.run_until(10**9)
+    assert rx.ids() == [0x300 + i for i in range(5)]
+    assert [t for t, _, _ in rx.got[3:]] == [4 * FRAME8_NS, 5 * FRAME8_NS]
