@@ -477,3 +477,49 @@ def test_binary_fast_path_routes_and_counts_exactly_as_the_checked_path(hub_fact
     assert [w for w, _, _ in got] == [0x080, 0x1234567 | 0x8000_0000, 0x300 | 0x4000_0000, 0x0F0, 0x7FE, MARKER]
     assert got[0][2] == b"\x01\x02" + bytes(6) and got[2][1:] == (4, bytes(8))
     assert fast[2]["bad_lines0"] == 2
+
+
+def test_control_exchange_keeps_running_while_a_client_floods_a_high_id_on_the_emulated_wire(hub_factory,
+                                                                                          wait_until) -> None:
+    from spray_hil.virtual_bus.fastlink import RECORD
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    hub = hub_factory(emulate_bitrate=True)  # 1 Mbit/s: the flood alone fills the wire
+    opts = {"channel": "can0", "host": hub.host, "port": hub.port}
+    ctl, drv, flooder = SprayHubBus(**opts), SprayHubBus(**opts), SprayHubBus(**opts)
+    stop = threading.Event()
+    flood = RECORD.pack(0x7F0, 8, 0, b"\xee" * 8) * 256
+
+    def flood_forever() -> None:
+        while not stop.is_set():
+            try:
+                flooder._write(flood)  # blocks while the hub holds the flooder back (its full tx queue)
+            except can.CanError:
+                return
+
+    thread = threading.Thread(target=flood_forever, daemon=True)
+    try:
+        hub.wait_for_clients(3)
+        thread.start()
+        wait_until(lambda: hub.stats()["channels"]["can0"]["wire_backlog"] >= 32, "the flood to queue")
+        flood_at_drives = 0
+        for cycle in range(100):
+            ctl.send_raw([(0x201, bytes([cycle])), (0x202, bytes([cycle])), (0x080, bytes([cycle]))])
+            order: list[int] = []
+            while 0x080 not in order:
+                batch = drv.recv_raw(5.0)
+                assert batch, f"cycle {cycle}: the SYNC never reached the drives"
+                flood_at_drives += sum(w == 0x7F0 for w, *_ in batch)
+                order += [w for w, _dlc, _ts, data in batch if w != 0x7F0 and data[0] == cycle]
+            assert order == [0x201, 0x202, 0x080]  # the controller's own order on the wire
+            drv.send_raw([(0x181, bytes([cycle])), (0x182, bytes([cycle]))])
+            answers: set[int] = set()
+            while answers != {0x181, 0x182}:
+                batch = ctl.recv_raw(5.0)
+                assert batch, f"cycle {cycle}: feedback never came back past the flood"
+                answers |= {w for w, _dlc, _ts, data in batch if w in (0x181, 0x182) and data[0] == cycle}
+        assert flood_at_drives > 0 and hub.stats()["channels"]["can0"]["wire_backlog"] >= 16  # it flooded throughout
+    finally:
+        stop.set()
+        for bus in (ctl, drv, flooder):
+            bus.shutdown()
+        thread.join(5.0)
