@@ -20,6 +20,10 @@ is paused (its TCP back-pressure is the full transmit queue) and resumed at half
 Bit times are integer nanoseconds rounded up, and each frame starts when the previous one
 ended on the bus clock, not when a late timer fired, so the average rate stays exact.
 
+Output: what one read or one timer callback puts on the bus reaches each binary receiver as one
+batch (:meth:`Channel.begin_batch`), which it writes at once; a direct bus (no emulation, no bus
+faults) skips the frame objects altogether (:meth:`Channel.forward_records`).
+
 Faults (:mod:`spray_hil.virtual_bus.faults`, times = the clock's nanoseconds since the hub
 started) apply as a frame leaves the wire: bus-off suppresses it (no bus bits), a drop loses
 it (its bits still count), latency delays it (delivery stays FIFO), duplicates follow the
@@ -150,6 +154,10 @@ class Channel:
         self.on_wire: _Tx | None = None
         self.bus_free_ns = 0
         self.closed = False
+        self.batch: dict[Receiver, tuple[list[bytes], list[int]]] | None = None
+        self._end_of_frame = self._batched(self._deliver_due)  # type: ignore[method-assign]
+        self._release_delayed = self._batched(self._release_delayed_now)  # type: ignore[method-assign]
+        self._release_held = self._batched(self._release_held_now)  # type: ignore[method-assign]
         if self.inj is not None:
             self._schedule_fault_timers(self.inj)
 
@@ -204,7 +212,7 @@ class Channel:
         self.on_wire = tx
         self.bus_free_ns = start_ns - (-tx.bits * NS_PER_S // self.limits.bitrate_bps)
 
-    def _end_of_frame(self) -> None:
+    def _deliver_due(self) -> None:
         """Deliver every frame whose wire time has passed by now, in bus order, then arm one timer.
 
         A late timer (a busy loop, a loaded machine) thus costs one callback, and the frames
@@ -250,7 +258,7 @@ class Channel:
             if len(self.delayed) == 1:
                 self.clock.call_at_ns(due_ns, self._release_delayed)
 
-    def _release_delayed(self) -> None:
+    def _release_delayed_now(self) -> None:
         now = self.clock.now_ns()
         while self.delayed and self.delayed[0][0] <= now:
             self._fanout(self.delayed.popleft()[1])
@@ -269,21 +277,45 @@ class Channel:
             self._emit(tx)
             for entry in self.held:
                 entry[0] -= 1
-            self._release_held()
+            self._release_held_now()
             return
         self._emit(tx)
 
-    def _release_held(self) -> None:
+    def _release_held_now(self) -> None:
         now = self.clock.now_ns()
         due = [h for h in self.held if h[0] <= 0 or h[1] <= now]
         self.held = [h for h in self.held if not (h[0] <= 0 or h[1] <= now)]
         for _, _, tx in due:
             self._emit(tx)
 
+    # -- batches: the frames of one read or one timer callback, one write per binary receiver
+    def begin_batch(self) -> None:
+        """Collect binary receivers' records until :meth:`end_batch` (not nested)."""
+        self.batch = {}
+
+    def end_batch(self) -> None:
+        """Hand each binary receiver the records of the batch at once (it writes them now)."""
+        batch, self.batch = self.batch, None
+        for receiver, (records, lens) in (batch or {}).items():
+            self.c["frames_out"] += receiver.enqueue_records(records, lens)
+
+    def _batched(self, callback: Callable[..., None]) -> Callable[..., None]:
+        def run(*args: Any) -> None:
+            if self.batch is not None:  # already inside one (a read's batch)
+                callback(*args)
+                return
+            self.begin_batch()
+            try:
+                callback(*args)
+            finally:
+                self.end_batch()
+        return run
+
     def _emit(self, tx: _Tx) -> None:
         self.c["frames_routed"] += 1
         frame, n, t_ns = tx.frame, len(tx.frame.data), self.clock.wall_ns()
         line = record = None
+        batch = self.batch
         for receiver in list(self.receivers):
             if receiver is tx.sender:
                 continue
@@ -291,6 +323,11 @@ class Channel:
                 if record is None:
                     record = fastlink.pack_fields(frame.arbitration_id, frame.data, frame.is_extended_id,
                                                   frame.is_remote_frame, False, t_ns, tx.dlc)
+                if batch is not None:
+                    records, lens = batch.setdefault(receiver, ([], []))
+                    records.append(record)
+                    lens.append(n)
+                    continue
                 payload = record
             else:
                 if line is None:

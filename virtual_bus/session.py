@@ -237,7 +237,11 @@ class ClientSession(asyncio.BufferedProtocol):
         if channel.direct and self.state != "closed":
             self._forward(channel, records)
             return
-        self._transmit_records(channel, records)
+        channel.begin_batch()  # what reaches the bus now (faults without emulation) leaves in one write
+        try:
+            self._transmit_records(channel, records)
+        finally:
+            channel.end_batch()
 
     def _forward(self, channel: Channel, records: list[tuple[int, int, int, bytes]]) -> None:
         """The fast path: runs of well-formed records go to the bus as they are, the others one by one."""
