@@ -7,7 +7,8 @@ two feedbacks in one write, and the controller waits for both. The same exchange
 direct socket pair (the floor: no hub, same records, same threads). Reported: the hub process's
 CPU per cycle from the OS (``/proc/PID/stat`` utime + stime over the steady part) and the SYNC →
 both feedbacks round trip p50/p99 via the hub and direct; their difference is what the hub adds
-for two hops. Timings are reported, never asserted (docs/performance.md, "hub").
+for two hops. ``--flood``: a third client floods a high id at full speed meanwhile. Timings are
+reported, never asserted (docs/performance.md, "The hub").
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from spray_hil.runtime import rig
 from spray_hil.runtime.loop import sleep_until
 from spray_hil.virtual_bus.fastlink import RECORD, RECORD_SIZE
 
-SYNC_ID, COMMAND_IDS, FEEDBACK_IDS = 0x080, (0x201, 0x202), (0x181, 0x182)
+SYNC_ID, COMMAND_IDS, FEEDBACK_IDS, FLOOD_ID = 0x080, (0x201, 0x202), (0x181, 0x182), 0x7F0
 _WARM_S = 1.0
 
 
@@ -123,8 +124,23 @@ def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
             "rtt_us": {"p50": pct(50), "p99": pct(99), "max": float(ok.max()) if ok.size else None}}
 
 
-def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = None) -> dict[str, Any]:
-    """The hub (its CPU per cycle, the round trip through it) and the direct floor, in one run."""
+def _flood(opts: dict[str, Any], stop: threading.Event) -> None:
+    """A third client sending a high id as fast as the hub takes it (held back by its full tx queue)."""
+    burst = RECORD.pack(FLOOD_ID, 8, 0, b"\xee" * 8) * 256
+    with can.Bus(**opts) as bus:
+        while not stop.is_set():
+            try:
+                bus._write(burst)  # type: ignore[attr-defined]
+            except can.CanError:
+                return
+
+
+def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = None,
+              flood: bool = False) -> dict[str, Any]:
+    """The hub (its CPU per cycle, the round trip through it) and the direct floor, in one run.
+
+    ``flood``: a third client floods :data:`FLOOD_ID` throughout the run through the hub.
+    """
     a, b = socket.socketpair()
     try:
         floor = exchange(SocketLink(a), SocketLink(b), rate_hz, duration_s)
@@ -134,22 +150,31 @@ def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = No
     hub, port = rig.start_hub(*(hub_args or []))
     with hub:
         opts = {"interface": "sprayhub", "channel": rig.CHANNEL, "host": rig.LOOPBACK, "port": port}
+        stop = threading.Event()
+        flooder = threading.Thread(target=_flood, args=(opts, stop), name="bench-flood", daemon=True)
         with can.Bus(**opts) as ctl, can.Bus(**opts) as drv:
+            if flood:
+                flooder.start()
             marks: list[tuple[float, float | None]] = []
             mark = (lambda: marks.append((time.monotonic(), cpu_s(hub.pid))))
-            via = exchange(ctl, drv, rate_hz, duration_s, on_steady=mark)  # type: ignore[arg-type]
-            mark()
+            try:
+                via = exchange(ctl, drv, rate_hz, duration_s, on_steady=mark)  # type: ignore[arg-type]
+                mark()
+            finally:
+                stop.set()
+        if flood:
+            flooder.join(5.0)
     (t0, c0), (t1, c1) = marks
     cpu = None if c0 is None or c1 is None else (c1 - c0) / ((t1 - t0) * rate_hz) * 1e6
     added = {q: (via["rtt_us"][q] - floor["rtt_us"][q]
                  if via["rtt_us"][q] is not None and floor["rtt_us"][q] is not None else None)
              for q in ("p50", "p99")}
     return {"rate_hz": rate_hz, "duration_s": duration_s, "hub_cpu_us_per_cycle": cpu,
-            "hub": via, "floor": floor, "added_rtt_us": added, "hub_args": hub_args or []}
+            "hub": via, "floor": floor, "added_rtt_us": added, "hub_args": hub_args or [], "flood": flood}
 
 
-def main(rate_hz: float, duration_s: float, as_json: bool, emulate_bitrate: bool = False) -> int:
-    result = bench_hub(rate_hz, duration_s, ["--emulate-bitrate"] if emulate_bitrate else [])
+def main(rate_hz: float, duration_s: float, as_json: bool, emulate_bitrate: bool = False, flood: bool = False) -> int:
+    result = bench_hub(rate_hz, duration_s, ["--emulate-bitrate"] if emulate_bitrate else [], flood=flood)
     if as_json:
         print(json.dumps(result))
         return 0

@@ -23,7 +23,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "hub":
         from spray_hil.bench.hub import main as bench_hub
 
-        return bench_hub((args.rate or [1000.0])[0], args.duration or 10.0, args.json, args.emulate_bitrate)
+        return bench_hub((args.rate or [1000.0])[0], args.duration or 10.0, args.json, args.emulate_bitrate,
+                         args.flood)
     return subprocess.call([sys.executable, "-m", "spray_hil.bench.telemetry", *(["--json"] if args.json else [])])
 
 
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help=bounded_help("hil: seconds per rate (default 60); hub: seconds per link (default 10)", DURATION_S))
     p.add_argument("--emulate-bitrate", action="store_true", help="hil, hub: the hub holds each frame for its time on the wire")
     p.add_argument("--faults", metavar="FILE|NAME", help="hil: run under a fault script (realistic, harsh or a file)")
+    p.add_argument("--flood", action="store_true", help="hub: a third client floods a high id at full speed")
     p.add_argument("--relaxed", action="store_true",
                    help="hil: the rig's relaxed safety limits (stalls counted, not stopping the run)")
     p.add_argument("--json", action="store_true")
