@@ -81,6 +81,7 @@ class Receiver(Protocol):
     """
 
     binary: bool
+    filters: tuple[tuple[int, int], ...]  # (id word, mask) acceptance filters; () takes every frame
 
     def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool: ...
 
@@ -107,6 +108,17 @@ def fast_record(raw_id: int, dlc: int) -> bool:
     if dlc > 8 or raw_id & fastlink.ERR_FLAG:
         return False
     return bool(raw_id & fastlink.EFF_FLAG) or not raw_id & _STD_ID_EXTRA_BITS
+
+
+def id_word(frame: CanFrame) -> int:
+    """A frame's SocketCAN id word (id | EFF | RTR), what acceptance filters match."""
+    return frame.arbitration_id | (fastlink.EFF_FLAG if frame.is_extended_id else 0) | (
+        fastlink.RTR_FLAG if frame.is_remote_frame else 0)
+
+
+def accepts(filters: tuple[tuple[int, int], ...], word: int) -> bool:
+    """Whether one of ``filters`` passes the id word (``CAN_RAW_FILTER``: word & mask == f & mask)."""
+    return any(word & mask == f & mask for f, mask in filters)
 
 
 def wire_bits(frame: CanFrame) -> int:
@@ -288,6 +300,19 @@ class Channel:
         for _, _, tx in due:
             self._emit(tx)
 
+    def _forward_filtered(self, receiver: Receiver, records: list[tuple[int, int, int, bytes]],
+                          out: list[bytes], lens: list[int], t_ns: int) -> None:
+        keep = [i for i, rec in enumerate(records) if accepts(receiver.filters, rec[0])]
+        if not keep:
+            return
+        if receiver.binary:
+            self.c["frames_out"] += receiver.enqueue_records([out[i] for i in keep], [lens[i] for i in keep])
+            return
+        for i in keep:
+            raw_id, dlc, _ts, data = records[i]
+            if receiver.enqueue(format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc), lens[i]):
+                self.c["frames_out"] += 1
+
     # -- batches: the frames of one read or one timer callback, one write per binary receiver
     def begin_batch(self) -> None:
         """Collect binary receivers' records until :meth:`end_batch` (not nested)."""
@@ -316,9 +341,15 @@ class Channel:
         frame, n, t_ns = tx.frame, len(tx.frame.data), self.clock.wall_ns()
         line = record = None
         batch = self.batch
+        word: int | None = None
         for receiver in list(self.receivers):
             if receiver is tx.sender:
                 continue
+            if receiver.filters:
+                if word is None:
+                    word = id_word(frame)
+                if not accepts(receiver.filters, word):
+                    continue
             if receiver.binary:
                 if record is None:
                     record = fastlink.pack_fields(frame.arbitration_id, frame.data, frame.is_extended_id,
@@ -366,6 +397,9 @@ class Channel:
         lines: list[bytes] | None = None
         for receiver in list(self.receivers):
             if receiver is sender:
+                continue
+            if receiver.filters:
+                self._forward_filtered(receiver, records, out, lens, t_ns)
                 continue
             if receiver.binary:
                 c["frames_out"] += receiver.enqueue_records(out, lens)

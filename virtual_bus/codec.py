@@ -45,7 +45,7 @@ from typing import Any
 from spray_hil.frames import EXT_ID_MAX, MAX_DLC, STD_ID_MAX, CanFrame
 
 __all__ = ["CHANNEL_RE", "NS_PER_S", "extract_messages", "format_error", "format_frame", "format_send",
-           "format_stats", "message_words", "parse_received", "parse_send", "parse_stats"]
+           "format_stats", "message_words", "parse_filter", "parse_received", "parse_send", "parse_stats"]
 
 NS_PER_S = 1_000_000_000
 CHANNEL_RE = re.compile(r"[A-Za-z0-9_.-]{1,16}\Z")
@@ -121,6 +121,14 @@ def _parse_dlc(tok: str) -> int:
     if not (tok.isascii() and tok.isdigit()) or int(tok) > MAX_DLC:
         raise ValueError(f"bad DLC {tok!r}, expected 0..8")
     return int(tok)
+
+
+def parse_filter(arg: str) -> tuple[int, int]:
+    """``WORD:MASK`` (hex, 32-bit id words with the SocketCAN flags) of ``< sprayhub-filter >``."""
+    word, sep, mask = arg.partition(":")
+    if not sep or not all(1 <= len(t) <= 8 and _HEX.issuperset(t) for t in (word, mask)):
+        raise ValueError(f"bad filter {arg!r}, expected WORD:MASK in hex")
+    return int(word, 16), int(mask, 16)
 
 
 def parse_send(cmd: str, args: Sequence[str]) -> tuple[CanFrame, int]:

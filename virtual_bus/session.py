@@ -11,7 +11,12 @@ ones are counted in ``bad_lines`` and ignored (python-can's client raises on any
 and switches the connection, both ways, to fixed-size binary records
 (:mod:`~spray_hil.virtual_bus.fastlink`, the ``sprayhub`` python-can interface): the session
 then receives frames like a raw-mode one, with no handshake hold (that client reads the
-``< ok >`` exactly), and a record the bus cannot carry is counted in ``bad_lines``.  On a bus
+``< ok >`` exactly), and a record the bus cannot carry is counted in ``bad_lines``.
+``< sprayhub-filter WORD:MASK ... >`` (after ``open``, before the binary switch; hex, the id word
+with the SocketCAN flags as in a record) sets the session's acceptance filters, as
+``CAN_RAW_FILTER`` does on a raw CAN socket: a frame reaches the session only if
+``word & mask == frame_word & mask`` for one of them (none: every frame; error frames always).
+A flood on an id nobody filters for then costs the other clients nothing.  On a bus
 with neither wire emulation nor bus faults (:attr:`Channel.direct`) well-formed records skip the
 frame objects: checked with integer tests, counted, re-stamped and handed to each binary
 receiver as one batch that it writes at once (:meth:`Channel.forward_records`); ASCII receivers
@@ -97,6 +102,7 @@ class ClientSession(asyncio.BufferedProtocol):
         self.out: deque[bytes] = deque()
         self.write_paused = self.held = self.flush_scheduled = self.reading_paused = False
         self.binary = False
+        self.filters: tuple[tuple[int, int], ...] = ()  # (id word, mask); none: every frame
         self.c = dict.fromkeys(CLIENT_KEYS, 0)
 
     # -- asyncio.Protocol -----------------------------------------------------------
@@ -178,6 +184,8 @@ class ClientSession(asyncio.BufferedProtocol):
             self._mode(cmd)
         elif self.state != "nobus" and cmd == "sprayhub-binary" and not args:
             self._binary()
+        elif self.state != "nobus" and cmd == "sprayhub-filter":
+            self._filter(args)
         else:
             self.c["bad_lines"] += 1
             self.reply(codec.ERROR_UNKNOWN_COMMAND)
@@ -216,6 +224,18 @@ class ClientSession(asyncio.BufferedProtocol):
         elif cmd == "bcmmode":
             self.state = "bcm"
             self.channel.leave(self)
+
+    def _filter(self, args: list[str]) -> None:
+        """``< sprayhub-filter WORD:MASK ... >``: receive only frames whose id word matches one filter."""
+        try:
+            filters = tuple(codec.parse_filter(arg) for arg in args)
+        except ValueError as exc:
+            self.c["bad_lines"] += 1
+            log.debug("client %d (%s): ignored a filter: %s", self.id, self.peer, exc)
+            self.reply(codec.ERROR_UNKNOWN_COMMAND)
+            return
+        self.filters = filters
+        self.reply(codec.OK)
 
     def _binary(self) -> None:
         assert self.channel is not None

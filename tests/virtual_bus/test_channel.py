@@ -51,6 +51,7 @@ class Tap:
     """A receiver recording (time, frame, dlc) and the back-pressure calls it gets."""
 
     binary = False  # socketcand lines
+    filters: tuple[tuple[int, int], ...] = ()
 
     def __init__(self, clock: FakeClock, name: str = "") -> None:
         self.clock, self.name = clock, name

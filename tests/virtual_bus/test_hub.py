@@ -523,3 +523,46 @@ def test_control_exchange_keeps_running_while_a_client_floods_a_high_id_on_the_e
         for bus in (ctl, drv, flooder):
             bus.shutdown()
         thread.join(5.0)
+
+
+@pytest.mark.parametrize("emulate", [False, True])
+def test_acceptance_filters_keep_a_flood_from_the_clients_that_do_not_want_it(hub_factory, raw_factory,
+                                                                             emulate) -> None:
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    hub = hub_factory(bitrate_bps=1_000_000_000, emulate_bitrate=emulate)
+    filtered = raw_factory(hub)  # the binary link, with filters set before the switch
+    filtered.expect(b"< hi >")
+    filtered.sock.sendall(b"< open can0 >")
+    filtered.expect(b"< ok >")
+    filtered.sock.sendall(b"< sprayhub-filter 180:7FFFFFF0 80000000:80000000 >")  # 0x180..0x18F, every extended
+    filtered.expect(b"< ok >")
+    filtered.sock.sendall(b"< sprayhub-filter 180 >")  # malformed: refused, the filters stay
+    filtered.expect(b"< error unknown command >")
+    filtered.sock.sendall(b"< sprayhub-binary >")
+    filtered.expect(b"< ok >")
+    sender = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    everything = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    try:
+        hub.wait_for_clients(3)
+        sender.send_raw([(0x7F0, b"\xee")] * 50 + [(0x181, b"\x01"), (0x080, b"\x02"), (0x18F, b"")])
+        sender.send(can.Message(arbitration_id=0x7F0 << 18, data=b"\x03", is_extended_id=True))
+        sender.send(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=2, is_extended_id=False))
+        from spray_hil.virtual_bus.fastlink import RECORD, RECORD_SIZE
+        want = 3
+        buf = b""
+        while len(buf) < want * RECORD_SIZE:
+            buf += filtered.sock.recv(4096)
+        words = [w for w, *_ in RECORD.iter_unpack(buf)]
+        # not 0x7F0, not the SYNC, and not the remote 0x181: the mask includes the RTR bit, as in SocketCAN
+        assert words == [0x181, 0x18F, (0x7F0 << 18) | 0x8000_0000]
+        got = 0
+        while got < 55:
+            batch = everything.recv_raw(5.0)
+            assert batch, f"{got} of 55 frames reached the client without filters"
+            got += len(batch)
+        clients = {c["id"]: c for c in hub.stats()["clients"]}
+        assert sorted(c["frames_out"] for c in clients.values()) == [0, 3, 55]
+        assert sum(c["bad_lines"] for c in clients.values()) == 1
+    finally:
+        sender.shutdown()
+        everything.shutdown()
