@@ -20,6 +20,10 @@ is paused (its TCP back-pressure is the full transmit queue) and resumed at half
 Bit times are integer nanoseconds rounded up, and each frame starts when the previous one
 ended on the bus clock, not when a late timer fired, so the average rate stays exact.
 
+Output: what one read or one timer callback puts on the bus reaches each binary receiver as one
+batch (:meth:`Channel.begin_batch`), which it writes at once; a direct bus (no emulation, no bus
+faults) skips the frame objects altogether (:meth:`Channel.forward_records`).
+
 Faults (:mod:`spray_hil.virtual_bus.faults`, times = the clock's nanoseconds since the hub
 started) apply as a frame leaves the wire: bus-off suppresses it (no bus bits), a drop loses
 it (its bits still count), latency delays it (delivery stays FIFO), duplicates follow the
@@ -44,7 +48,7 @@ from spray_hil.virtual_bus.codec import NS_PER_S, format_error, format_frame
 from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript
 
 __all__ = ["CHANNEL_KEYS", "FAULT_KEYS", "Channel", "ChannelLimits", "Clock", "Receiver",
-           "arbitration_key", "wire_bits"]
+           "arbitration_key", "fast_record", "wire_bits"]
 
 CHANNEL_KEYS = ("frames_in", "frames_routed", "frames_out", "error_frames_out", "bus_bits")
 FAULT_KEYS = ("dropped", "duplicated", "delayed", "reordered", "error_frames",
@@ -77,12 +81,44 @@ class Receiver(Protocol):
     """
 
     binary: bool
+    filters: tuple[tuple[int, int], ...]  # (id word, mask) acceptance filters; () takes every frame
 
     def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool: ...
+
+    def enqueue_records(self, records: list[bytes], data_lens: list[int]) -> int:
+        """Binary receivers only: several records at once, bounded as ``enqueue``; how many were queued."""
+        ...
 
     def pause_reading(self) -> None: ...
 
     def resume_reading(self) -> None: ...
+
+
+#: worst-case wire bits by [extended][data length], for records that carry no frame object
+_BITS = tuple(tuple(frame_bits_worst_case(n, ext) for n in range(9)) for ext in (False, True))
+_STD_ID_EXTRA_BITS = 0x1FFF_F800
+
+
+def fast_record(raw_id: int, dlc: int) -> bool:
+    """Whether a record's id word and dlc are a frame :meth:`Channel.forward_records` can carry as is.
+
+    The rest (dlc > 8, an error flag, a standard id over 11 bits) takes the checked path, which
+    refuses or converts it exactly as :func:`~spray_hil.virtual_bus.fastlink.frame_of` does.
+    """
+    if dlc > 8 or raw_id & fastlink.ERR_FLAG:
+        return False
+    return bool(raw_id & fastlink.EFF_FLAG) or not raw_id & _STD_ID_EXTRA_BITS
+
+
+def id_word(frame: CanFrame) -> int:
+    """A frame's SocketCAN id word (id | EFF | RTR), what acceptance filters match."""
+    return frame.arbitration_id | (fastlink.EFF_FLAG if frame.is_extended_id else 0) | (
+        fastlink.RTR_FLAG if frame.is_remote_frame else 0)
+
+
+def accepts(filters: tuple[tuple[int, int], ...], word: int) -> bool:
+    """Whether one of ``filters`` passes the id word (``CAN_RAW_FILTER``: word & mask == f & mask)."""
+    return any(word & mask == f & mask for f, mask in filters)
 
 
 def wire_bits(frame: CanFrame) -> int:
@@ -130,6 +166,10 @@ class Channel:
         self.on_wire: _Tx | None = None
         self.bus_free_ns = 0
         self.closed = False
+        self.batch: dict[Receiver, tuple[list[bytes], list[int]]] | None = None
+        self._end_of_frame = self._batched(self._deliver_due)  # type: ignore[method-assign]
+        self._release_delayed = self._batched(self._release_delayed_now)  # type: ignore[method-assign]
+        self._release_held = self._batched(self._release_held_now)  # type: ignore[method-assign]
         if self.inj is not None:
             self._schedule_fault_timers(self.inj)
 
@@ -162,6 +202,12 @@ class Channel:
             sender.pause_reading()
         if self.on_wire is None:
             self._start_next(max(self.bus_free_ns, tx.arrival_ns))
+            self._arm()
+
+    def _arm(self) -> None:
+        """One timer for the end of the frame on the wire."""
+        if self.on_wire is not None:
+            self.clock.call_at_ns(self.bus_free_ns, self._end_of_frame)
 
     def _start_next(self, free_ns: int) -> None:
         """Arbitrate among the head frames pending when the wire fell free at ``free_ns``."""
@@ -177,19 +223,25 @@ class Channel:
             del self.pending[sender]
         self.on_wire = tx
         self.bus_free_ns = start_ns - (-tx.bits * NS_PER_S // self.limits.bitrate_bps)
-        self.clock.call_at_ns(self.bus_free_ns, self._end_of_frame)
 
-    def _end_of_frame(self) -> None:
-        tx, self.on_wire = self.on_wire, None
-        if tx is None or self.closed:
-            return
-        sender = tx.sender
-        if sender in self.paused and len(self.pending.get(sender, ())) <= self.limits.tx_queue_frames // 2:
-            self.paused.discard(sender)
-            sender.resume_reading()  # type: ignore[union-attr]
-        self._on_bus(tx)
-        if self.on_wire is None:
-            self._start_next(self.bus_free_ns)
+    def _deliver_due(self) -> None:
+        """Deliver every frame whose wire time has passed by now, in bus order, then arm one timer.
+
+        A late timer (a busy loop, a loaded machine) thus costs one callback, and the frames
+        behind it are not each held for a timer of their own.
+        """
+        now = self.clock.now_ns()
+        while (tx := self.on_wire) is not None and not self.closed and self.bus_free_ns <= now:
+            self.on_wire = None
+            sender = tx.sender
+            if sender in self.paused and len(self.pending.get(sender, ())) <= self.limits.tx_queue_frames // 2:
+                self.paused.discard(sender)
+                sender.resume_reading()  # type: ignore[union-attr]
+            self._on_bus(tx)
+            if self.on_wire is None:
+                self._start_next(self.bus_free_ns)
+        if not self.closed:
+            self._arm()
 
     def _on_bus(self, tx: _Tx) -> None:
         inj = self.inj
@@ -218,7 +270,7 @@ class Channel:
             if len(self.delayed) == 1:
                 self.clock.call_at_ns(due_ns, self._release_delayed)
 
-    def _release_delayed(self) -> None:
+    def _release_delayed_now(self) -> None:
         now = self.clock.now_ns()
         while self.delayed and self.delayed[0][0] <= now:
             self._fanout(self.delayed.popleft()[1])
@@ -237,28 +289,76 @@ class Channel:
             self._emit(tx)
             for entry in self.held:
                 entry[0] -= 1
-            self._release_held()
+            self._release_held_now()
             return
         self._emit(tx)
 
-    def _release_held(self) -> None:
+    def _release_held_now(self) -> None:
         now = self.clock.now_ns()
         due = [h for h in self.held if h[0] <= 0 or h[1] <= now]
         self.held = [h for h in self.held if not (h[0] <= 0 or h[1] <= now)]
         for _, _, tx in due:
             self._emit(tx)
 
+    def _forward_filtered(self, receiver: Receiver, records: list[tuple[int, int, int, bytes]],
+                          out: list[bytes], lens: list[int], t_ns: int) -> None:
+        keep = [i for i, rec in enumerate(records) if accepts(receiver.filters, rec[0])]
+        if not keep:
+            return
+        if receiver.binary:
+            self.c["frames_out"] += receiver.enqueue_records([out[i] for i in keep], [lens[i] for i in keep])
+            return
+        for i in keep:
+            raw_id, dlc, _ts, data = records[i]
+            if receiver.enqueue(format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc), lens[i]):
+                self.c["frames_out"] += 1
+
+    # -- batches: the frames of one read or one timer callback, one write per binary receiver
+    def begin_batch(self) -> None:
+        """Collect binary receivers' records until :meth:`end_batch` (not nested)."""
+        self.batch = {}
+
+    def end_batch(self) -> None:
+        """Hand each binary receiver the records of the batch at once (it writes them now)."""
+        batch, self.batch = self.batch, None
+        for receiver, (records, lens) in (batch or {}).items():
+            self.c["frames_out"] += receiver.enqueue_records(records, lens)
+
+    def _batched(self, callback: Callable[..., None]) -> Callable[..., None]:
+        def run(*args: Any) -> None:
+            if self.batch is not None:  # already inside one (a read's batch)
+                callback(*args)
+                return
+            self.begin_batch()
+            try:
+                callback(*args)
+            finally:
+                self.end_batch()
+        return run
+
     def _emit(self, tx: _Tx) -> None:
         self.c["frames_routed"] += 1
         frame, n, t_ns = tx.frame, len(tx.frame.data), self.clock.wall_ns()
         line = record = None
+        batch = self.batch
+        word: int | None = None
         for receiver in list(self.receivers):
             if receiver is tx.sender:
                 continue
+            if receiver.filters:
+                if word is None:
+                    word = id_word(frame)
+                if not accepts(receiver.filters, word):
+                    continue
             if receiver.binary:
                 if record is None:
                     record = fastlink.pack_fields(frame.arbitration_id, frame.data, frame.is_extended_id,
                                                   frame.is_remote_frame, False, t_ns, tx.dlc)
+                if batch is not None:
+                    records, lens = batch.setdefault(receiver, ([], []))
+                    records.append(record)
+                    lens.append(n)
+                    continue
                 payload = record
             else:
                 if line is None:
@@ -266,6 +366,51 @@ class Channel:
                 payload = line
             if receiver.enqueue(payload, n):
                 self.c["frames_out"] += 1
+
+    @property
+    def direct(self) -> bool:
+        """Frames go straight to the receivers (no wire emulation, no bus faults): the records fast path."""
+        return not self.limits.emulate_bitrate and self.inj is None
+
+    def forward_records(self, records: list[tuple[int, int, int, bytes]], sender: Receiver) -> int:
+        """Records of ``sender`` on a :attr:`direct` bus, counted and routed as :meth:`transmit` would.
+
+        The caller has checked each ``(id_word, dlc, _, data)`` (dlc <= 8, no error flag, an 11-bit id
+        unless extended: :func:`fast_record`). No frame object is made for binary receivers: each
+        record is packed once with the hub's stamp and handed over as one batch, which the receiver
+        writes at once. Returns the data bytes carried (the sender's ``data_bytes_in``).
+        """
+        t_ns = self.clock.wall_ns()
+        pack = fastlink.RECORD.pack
+        out: list[bytes] = []
+        lens: list[int] = []
+        bits = 0
+        for raw_id, dlc, _ts, data in records:
+            n = 0 if raw_id & fastlink.RTR_FLAG else dlc
+            out.append(pack(raw_id, dlc, t_ns, data[:n]))
+            lens.append(n)
+            bits += _BITS[raw_id >> 31][n]
+        c = self.c
+        c["frames_in"] += len(out)
+        c["frames_routed"] += len(out)
+        c["bus_bits"] += bits
+        lines: list[bytes] | None = None
+        for receiver in list(self.receivers):
+            if receiver is sender:
+                continue
+            if receiver.filters:
+                self._forward_filtered(receiver, records, out, lens, t_ns)
+                continue
+            if receiver.binary:
+                c["frames_out"] += receiver.enqueue_records(out, lens)
+                continue
+            if lines is None:
+                lines = [format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc)
+                         for raw_id, dlc, _ts, data in records]
+            for line, n in zip(lines, lens):
+                if receiver.enqueue(line, n):
+                    c["frames_out"] += 1
+        return sum(lens)
 
     def broadcast_error(self, error_class: int) -> None:
         t_ns = self.clock.wall_ns()

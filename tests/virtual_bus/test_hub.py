@@ -416,3 +416,153 @@ def test_emulated_wire_lets_control_ids_past_a_high_id_flood(hub_factory, bus_fa
         assert flood_seen <= flood_routed + 3, (cycle, flood_seen, flood_routed)
 
 
+
+
+# -- the binary fast path (direct bus) against the checked path ---------------------------------
+
+def _mixed_records() -> bytes:
+    """Good and bad records in one write: padding garbage, RTR, extended, dlc 9, an error flag, a 12-bit id."""
+    from spray_hil.virtual_bus.fastlink import RECORD
+    recs = [RECORD.pack(0x080, 2, 0, b"\x01\x02" + b"\xff" * 6),      # non-zero padding: zeroed on the bus
+            RECORD.pack(0x1234567 | 0x8000_0000, 8, 99, bytes(range(8))),
+            RECORD.pack(0x300 | 0x4000_0000, 4, 0, b"\xee" * 8),       # remote: its data is not carried
+            RECORD.pack(0x181, 9, 0, bytes(8)),                       # dlc 9: bad
+            RECORD.pack(0x0F0 | 0x2000_0000, 1, 0, b"\x05"),          # error flag: the checked conversion
+            RECORD.pack(0x800, 1, 0, b"\x01"),                        # 12-bit standard id: bad
+            RECORD.pack(0x7FE, 0, 0, b"")]
+    return b"".join(recs)
+
+
+def _run_mixed(hub: SocketcandHub) -> tuple[list[tuple[int, int, bytes]], list[str], dict[str, int]]:
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    a = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    b = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    c = can.Bus(interface="socketcand", host=hub.host, port=hub.port, channel="can0")
+    try:
+        hub.wait_for_clients(3)
+        time.sleep(hub.handshake_grace_s + 0.1)  # the stock client's hold is over
+        a._write(_mixed_records())
+        a.send_raw([(MARKER, b"")])
+        got: list[tuple[int, int, bytes]] = []
+        while not got or got[-1][0] != MARKER:
+            batch = b.recv_raw(5.0)
+            assert batch, f"only {got} arrived"
+            got += [(w, dlc, data) for w, dlc, _ts, data in batch]
+        seen: list[str] = []  # the stock client's view (it drops the remote frame: test_remote_frames.py)
+        while not seen or not seen[-1].endswith(f":{MARKER:X}"):
+            m = c.recv(5.0)
+            assert m is not None, f"only {seen} arrived"
+            seen.append(f"{m.is_remote_frame}:{m.is_extended_id}:{bytes(m.data).hex()}:{m.arbitration_id:X}")
+        snap = hub.stats()
+        counts = {f"{k}{i}": c_[k] for i, c_ in enumerate(snap["clients"]) for k in CLIENT_COUNTS}
+        counts.update({k: snap["channels"]["can0"][k] for k in ("frames_in", "frames_routed", "frames_out", "bus_bits")})
+        return got, seen, counts
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+
+
+CLIENT_COUNTS = ("frames_in", "frames_out", "data_bytes_in", "data_bytes_out", "bad_lines")
+
+
+def test_binary_fast_path_routes_and_counts_exactly_as_the_checked_path(hub_factory) -> None:
+    direct = hub_factory()
+    checked = hub_factory(bitrate_bps=1_000_000_000, emulate_bitrate=True)  # emulation: no fast path
+    assert direct._bus == {} and checked.emulate_bitrate
+    fast = _run_mixed(direct)
+    slow = _run_mixed(checked)
+    assert direct._bus["can0"].direct and not checked._bus["can0"].direct
+    assert fast == slow
+    got = fast[0]
+    assert [w for w, _, _ in got] == [0x080, 0x1234567 | 0x8000_0000, 0x300 | 0x4000_0000, 0x0F0, 0x7FE, MARKER]
+    assert got[0][2] == b"\x01\x02" + bytes(6) and got[2][1:] == (4, bytes(8))
+    assert fast[2]["bad_lines0"] == 2
+
+
+def test_control_exchange_keeps_running_while_a_client_floods_a_high_id_on_the_emulated_wire(hub_factory,
+                                                                                          wait_until) -> None:
+    from spray_hil.virtual_bus.fastlink import RECORD
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    hub = hub_factory(emulate_bitrate=True)  # 1 Mbit/s: the flood alone fills the wire
+    opts = {"channel": "can0", "host": hub.host, "port": hub.port}
+    ctl, drv, flooder = SprayHubBus(**opts), SprayHubBus(**opts), SprayHubBus(**opts)
+    stop = threading.Event()
+    flood = RECORD.pack(0x7F0, 8, 0, b"\xee" * 8) * 256
+
+    def flood_forever() -> None:
+        while not stop.is_set():
+            try:
+                flooder._write(flood)  # blocks while the hub holds the flooder back (its full tx queue)
+            except can.CanError:
+                return
+
+    thread = threading.Thread(target=flood_forever, daemon=True)
+    try:
+        hub.wait_for_clients(3)
+        thread.start()
+        wait_until(lambda: hub.stats()["channels"]["can0"]["wire_backlog"] >= 32, "the flood to queue")
+        flood_at_drives = 0
+        for cycle in range(100):
+            ctl.send_raw([(0x201, bytes([cycle])), (0x202, bytes([cycle])), (0x080, bytes([cycle]))])
+            order: list[int] = []
+            while 0x080 not in order:
+                batch = drv.recv_raw(5.0)
+                assert batch, f"cycle {cycle}: the SYNC never reached the drives"
+                flood_at_drives += sum(w == 0x7F0 for w, *_ in batch)
+                order += [w for w, _dlc, _ts, data in batch if w != 0x7F0 and data[0] == cycle]
+            assert order == [0x201, 0x202, 0x080]  # the controller's own order on the wire
+            drv.send_raw([(0x181, bytes([cycle])), (0x182, bytes([cycle]))])
+            answers: set[int] = set()
+            while answers != {0x181, 0x182}:
+                batch = ctl.recv_raw(5.0)
+                assert batch, f"cycle {cycle}: feedback never came back past the flood"
+                answers |= {w for w, _dlc, _ts, data in batch if w in (0x181, 0x182) and data[0] == cycle}
+        assert flood_at_drives > 0 and hub.stats()["channels"]["can0"]["wire_backlog"] >= 16  # it flooded throughout
+    finally:
+        stop.set()
+        for bus in (ctl, drv, flooder):
+            bus.shutdown()
+        thread.join(5.0)
+
+
+@pytest.mark.parametrize("emulate", [False, True])
+def test_acceptance_filters_keep_a_flood_from_the_clients_that_do_not_want_it(hub_factory, raw_factory,
+                                                                             emulate) -> None:
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    hub = hub_factory(bitrate_bps=1_000_000_000, emulate_bitrate=emulate)
+    filtered = raw_factory(hub)  # the binary link, with filters set before the switch
+    filtered.expect(b"< hi >")
+    filtered.sock.sendall(b"< open can0 >")
+    filtered.expect(b"< ok >")
+    filtered.sock.sendall(b"< sprayhub-filter 180:7FFFFFF0 80000000:80000000 >")  # 0x180..0x18F, every extended
+    filtered.expect(b"< ok >")
+    filtered.sock.sendall(b"< sprayhub-filter 180 >")  # malformed: refused, the filters stay
+    filtered.expect(b"< error unknown command >")
+    filtered.sock.sendall(b"< sprayhub-binary >")
+    filtered.expect(b"< ok >")
+    sender = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    everything = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    try:
+        hub.wait_for_clients(3)
+        sender.send_raw([(0x7F0, b"\xee")] * 50 + [(0x181, b"\x01"), (0x080, b"\x02"), (0x18F, b"")])
+        sender.send(can.Message(arbitration_id=0x7F0 << 18, data=b"\x03", is_extended_id=True))
+        sender.send(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=2, is_extended_id=False))
+        from spray_hil.virtual_bus.fastlink import RECORD, RECORD_SIZE
+        want = 3
+        buf = b""
+        while len(buf) < want * RECORD_SIZE:
+            buf += filtered.sock.recv(4096)
+        words = [w for w, *_ in RECORD.iter_unpack(buf)]
+        # not 0x7F0, not the SYNC, and not the remote 0x181: the mask includes the RTR bit, as in SocketCAN
+        assert words == [0x181, 0x18F, (0x7F0 << 18) | 0x8000_0000]
+        got = 0
+        while got < 55:
+            batch = everything.recv_raw(5.0)
+            assert batch, f"{got} of 55 frames reached the client without filters"
+            got += len(batch)
+        clients = {c["id"]: c for c in hub.stats()["clients"]}
+        assert sorted(c["frames_out"] for c in clients.values()) == [0, 3, 55]
+        assert sum(c["bad_lines"] for c in clients.values()) == 1
+    finally:
+        sender.shutdown()
+        everything.shutdown()
