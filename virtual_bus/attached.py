@@ -61,6 +61,7 @@ class LocalPort(can.BusABC):
     """
 
     binary = True  # the channel hands it 24-byte records
+    filters: tuple[tuple[int, int], ...] = ()  # every frame: the drives sort out what is theirs
 
     def __init__(self, channel_name: str, *, tick_s: float = 0.005,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
@@ -106,6 +107,16 @@ class LocalPort(can.BusABC):
             self._loop.call_soon(self._deliver)
         return True
 
+    def enqueue_records(self, records: list[bytes], data_lens: list[int]) -> int:
+        if self._node is None:
+            return 0
+        self._pending.extend(records)
+        if not self._scheduled:
+            self._scheduled = True
+            assert self._loop is not None
+            self._loop.call_soon(self._deliver)
+        return len(records)
+
     def pause_reading(self) -> None:  # a node on the bus itself has no transmit queue to hold back
         pass
 
@@ -149,13 +160,23 @@ class LocalPort(can.BusABC):
         channel.transmit(frame, msg.dlc if msg.is_remote_frame else len(frame.data), self)
 
     def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None:
-        """The raw-frame fast path (:class:`~spray_hil.drivers.transport.SupportsRawFrames`): standard data frames."""
+        """The raw-frame fast path (:class:`~spray_hil.drivers.transport.SupportsRawFrames`): standard data frames.
+
+        On a direct bus (no wire emulation, no bus faults) they go out as records, written to
+        each client at once; otherwise each takes the channel's checked path.
+        """
         channel = self._channel
         if channel is None or self._closed:
             raise can.CanOperationError(f"{self.channel_info}: not attached")
-        for can_id, data in frames:
-            if not 0 <= can_id <= STD_ID_MAX:
-                raise can.CanOperationError(f"{self.channel_info}: send_raw takes 11-bit ids, got 0x{can_id:X}")
+        batch = list(frames)
+        for can_id, data in batch:
+            if not 0 <= can_id <= STD_ID_MAX or len(data) > 8:
+                raise can.CanOperationError(f"{self.channel_info}: send_raw takes 11-bit data frames, "
+                                            f"got 0x{can_id:X} with {len(data)} bytes")
+        if channel.direct:
+            channel.forward_records([(can_id, len(data), 0, data) for can_id, data in batch], self)
+            return
+        for can_id, data in batch:
             channel.transmit(CanFrame(can_id, data), len(data), self)
 
     def recv_raw(self, timeout: float | None) -> list[RawFrame]:
