@@ -78,6 +78,12 @@ _FIRST_HEARTBEAT_WAITS = 3  # heartbeat timeouts to wait for the very first hear
 _HB_REORDER_WINDOW = 3  # a heartbeat this many counts behind the newest is an old one delivered late
 
 
+def listen_filters(protocol: ProtocolConfig) -> list[dict[str, Any]]:
+    """python-can filters for the frames a master takes from its drives: their feedback and heartbeats (11-bit)."""
+    ids = [protocol.feedback_id(n) for n in protocol.node_ids] + [protocol.heartbeat_id(n) for n in protocol.node_ids]
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+
 class CanDrivePair(DrivePair):
     """Left and right drive on one CAN bus, spoken to with :mod:`spray_hil.protocol`.
 
@@ -141,7 +147,11 @@ class CanDrivePair(DrivePair):
 
     @classmethod
     def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> CanDrivePair:
-        bus = open_bus(transport)
+        """The pair on a bus of its own, filtered to what the drives send it (feedback, heartbeats).
+
+        A flood on any other id then never reaches this process (docs/protocol.md).
+        """
+        bus = open_bus(transport, listen_filters(protocol))
         try:
             return cls(bus, protocol, owns_bus=True, **options)
         except Exception:

@@ -61,8 +61,12 @@ def _wait_for_server(host: str, port: int, timeout_ns: int) -> None:
         time.sleep(0.05)
 
 
-def open_bus(cfg: TransportConfig) -> can.BusABC:
-    """Open the configured bus; every failure becomes a :class:`BusError` naming interface and channel."""
+def open_bus(cfg: TransportConfig, can_filters: list[dict[str, Any]] | None = None) -> can.BusABC:
+    """Open the configured bus; every failure becomes a :class:`BusError` naming interface and channel.
+
+    ``can_filters`` (python-can's format) are applied where the frames are sorted out: by the
+    kernel on SocketCAN, by the hub on ``sprayhub``, by python-can itself on the others.
+    """
     if cfg.interface not in ALLOWED_INTERFACES:  # also guards model_construct()ed configs
         raise ConfigError(f"transport.interface {cfg.interface!r} is not one of {ALLOWED_INTERFACES}")
     kwargs: dict[str, Any] = {"receive_own_messages": cfg.receive_own_messages}
@@ -78,6 +82,8 @@ def open_bus(cfg: TransportConfig) -> can.BusABC:
         if cfg.interface == "socketcand":
             kwargs["tcp_tune"] = cfg.tcp_tune
         kwargs.pop("receive_own_messages")  # the server decides about echo
+    if can_filters:
+        kwargs["can_filters"] = can_filters
     try:
         return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
     except (can.CanError, OSError, ValueError, TimeoutError) as exc:

@@ -34,11 +34,27 @@ _ID_MASK = 0x1FFF_FFFF
 _RECV_BYTES = 64 * RECORD_SIZE
 
 
+def filter_command(can_filters: can.typechecking.CanFilters) -> bytes:
+    """python-can's filters as the hub's ``< sprayhub-filter WORD:MASK ... >`` (SocketCAN semantics).
+
+    A filter with an ``extended`` key matches only frames of that id kind; without it, both.
+    """
+    words = []
+    for f in can_filters:
+        word, mask = int(f["can_id"]) & _ID_MASK, int(f["can_mask"]) & _ID_MASK
+        if "extended" in f:
+            mask |= EFF_FLAG
+            word |= EFF_FLAG if f["extended"] else 0  # type: ignore[typeddict-item]
+        words.append(f"{word:X}:{mask:X}")
+    return f"< sprayhub-filter {' '.join(words)} >".encode("ascii")
+
+
 class SprayHubBus(can.BusABC):
     """A CAN channel of the spray-hil hub over its binary link (TCP on loopback)."""
 
     def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = SOCKETCAND_DEFAULT_PORT,
-                 connect_timeout: float = 5.0, **kwargs: Any) -> None:
+                 connect_timeout: float = 5.0, can_filters: can.typechecking.CanFilters | None = None,
+                 **kwargs: Any) -> None:
         self.channel = channel
         self.channel_info = f"sprayhub on {channel}@{host}:{port}"
         try:
@@ -55,6 +71,11 @@ class SprayHubBus(can.BusABC):
             self._expect(b"< hi >")
             sock.sendall(f"< open {channel} >".encode("ascii"))
             self._expect(b"< ok >")
+            if can_filters:
+                # the hub filters, as a SocketCAN raw socket does in the kernel: a flood on an id
+                # this client does not listen to costs it nothing (python-can filters again on recv())
+                sock.sendall(filter_command(can_filters))
+                self._expect(b"< ok >")
             sock.sendall(BINARY_COMMAND)
             self._expect(b"< ok >")
         except (OSError, can.CanError) as exc:
@@ -62,7 +83,7 @@ class SprayHubBus(can.BusABC):
             raise can.CanInitializationError(f"{self.channel_info}: handshake failed: {exc}") from exc
         sock.settimeout(None)
         sock.setblocking(False)
-        super().__init__(channel=channel, **kwargs)
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def _expect(self, reply: bytes) -> None:
         # read exactly through the reply's closing '>': records may follow in the same segment

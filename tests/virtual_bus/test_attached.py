@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import can
 import pytest
@@ -25,8 +26,19 @@ CFG = load_builtin_config("asr")
 PROTO: ProtocolConfig = CFG.hil.protocol
 
 
+_PORTS: list[LocalPort] = []
+
+
+@pytest.fixture(autouse=True)
+def _shut_ports() -> Iterator[None]:
+    yield
+    while _PORTS:
+        _PORTS.pop().shutdown()
+
+
 def _attached_drives(hub: SocketcandHub) -> tuple[LocalPort, VirtualDrives]:
     port = LocalPort("can0")
+    _PORTS.append(port)
     drives = VirtualDrives(port, CFG, "straight", PROTO, CFG.hil.drive_logic, "lockstep")
     hub.attach(port, drives)
     return port, drives
@@ -82,6 +94,7 @@ def test_a_failing_node_is_counted_and_the_bus_keeps_routing(hub_factory: HubFac
 
     hub = hub_factory()
     port = LocalPort("can0")
+    _PORTS.append(port)
     hub.attach(port, Broken())
     a, b = bus_factory(hub), bus_factory(hub)
     hub.wait_for_clients(3)
@@ -99,8 +112,10 @@ def test_port_refuses_misuse(hub_factory: HubFactory) -> None:
     with pytest.raises(can.CanOperationError, match="pushed"):
         port.recv(0.01)
     hub = hub_factory(channels=["can1"])
+    other = LocalPort("can0")
+    _PORTS.append(other)
     with pytest.raises(BusError, match="not allowed"):
-        hub.attach(LocalPort("can0"), _Quiet())
+        hub.attach(other, _Quiet())
     port.shutdown()
     port.shutdown()  # safe twice
     assert port.link_dead_reason() is not None
@@ -121,3 +136,39 @@ class _Quiet:
 
     def housekeeping_if_due(self, now_ns: int) -> None:
         pass
+
+
+def test_a_flood_on_another_id_never_reaches_the_filtered_controller(hub_factory: HubFactory) -> None:
+    import threading
+
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+
+    hub = hub_factory()
+    _attached_drives(hub)
+    flooder = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
+    stop = threading.Event()
+
+    def flood() -> None:
+        while not stop.is_set():
+            flooder.send_raw([(0x7F0, b"\xff" * 8)] * 32)
+            time.sleep(0.0005)
+
+    thread = threading.Thread(target=flood, daemon=True)
+    try:
+        with _pair(hub) as pair:
+            thread.start()
+            pair.clear_fault()
+            pair.enable()
+            for k in range(1, 60):
+                pair.cycle(WheelCommand(3.0, 3.0), k, 2_000_000_000)
+            health = pair.health()
+        stats = hub.stats()
+    finally:
+        stop.set()
+        thread.join(5)
+        flooder.shutdown()
+    assert health.timeouts == 0 and "unknown_id" not in health.rejected
+    flood_in = next(c for c in stats["clients"] if c["frames_in"] > 1000)["frames_in"]
+    controller = min((c for c in stats["clients"] if 0 < c["frames_in"] < 1000), key=lambda c: c["frames_out"])
+    assert flood_in > 10 * controller["frames_out"]  # the hub kept the flood from the controller
+    assert controller["frames_out"] >= 2 * 59  # and still delivered every feedback
