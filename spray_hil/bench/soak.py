@@ -13,8 +13,9 @@ samples the controller's VmRSS while it runs. Afterwards it checks:
      before the bus applies its faults, and so does the hub's ``frames_in``.
    - ``log rx + tail == frames_out + error_frames_out``. The right side counts what the hub
      queued to the controller, after drops, duplicates, latency and injected error frames.
-     The log's rx frames must be a contiguous run of what the sniffer saw from other senders,
-     starting at the controller's join point. The sniffer sees the same emit order as the
+     The log's rx frames must be a contiguous run of what the sniffer saw from other senders
+     on the ids the controller listens to (its drives' feedback and heartbeats, and error
+     frames: the hub filters the rest out for it), starting at the controller's join point. The sniffer sees the same emit order as the
      controller, since the hub queues every frame to all raw clients at once. So the log is
      missing nothing in between. The *tail* is what the hub queued after the controller's
      last receive, before it closed its socket; it is reported and must be short. Frames the
@@ -80,6 +81,14 @@ def controller_ids(protocol: ProtocolConfig) -> frozenset[int]:
 
 def sent_by_controller(frame: CanFrame, ids: frozenset[int]) -> bool:
     return not frame.is_error_frame and frame.arbitration_id in ids
+
+
+def heard_by_controller(frame: CanFrame, protocol: ProtocolConfig) -> bool:
+    """Whether the controller's filters (:func:`~spray_hil.drivers.can_drive.listen_filters`) pass the frame."""
+    from spray_hil.drivers.can_drive import listen_filters
+
+    ids = {f["can_id"] for f in listen_filters(protocol)}
+    return frame.is_error_frame or (not frame.is_extended_id and frame.arbitration_id in ids)
 
 
 class BusSniffer:
@@ -156,7 +165,7 @@ def account_frames(logged: Sequence[tuple[str, CanFrame]], sniffed: Sequence[Can
     tx = [f for d, f in logged if d == "tx"]
     rx = [f for d, f in logged if d == "rx"]
     ours = controller_ids(protocol)
-    others = [f for f in sniffed if not sent_by_controller(f, ours)]
+    others = [f for f in sniffed if not sent_by_controller(f, ours) and heard_by_controller(f, protocol)]
     delivered = int(ctrl_client["frames_out"]) + int(ctrl_client["error_frames_out"])
     acc = FrameAccount(len(tx), len(rx), int(ctrl_client["frames_in"]), delivered, None, [])
     if len(tx) != acc.hub_frames_in:

@@ -159,6 +159,8 @@ class ControlLoop:
         # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
         # missed cycles the loop tolerates otherwise
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
+        # heartbeats missing while feedback flows: two in a row (one lost frame is tolerated)
+        self.heartbeat_loss_limit_ns = int(2.5 * hil.drive_logic.heartbeat_period_ns)
         self._last_feedback_ns: int | None = None
         self.fault_detail: dict[str, Any] | None = None
         self.startup_syncs = 1  # SYNCs sent before cycle k0's control: the first, then any warm-up
@@ -387,10 +389,19 @@ class ControlLoop:
             except BusError as exc:
                 raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
             for side, node in zip(("left", "right"), nodes):
-                if node.last_heartbeat is not None and not node.heartbeat_alive:
+                if node.last_heartbeat is None or node.heartbeat_alive:
+                    continue
+                # a silent drive (no feedback either) stops the run at the driver's bound (1.5
+                # heartbeat periods); a drive still answering every SYNC is only declared lost when
+                # its heartbeats are missing beyond one lost frame: on a real bus (0.1 % frame loss
+                # is ordinary) one lost heartbeat comes every minute or so and is no drive failure
+                fb_age = node.feedback_age_ns
+                silent = fb_age is None or fb_age > self.silence_limit_ns
+                assert node.heartbeat_age_ns is not None
+                if silent or node.heartbeat_age_ns > self.heartbeat_loss_limit_ns:
                     raise SafetyStop(
-                        "drive_fault", f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago)",
-                        start_ns,
+                        "drive_fault", f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago"
+                        f"{', no feedback either' if silent else ''})", start_ns,
                     )
 
     def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> ControlOutput:

@@ -175,3 +175,45 @@ def test_a_drive_fault_mid_run_stops_at_the_next_feedback(
     assert loop.last_result is not None and loop.last_result.cycles == 21
     assert loop.fault_detail["drive_states_at_stop"] == ["FAULT", "FAULT"]
     _assert_safe_stop_after(_decoded(sniffer, hil))
+
+
+class _HealthOnly:
+    """A drive pair seen only through ``health()``: what the loop's heartbeat check reads."""
+
+    def __init__(self, hb_age_ns: int, fb_age_ns: int | None) -> None:
+        from spray_hil.drivers.base import DriveHealth, NodeHealth
+        from spray_hil.protocol import DriveState, FaultFlags, Heartbeat
+
+        hb = Heartbeat(1, DriveState.ENABLED, FaultFlags.NONE)
+        fresh = NodeHealth(1, hb, 1_000_000, True, 1_000_000)
+        stale = NodeHealth(2, hb, hb_age_ns, False, fb_age_ns)
+        self._health = DriveHealth(True, (fresh, stale))
+
+    def health(self) -> Any:
+        return self._health
+
+
+@pytest.mark.parametrize(("hb_age_ms", "fb_age_ms", "stops"), [
+    (200, 2, False),    # one heartbeat lost on the bus, feedback every cycle: not a drive failure
+    (260, 2, True),     # two in a row: its heartbeat producer is gone
+    (160, 160, True),   # silent: no feedback either, stopped at 1.5 periods
+    (160, None, True),  # never a feedback
+])
+def test_heartbeat_check_tolerates_one_lost_heartbeat_only_while_feedback_flows(
+        tmp_path: Path, hb_age_ms: int, fb_age_ms: int | None, stops: bool) -> None:
+    from spray_hil.drivers.base import WheelFeedback
+    from spray_hil.protocol import DriveState
+
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={"loop": {"time_mode": "realtime"}}))
+    pair = _HealthOnly(hb_age_ms * 1_000_000, None if fb_age_ms is None else fb_age_ms * 1_000_000)
+    loop = ControlLoop(cfg, cfg.hil, "straight", pair, install_signal_handlers=False)  # type: ignore[arg-type]
+    assert cfg.hil.drive_logic.heartbeat_period_ns == 100_000_000
+    fb = WheelFeedback(cycle=0, counts=(0, 0), raw_counts=(0, 0), current_a=(0.0, 0.0),
+                       drive_state=(DriveState.ENABLED, DriveState.ENABLED), fault_flags=(0, 0),
+                       sync_sent_ns=0, received_ns=0, cmd_fresh=(True, True))
+    loop._k = 0  # a cycle on which the health is read
+    if stops:
+        with pytest.raises(SafetyStop, match="right drive heartbeat lost"):
+            loop._check_drives(fb, 0)
+    else:
+        loop._check_drives(fb, 0)
