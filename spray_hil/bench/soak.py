@@ -69,9 +69,14 @@ FrameKey = tuple[int, bool, bool, bool, bytes]
 # --------------------------------------------------------------- frame accounting
 
 def frame_key(frame: CanFrame) -> FrameKey:
-    """What a frame is on the wire, without its (receiver-local) timestamp."""
-    return (frame.arbitration_id, frame.is_extended_id, frame.is_remote_frame, frame.is_error_frame,
-            bytes(frame.data))
+    """What a frame is on the wire, without its (receiver-local) timestamp.
+
+    An error frame is its class alone: the binary link carries it as 8 zero bytes, python-can's
+    ASCII socketcand client as an extended frame with one byte; neither is on the wire.
+    """
+    if frame.is_error_frame:
+        return (frame.arbitration_id, False, False, True, b"")
+    return (frame.arbitration_id, frame.is_extended_id, frame.is_remote_frame, False, bytes(frame.data))
 
 
 def controller_ids(protocol: ProtocolConfig) -> frozenset[int]:
