@@ -87,20 +87,33 @@ class SyncClock:
     controller's robot keeps rolling until its watchdog trips), yet a SYNC that arrives a little
     late or early must not add or drop a period of motion: each SYNC advances to its own time in
     whole periods, counting the periods already free-run since the last one.
+
+    And the plant never runs ahead of the wall clock: SYNCs the drive takes in a burst (its own
+    process stalled, the frames queued) were sent a period apart, and the first of them already
+    brings the plant to the present; the others sample it without adding motion. (Forcing a
+    period per SYNC there put the robot periods ahead of the controller's model, which then
+    corrected with a burst of full-scale voltage.) The wall clock's phase is that of the
+    earliest-arriving SYNC, so ordinary delivery jitter never counts as "ahead".
     """
 
     def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None) -> None:
         self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
         self.t0_ns: int | None = None  # when the last SYNC came
         self.free_steps = 0  # periods free-run since then
+        self.steps = 0  # periods stepped since the first SYNC
+        self._phase_ns = 0  # the plant's period boundaries on the wall clock: phase + steps * period
 
     def on_sync(self, now_ns: int) -> None:
         if self.t0_ns is None:  # the first SYNC is t_0
-            self.t0_ns = now_ns
+            self.t0_ns = self._phase_ns = now_ns
             return
-        periods = max(1, round((now_ns - self.t0_ns) / self.period_ns))
-        for _ in range(periods - self.free_steps):
+        period = self.period_ns
+        wanted = max(1, round((now_ns - self.t0_ns) / period)) - self.free_steps
+        to_present = math.floor((now_ns - self._phase_ns) / period + 0.5) - self.steps
+        for _ in range(min(wanted, max(to_present, 0))):
             self._step()
+            self.steps += 1
+        self._phase_ns = min(self._phase_ns, now_ns - self.steps * period)
         self.t0_ns, self.free_steps = now_ns, 0
 
     def next_due_ns(self) -> int | None:
@@ -117,5 +130,6 @@ class SyncClock:
         while now_ns - self.t0_ns > (self.free_steps + 1.5) * self.period_ns:
             self._step()
             self.free_steps += 1
+            self.steps += 1
             if self._after_free is not None:
                 self._after_free()

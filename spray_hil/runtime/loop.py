@@ -119,6 +119,7 @@ class _Run:
     total_missed: int = 0
     miss_start_ns: int = 0  # from when the drives' current silence is counted
     stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
+    late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
 
 
 class ControlLoop:
@@ -303,8 +304,17 @@ class ControlLoop:
                     return
                 self._k = run.k
                 self._sleep_until(deadline_ns)
-                if time.monotonic_ns() - deadline_ns < self.period_ns or run.k <= run.k0:
+                late = time.monotonic_ns() - deadline_ns
+                if late < self.period_ns // 2 or run.k <= run.k0:
                     break
+                if late < self.period_ns:
+                    # the drives sample at SYNC: sent this late it would sample the plant half a
+                    # period or more off the time the observer assumes, and the estimate would jump
+                    # (a burst of full-scale corrections); coast this period instead, as after a stall
+                    self._coast(run, 1)
+                    run.late_skips += 1
+                    run.overruns += 1  # a coasted period like a stalled one (they are a part of the overruns)
+                    deadline_ns += self.period_ns
         start_ns = time.monotonic_ns()
         got_feedback = self._exchange(run, start_ns)
         if run.k > run.k0 and got_feedback:
@@ -332,12 +342,16 @@ class ControlLoop:
         behind = min(int(behind), run.n - run.k)
         if behind < 1:
             return deadline_ns
-        for _ in range(behind):
+        self._coast(run, behind)
+        run.overruns += int(behind)
+        return run.t0_ns + run.k * self.period_ns
+
+    def _coast(self, run: _Run, periods: int) -> None:
+        """``periods`` cycles on the controller's model alone (no bus I/O); the last one's command is sent next."""
+        for _ in range(periods):
             coasted = self.controller.step(run.k * self.period_ns, None)
             run.k += 1
         run.command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
-        run.overruns += int(behind)
-        return run.t0_ns + run.k * self.period_ns
 
     def _sleep_until(self, deadline_ns: int) -> None:
         sleep_until(deadline_ns, self.hil.loop.spin_us * 1000)
@@ -496,6 +510,7 @@ class ControlLoop:
             "overruns": run.overruns,
             "missed_feedback": run.total_missed,
             "stale_commands": run.stale_commands,
+            "late_skips": run.late_skips,
             "startup_syncs": self.startup_syncs,
             "jitter_us": run.jitter_ns.percentiles(),
             "latency_us": run.latency_ns.percentiles(),

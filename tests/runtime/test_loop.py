@@ -217,3 +217,41 @@ def test_heartbeat_check_tolerates_one_lost_heartbeat_only_while_feedback_flows(
             loop._check_drives(fb, 0)
     else:
         loop._check_drives(fb, 0)
+
+
+def test_a_wake_up_half_a_period_late_coasts_instead_of_sending_a_late_sync(tmp_path: Path) -> None:
+    """The drives sample at SYNC: one sent 0.7 periods late would sample the plant off the observer's time."""
+    from spray_hil.runtime import loop as loop_module
+
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
+        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
+                 "max_missed_feedback": 50, "max_stall_s": 0.25},
+        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
+    hil, channel = cfg.hil, f"late-{uuid.uuid4().hex}"
+    sim = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
+                        hil.drive_logic, "realtime")
+    thread = threading.Thread(target=sim.serve, daemon=True)
+    thread.start()
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+            loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
+            period = loop.period_ns
+            real_sleep = loop_module.sleep_until
+
+            def oversleep_once(deadline_ns: int) -> None:
+                if loop._k == 30:  # this one wake-up comes 0.7 periods late
+                    deadline_ns += int(0.7 * period)
+                real_sleep(deadline_ns)
+
+            loop._sleep_until = oversleep_once  # type: ignore[method-assign]
+            result = loop.run()
+    finally:
+        sim.close()
+        thread.join(5)
+    timing = result.timing
+    assert timing["late_skips"] >= 1 and timing["overruns"] >= timing["late_skips"]
+    assert timing["cycles"] + timing["overruns"] == 100  # the skipped period is coasted, not lost
+    syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
+    sniffer.shutdown()
+    assert 30 % 256 not in syncs[1:]  # no SYNC was sent for the period that woke late
