@@ -219,8 +219,12 @@ def test_heartbeat_check_tolerates_one_lost_heartbeat_only_while_feedback_flows(
         loop._check_drives(fb, 0)
 
 
-def test_a_wake_up_half_a_period_late_coasts_instead_of_sending_a_late_sync(tmp_path: Path) -> None:
-    """The drives sample at SYNC: one sent 0.7 periods late would sample the plant off the observer's time."""
+@pytest.mark.parametrize(("late_periods", "skipped"), [(0.7, 1), (3.3, 3)])
+def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
+        tmp_path: Path, late_periods: float, skipped: int) -> None:
+    """After a wake-up half a period or more late nothing computed before it is sent: the periods slept
+    through are coasted on the model (a SYNC sent that late would sample the plant off the observer's
+    time; a command computed before a stall is stale)."""
     from spray_hil.runtime import loop as loop_module
 
     cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
@@ -238,10 +242,12 @@ def test_a_wake_up_half_a_period_late_coasts_instead_of_sending_a_late_sync(tmp_
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
             period = loop.period_ns
             real_sleep = loop_module.sleep_until
+            woke_late: list[bool] = []
 
             def oversleep_once(deadline_ns: int) -> None:
-                if loop._k == 30:  # this one wake-up comes 0.7 periods late
-                    deadline_ns += int(0.7 * period)
+                if loop._k == 30 and not woke_late:  # this one wake-up comes late
+                    woke_late.append(True)
+                    deadline_ns += int(late_periods * period)
                 real_sleep(deadline_ns)
 
             loop._sleep_until = oversleep_once  # type: ignore[method-assign]
@@ -250,8 +256,9 @@ def test_a_wake_up_half_a_period_late_coasts_instead_of_sending_a_late_sync(tmp_
         sim.close()
         thread.join(5)
     timing = result.timing
-    assert timing["late_skips"] >= 1 and timing["overruns"] >= timing["late_skips"]
-    assert timing["cycles"] + timing["overruns"] == 100  # the skipped period is coasted, not lost
+    assert timing["overruns"] >= skipped and timing["late_skips"] >= (1 if skipped == 1 else 0)
+    assert timing["cycles"] + timing["overruns"] == 100  # the skipped periods are coasted, not lost
     syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
     sniffer.shutdown()
-    assert 30 % 256 not in syncs[1:]  # no SYNC was sent for the period that woke late
+    for k in range(30, 30 + skipped):  # no SYNC (nor the command before it) for the periods slept through
+        assert k % 256 not in syncs[1:], (k, syncs[25:40])
