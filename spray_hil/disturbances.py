@@ -94,10 +94,15 @@ class Disturbances:
     def white_block(self, block: int) -> list[float]:
         """Unit white noise of one block, flat (left, right, left, ...); the last block is kept."""
         if block != self._block_index:
-            rng = np.random.default_rng([self._seed, 0x3A1, block])
-            self._block = rng.standard_normal((WHITE_BLOCK, 2)).ravel().tolist()
+            self._block = self.draw_white_block(block)
             self._block_index = block
         return self._block
+
+    def draw_white_block(self, block: int) -> list[float]:
+        """The numbers of block ``block`` (a pure function of the seed and the index; nothing is kept)."""
+        rng = np.random.default_rng([self._seed, 0x3A1, block])
+        values: list[float] = rng.standard_normal((WHITE_BLOCK, 2)).ravel().tolist()
+        return values
 
     def _white(self, t_s: float) -> tuple[float, float]:
         if self.white_std_n_m == 0.0:

@@ -359,6 +359,7 @@ class RobotPlant:
         self._aux: Any = self._store(aux)
         self._pose: Pose | None = initial_pose
         self._white: Any = self._store([0.0] * 2)
+        self._white_next: tuple[int, Any] | None = None  # (block, its numbers) drawn ahead by prefetch()
         self._soil: Any = self._store(list(self._dist.soil_modes))
         self._rediscretize()
 
@@ -426,8 +427,21 @@ class RobotPlant:
             self._rediscretize()
         else:
             block = white_slot(float(aux[_TIME]), self._dist.white_period_s)[0]
-            self._white = self._store(self._dist.white_block(block))
+            ahead = self._white_next
+            self._white = ahead[1] if ahead is not None and ahead[0] == block else self._store(self._dist.white_block(block))
+            self._white_next = None
             aux[_WHITE_BLOCK] = block
+
+    def prefetch(self) -> None:
+        """Draw the next white-noise block now, so that :meth:`refresh` only swaps it in.
+
+        The same numbers as drawn at the refresh (a pure function of seed and block): a real-time
+        drive calls it between SYNCs, where the draw (tenths of a millisecond, milliseconds in a
+        process woken once a period) does not delay an answer. Cheap when already done.
+        """
+        nxt = int(self._aux[_WHITE_BLOCK]) + 1
+        if nxt >= 1 and (self._white_next is None or self._white_next[0] != nxt):
+            self._white_next = (nxt, self._store(self._dist.draw_white_block(nxt)))
 
     def kernel_state(self) -> tuple[Any, Any]:
         """(x, aux) as the inner loop takes them (float64 arrays compiled, lists in pure Python).

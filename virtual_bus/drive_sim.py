@@ -325,6 +325,8 @@ class VirtualDrives:
         """:meth:`housekeeping` where it can act: the serving loops call it after every wake-up."""
         if now_ns >= self.next_due_ns():
             self.housekeeping(now_ns)
+        if self._time_mode == "realtime":
+            self.plant.prefetch()  # between SYNCs, not on the path of an answer
 
     def stop(self) -> None:
         self._stop.set()

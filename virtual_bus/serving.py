@@ -93,8 +93,11 @@ class SyncClock:
     brings the plant to the present; the others sample it without adding motion. (Forcing a
     period per SYNC there put the robot periods ahead of the controller's model, which then
     corrected with a burst of full-scale voltage.) The wall clock's phase is that of the
-    earliest-arriving SYNC, so ordinary delivery jitter never counts as "ahead".
+    earliest-arriving of the first ``PHASE_SYNCS`` SYNCs (the warm-up's), so ordinary delivery
+    jitter never counts as "ahead"; it is then kept, as the two ends share one clock.
     """
+
+    PHASE_SYNCS = 64
 
     def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None) -> None:
         self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
@@ -102,6 +105,7 @@ class SyncClock:
         self.free_steps = 0  # periods free-run since then
         self.steps = 0  # periods stepped since the first SYNC
         self._phase_ns = 0  # the plant's period boundaries on the wall clock: phase + steps * period
+        self._syncs = 0
 
     def on_sync(self, now_ns: int) -> None:
         if self.t0_ns is None:  # the first SYNC is t_0
@@ -109,11 +113,14 @@ class SyncClock:
             return
         period = self.period_ns
         wanted = max(1, round((now_ns - self.t0_ns) / period)) - self.free_steps
-        to_present = math.floor((now_ns - self._phase_ns) / period + 0.5) - self.steps
+        # whole periods since the phase, a half rounded down: never a period the wall clock has not reached
+        to_present = math.ceil((now_ns - self._phase_ns) / period - 0.5) - self.steps
         for _ in range(min(wanted, max(to_present, 0))):
             self._step()
             self.steps += 1
-        self._phase_ns = min(self._phase_ns, now_ns - self.steps * period)
+        self._syncs += 1
+        if self._syncs < self.PHASE_SYNCS:  # later, a plant ahead would drag the phase with it
+            self._phase_ns = min(self._phase_ns, now_ns - self.steps * period)
         self.t0_ns, self.free_steps = now_ns, 0
 
     def next_due_ns(self) -> int | None:

@@ -27,11 +27,15 @@ def test_one_period_per_sync_under_delivery_jitter(jitter: list[int]) -> None:
 
 @given(st.lists(st.integers(-T // 2 + 1, T // 2 - 1), min_size=5, max_size=200))
 def test_the_plant_follows_the_wall_clock_under_larger_jitter(jitter: list[int]) -> None:
-    """Within a period of the SYNCs' own schedule, never drifting (a late SYNC brings the motion it was late for)."""
+    """Once the phase is set (an on-time warm-up), within a period of the SYNC schedule, never drifting."""
     clock, steps = _clock()
-    clock.on_sync(1_000_000_000)
-    for k, j in enumerate(jitter, start=1):
-        clock.on_sync(1_000_000_000 + k * T + j)
+    t = 1_000_000_000
+    clock.on_sync(t)
+    warm = SyncClock.PHASE_SYNCS
+    for k in range(1, warm + 1):
+        clock.on_sync(t + k * T)
+    for k, j in enumerate(jitter, start=warm + 1):
+        clock.on_sync(t + k * T + j)
         assert abs(len(steps) - k) <= 1
 
 
