@@ -138,7 +138,12 @@ class LocalPort(can.BusABC):
         node, loop = self._node, self._loop
         if node is None or loop is None:
             return
-        self._guarded(node.housekeeping_if_due, self._clock())
+        if self._pending:
+            # after a stall of this process the timer can come before the frames that arrived
+            # meanwhile: they are taken first, or a watchdog would judge commands already here as missing
+            self._deliver()
+        else:
+            self._guarded(node.housekeeping_if_due, self._clock())
         self._tick = loop.call_later(self._tick_s, self._on_tick)
 
     def _guarded(self, call: Callable[..., None], *args: Any) -> None:

@@ -172,3 +172,36 @@ def test_a_flood_on_another_id_never_reaches_the_filtered_controller(hub_factory
     controller = min((c for c in stats["clients"] if 0 < c["frames_in"] < 1000), key=lambda c: c["frames_out"])
     assert flood_in > 10 * controller["frames_out"]  # the hub kept the flood from the controller
     assert controller["frames_out"] >= 2 * 59  # and still delivered every feedback
+
+
+def test_frames_already_here_are_taken_before_the_timers_run() -> None:
+    """A tick that comes first after a stall must not judge frames waiting for their turn as missing."""
+    import asyncio
+
+    from spray_hil.virtual_bus.fastlink import RECORD
+
+    calls: list[str] = []
+
+    class Node:
+        def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
+            calls.append(f"frames:{len(frames)}")
+
+        def housekeeping_if_due(self, now_ns: int) -> None:
+            calls.append("timers")
+
+    class Channel:
+        def join(self, _port: object) -> None: ...
+
+        def leave(self, _port: object) -> None: ...
+
+    async def scenario() -> None:
+        port = LocalPort("can0", tick_s=10.0)
+        _PORTS.append(port)
+        port.attach(Channel(), Node())  # type: ignore[arg-type]
+        port.enqueue(RECORD.pack(0x201, 7, 0, bytes(7)), 7)  # arrived; its delivery is queued behind
+        port._on_tick()  # the timer that was already due
+        await asyncio.sleep(0)
+        port.detach()
+
+    asyncio.run(scenario())
+    assert calls[0] == "frames:1" and "timers" in calls
