@@ -98,30 +98,23 @@ class LocalPort(can.BusABC):
 
     # ---------------------------------------------------------------- the channel's Receiver
     def enqueue(self, line: bytes, data_len: int, error: bool = False) -> bool:
-        if self._node is None:
-            return False
-        self._pending.append(line)
-        if not self._scheduled:
-            self._scheduled = True
-            assert self._loop is not None
-            self._loop.call_soon(self._deliver)
-        return True
+        return self.enqueue_records([line], [data_len]) == 1
 
     def enqueue_records(self, records: list[bytes], data_lens: list[int]) -> int:
         if self._node is None:
             return 0
         self._pending.extend(records)
-        if not self._scheduled:
+        if not self._scheduled:  # one turn of the node for everything routed before it runs
             self._scheduled = True
             assert self._loop is not None
             self._loop.call_soon(self._deliver)
         return len(records)
 
-    def pause_reading(self) -> None:  # a node on the bus itself has no transmit queue to hold back
-        pass
+    def pause_reading(self) -> None:
+        """Nothing to hold back: a node on the bus itself has no transmit queue the channel could fill."""
 
     def resume_reading(self) -> None:
-        pass
+        """See :meth:`pause_reading`."""
 
     def _deliver(self) -> None:
         self._scheduled = False

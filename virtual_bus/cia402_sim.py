@@ -19,6 +19,7 @@ Watchdogs and heartbeats always use the wall clock.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import struct
@@ -354,10 +355,8 @@ class VirtualCia402Drives:
         self.stop()
         bus, self._bus = self._bus, None  # type: ignore[assignment]
         if bus is not None:
-            try:
+            with contextlib.suppress(can.CanError, OSError):  # a broken link fails to close too: nothing to keep
                 bus.shutdown()
-            except (can.CanError, OSError):
-                pass
 
     def __enter__(self) -> VirtualCia402Drives:
         return self

@@ -36,6 +36,7 @@ the watchdog trips, the plant coasts) and re-attaches when it comes back.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import secrets
 import threading
@@ -391,10 +392,8 @@ class VirtualDrives:
         self.stats.tx_offline += len(self._outbox)
         self._outbox = []
         if bus is not None:
-            try:
+            with contextlib.suppress(can.CanError, OSError):  # a broken link fails to close too: nothing to keep
                 bus.shutdown()
-            except (can.CanError, OSError):
-                pass
 
     def close(self) -> None:
         """Stop and shut the bus down; safe to call twice."""

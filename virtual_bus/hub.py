@@ -28,6 +28,7 @@ bus_off_suppressed bus_off_episodes}``.  ``frames_routed`` counts frames put on 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import concurrent.futures
 import json
 import logging
@@ -75,10 +76,8 @@ class FineEpollSelector(selectors.EpollSelector):
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         if timeout is not None and 0 < timeout < _FINE_TIMEOUT_S:
-            try:
+            with contextlib.suppress(InterruptedError):  # a signal ends the wait early: the loop looks again
                 select.select([self._selector.fileno()], [], [], timeout)  # type: ignore[attr-defined]
-            except InterruptedError:
-                pass
             timeout = 0
         return super().select(timeout)
 

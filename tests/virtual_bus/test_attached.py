@@ -90,7 +90,7 @@ def test_a_failing_node_is_counted_and_the_bus_keeps_routing(hub_factory: HubFac
             raise RuntimeError("firmware bug")
 
         def housekeeping_if_due(self, now_ns: int) -> None:
-            pass
+            """No timers: only the frames matter here."""
 
     hub = hub_factory()
     port = LocalPort("can0")
@@ -131,11 +131,13 @@ def test_the_node_is_ticked_between_frames(hub_factory: HubFactory) -> None:
 
 
 class _Quiet:
+    """A node that takes frames and ticks and does nothing with them (only its attachment is tested)."""
+
     def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
-        pass
+        """Takes the frames, keeps none."""
 
     def housekeeping_if_due(self, now_ns: int) -> None:
-        pass
+        """No timers."""
 
 
 def test_a_flood_on_another_id_never_reaches_the_filtered_controller(hub_factory: HubFactory) -> None:
