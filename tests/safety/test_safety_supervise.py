@@ -157,7 +157,9 @@ def test_silent_or_restarted_drive_endpoint_is_detected_and_motion_resumes_only_
         ctrl.send_signal(signal.SIGUSR1)
         resumed_ns = ctrl.wait_line("supervise: running", 20, occurrence=2)
         wait_until(lambda: _enabled_since(sniffer, resumed_ns), 20, "drives ENABLED again")
-        assert any(cmd.enable and cmd.voltage_v != 0.0 for _, cmd in sniffer.commands(resumed_ns))
+        # the heartbeat saying ENABLED may reach the sniffer before the first command that moves
+        assert wait_until(lambda: any(cmd.enable and cmd.voltage_v != 0.0 for _, cmd in sniffer.commands(resumed_ns)),
+                          10, "motion commanded again after the resume")
         summary = _finish(ctrl)
     finally:
         if ctrl.poll() is None:
