@@ -27,16 +27,16 @@ def test_controller_brings_the_drives_up_to_operation_enabled_and_back_to_a_safe
             ctl = rig.start_controller(port, "lockstep", "--duration", "6", "--no-telemetry", config=CONFIG,
                                        scenario="straight")
             done = ctl.wait(300)
-            ended_ns = time.monotonic_ns()  # the drives' clock too (CLOCK_MONOTONIC is one per machine)
             summary = rig.last_json(done.stdout)
             assert done.returncode == 0, done.stderr
             assert summary["fault"] == "" and summary["timing"]["cycles"] >= 3000
         finally:
             sim = rig.last_json(drives.stop().stdout)
-        # once the controller is gone its heartbeat stops, and a drive still running 300 ms later
-        # rightly reports the lost master (0x8130): only what happened while it ran counts here
-        during_run = [e for e in sim["emcy"] if e["t_ns"] < ended_ns]
-        assert sim["family"] == "cia402" and sim["syncs"] >= 3000 and during_run == []
+        # once the controller stops its heartbeat (its shutdown, which may take longer than the drives'
+        # 300 ms consumer time on a loaded machine) a drive rightly reports the lost master (0x8130); a
+        # loss during the run would have stopped it (fault, cycles above). Every other EMCY is an error.
+        others = [e for e in sim["emcy"] if e["code"] != 0x8130]
+        assert sim["family"] == "cia402" and sim["syncs"] >= 3000 and others == []
         events = [e["state"] for e in sim["nodes"][0]["events"]]
         assert events[:3] == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
         assert sim["states"] == ["SWITCH ON DISABLED", "SWITCH ON DISABLED"]  # quick stop, disable voltage
