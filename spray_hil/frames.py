@@ -54,6 +54,15 @@ class CanFrame:
     timestamp_ns: int = 0
 
     def __post_init__(self) -> None:
+        # the common frame (bytes, int id and time, a standard data frame) in one test: codecs build
+        # several per control cycle on both ends of the bus; anything else takes the checks below
+        data, aid, ts = self.data, self.arbitration_id, self.timestamp_ns
+        if (type(data) is bytes and type(aid) is int and type(ts) is int and len(data) <= MAX_DLC
+                and 0 <= aid <= STD_ID_MAX and ts >= 0 and not self.is_remote_frame and not self.is_error_frame):
+            return
+        self._check()
+
+    def _check(self) -> None:
         if isinstance(self.data, (bytearray, memoryview)):
             object.__setattr__(self, "data", bytes(self.data))
         if not isinstance(self.data, bytes):

@@ -15,7 +15,6 @@ alive-counter window, watchdog) live in :mod:`spray_hil.drive_logic`.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -73,6 +72,9 @@ class DriveState(IntEnum):
     DISABLED = 0
     ENABLED = 1
     FAULT = 2
+
+
+_DRIVE_STATES = tuple(DriveState)  # by code: DriveState(code) costs an enum call per frame
 
 
 class FaultFlags(IntFlag):
@@ -233,7 +235,14 @@ def crc8_autosar(data: bytes) -> int:
 
 def frame_crc(arbitration_id: int, body: bytes) -> int:
     """CRC of a frame: over the 11-bit id (little-endian, 2 bytes) then the payload sans CRC byte."""
-    return crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
+    if not 0 <= arbitration_id <= 0xFFFF:  # what bytes() refuses, refused as before
+        return crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
+    # crc8_autosar over the id's two bytes and the body, without building the joined bytes
+    table = _CRC8H2F
+    crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ (arbitration_id >> 8)]
+    for byte in body:
+        crc = table[crc ^ byte]
+    return crc ^ 0xFF
 
 
 def _seal(arbitration_id: int, body: bytes, timestamp_ns: int) -> CanFrame:
@@ -246,12 +255,16 @@ _CMD_RESERVED = 0xE000
 
 
 def _check_node(node_id: int, cfg: ProtocolConfig, *, allow_broadcast: bool = False) -> None:
+    if type(node_id) is int and (node_id == cfg.left_node_id or node_id == cfg.right_node_id):
+        return
     allowed = cfg.node_ids + ((BROADCAST_NODE,) if allow_broadcast else ())
     if node_id not in allowed:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"node id {node_id!r} is not one of {allowed}")
 
 
 def _check_uint(name: str, value: int, limit: int) -> None:
+    if type(value) is int and 0 <= value < limit:
+        return
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < limit:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"{name}={value!r} outside 0..{limit - 1}")
 
@@ -345,8 +358,24 @@ _ENCODERS = {
 
 
 # ------------------------------------------------------------------ decode
-@functools.lru_cache(maxsize=32)
+# id(cfg) → (cfg, table): a cache keyed by the config's identity, checked by ``is``. An
+# lru_cache keyed by the (frozen, hashable) model hashes all its fields on every lookup,
+# which is a good part of a decode; a run holds one config for its whole life.
+_ID_TABLES: dict[int, tuple[ProtocolConfig, dict[int, tuple[str, int]]]] = {}
+
+
 def _id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
+    hit = _ID_TABLES.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1]
+    table = _build_id_table(cfg)
+    if len(_ID_TABLES) >= 32:
+        _ID_TABLES.clear()
+    _ID_TABLES[id(cfg)] = (cfg, table)
+    return table
+
+
+def _build_id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
     table = {cfg.nmt_id: ("nmt", BROADCAST_NODE), cfg.sync_id: ("sync", BROADCAST_NODE)}
     for node in cfg.node_ids:
         table[cfg.command_id(node)] = ("command", node)
@@ -416,7 +445,7 @@ def _decode_feedback(frame: CanFrame, node: int, cfg: ProtocolConfig) -> Feedbac
     if state > DriveState.FAULT:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"drive state code {state}", frame)
     return Feedback(
-        node, data[6], counts, raw * CURRENT_SCALE_A, DriveState(state), bool(word & 0x4000), bool(word & 0x8000)
+        node, data[6], counts, raw * CURRENT_SCALE_A, _DRIVE_STATES[state], bool(word & 0x4000), bool(word & 0x8000)
     )
 
 

@@ -62,6 +62,7 @@ from spray_hil.trajectories import ReferenceSample, end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
 UNTIL_STOPPED = math.inf  # ``duration_s``: until a stop request, a signal or the end of the trajectory
+_STATE_NAMES = {int(s): s.name for s in DriveState}  # DriveState(code).name costs an enum call per wheel and cycle
 
 
 @dataclass
@@ -544,5 +545,5 @@ class ControlLoop:
             motor_speed_rad_s=e.speed_rad_s, wheel_speed_rad_s=e.speed_rad_s * self._wheel_per_motor,
             desired_motor_angle_rad=w.desired_angle_rad, error_rad=w.error_rad, error_rate_rad_s=w.error_rate_rad_s,
             error_accel_rad_s2=w.error_accel_rad_s2, sliding_s=w.sliding_s, voltage_v=w.voltage_v,
-            current_a=fb.current_a[i], drive_state=DriveState(fb.drive_state[i]).name, fault_flags=int(fb.fault_flags[i]),
+            current_a=fb.current_a[i], drive_state=_STATE_NAMES[fb.drive_state[i]], fault_flags=int(fb.fault_flags[i]),
         )

@@ -66,6 +66,24 @@ def test_crc_table_matches_bitwise_reference(data: bytes) -> None:
     assert crc8_autosar(data) == _bitwise_crc8_autosar(data)
 
 
+@settings(deadline=None)
+@given(st.integers(0, 0xFFFF), st.binary(max_size=8))
+def test_frame_crc_is_the_crc_of_the_id_bytes_then_the_body(arbitration_id: int, body: bytes) -> None:
+    # frame_crc runs the table over the id without building the joined bytes: the same CRC
+    expected = _bitwise_crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
+    assert frame_crc(arbitration_id, body) == expected
+
+
+def test_equal_configs_decode_alike_and_a_changed_config_is_not_served_a_stale_id_table() -> None:
+    frame = encode(Feedback(1, 3, 77, 0.5, DriveState.ENABLED), CFG)
+    assert decode(frame, ProtocolConfig()) == decode(frame, CFG)
+    moved = ProtocolConfig(feedback_base_id=0x280)
+    with pytest.raises(FrameRejected) as err:
+        decode(frame, moved)  # 0x181 is no feedback id of this config
+    assert err.value.reason is RejectReason.UNKNOWN_ID
+    assert decode(encode(Feedback(1, 3, 77, 0.5, DriveState.ENABLED), moved), moved).counts_raw == 77
+
+
 # ------------------------------------------------------- byte literals
 LITERALS = [
     # 12 V = 0x2EE0; alive 5 | enable bit 12 = 0x1005; session 0xBEEF; all little-endian
