@@ -8,7 +8,9 @@ thread and must return at once and never raise for a full queue or a dead
 link: a sink that falls behind drops (and counts), it never slows control.
 
 =================  =========================================================
-``log_state``      one :class:`~spray_hil.state.LoopState` per control cycle
+``log_state``      one :class:`~spray_hil.state.LoopState` per control cycle (a sink may
+                   also offer ``log_state_row``, taking the same state as one flat tuple,
+                   :data:`~spray_hil.state.ROW_FIELDS`: the loop then builds no objects for it)
 ``log_fault``      a fault declared by ``source`` (the controller, a drive)
 ``log_frame``      one CAN frame sent ("tx") or received ("rx")
 ``log_event``      a named event with a JSON-serialisable object (supervisor)
@@ -17,11 +19,11 @@ link: a sink that falls behind drops (and counts), it never slows control.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 from spray_hil.frames import CanFrame
-from spray_hil.state import LoopState
+from spray_hil.state import LoopState, StateRow, state_from_row
 
 
 class LoopSink(Protocol):
@@ -57,6 +59,9 @@ class SinkFanout:
 
     def __init__(self, *sinks: LoopSink | None) -> None:
         self.sinks: tuple[LoopSink, ...] = tuple(s for s in sinks if s is not None)
+        # per sink: its log_state_row if it takes rows, else None (it is handed the LoopState)
+        self._row_takers: tuple[Callable[[StateRow], None] | None, ...] = tuple(
+            getattr(s, "log_state_row", None) for s in self.sinks)
 
     @property
     def empty(self) -> bool:
@@ -66,6 +71,18 @@ class SinkFanout:
     def log_state(self, state: LoopState) -> None:
         for sink in self.sinks:
             sink.log_state(state)
+
+    def log_state_row(self, row: StateRow) -> None:
+        """The cycle's state as a row (spray_hil.state.ROW_FIELDS): sinks that take rows get it as
+        it is, the others one LoopState built from it (once, shared)."""
+        state: LoopState | None = None
+        for sink, take_row in zip(self.sinks, self._row_takers):
+            if take_row is not None:
+                take_row(row)
+            else:
+                if state is None:
+                    state = state_from_row(row)
+                sink.log_state(state)
 
     def log_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
         for sink in self.sinks:

@@ -170,6 +170,45 @@ _FAST_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=True)
 _STRICT_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 
 
+# ------------------------------------------------------------------ rows
+# A LoopState flattened to one tuple: LOOP_FIELDS in order, each wheel field replaced by its
+# WHEEL_FIELDS ("left.voltage_v", …). The control loop builds a row per cycle (one tuple instead
+# of three frozen objects, a third of the loop's cost of a state) and hands it to sinks that
+# take rows (the flight recorder packs it at once; telemetry builds the LoopState in its own
+# thread, for the samples it publishes); a sink without ``log_state_row`` gets the LoopState.
+def _flattened() -> tuple[tuple[str, str], ...]:
+    out: list[tuple[str, str]] = []
+    for name, kind in LOOP_FIELDS:
+        if kind == "wheel":
+            out.extend((f"{name}.{w}", wk) for w, wk in WHEEL_FIELDS)
+        else:
+            out.append((name, kind))
+    return tuple(out)
+
+
+ROW_FIELDS: Final[tuple[tuple[str, str], ...]] = _flattened()
+ROW_INDEX: Final[dict[str, int]] = {name: i for i, (name, _) in enumerate(ROW_FIELDS)}
+StateRow = tuple[Any, ...]
+#: LoopState → its row
+row_of: Final = attrgetter(*(name for name, _ in ROW_FIELDS))
+_LEFT0, _RIGHT0 = ROW_INDEX[f"left.{WHEEL_FIELDS[0][0]}"], ROW_INDEX[f"right.{WHEEL_FIELDS[0][0]}"]
+_N_WHEEL = len(WHEEL_FIELDS)
+
+
+def state_from_row(row: StateRow) -> LoopState:
+    """The LoopState of a row (the inverse of :data:`row_of`)."""
+    if len(row) != len(ROW_FIELDS):
+        raise FrameError(f"LoopState row: {len(row)} values, expected {len(ROW_FIELDS)}")
+    values: dict[str, Any] = {}
+    for name, kind in LOOP_FIELDS:
+        if kind == "wheel":
+            first = _LEFT0 if name == "left" else _RIGHT0
+            values[name] = WheelState(**dict(zip(_WHEEL_NAMES, row[first:first + _N_WHEEL])))
+        else:
+            values[name] = row[ROW_INDEX[name]]
+    return LoopState(**values)
+
+
 def _wheel_dict(wheel: WheelState) -> dict[str, Any]:
     return dict(zip(_WHEEL_NAMES, _get_wheel(wheel)))
 

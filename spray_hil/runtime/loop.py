@@ -57,7 +57,7 @@ from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.streaming import LogHistogram, StreamingMetrics, wrap_angle
 from spray_hil.trace import TraceWindow
-from spray_hil.state import SCHEMA_VERSION, LoopState, WheelState
+from spray_hil.state import SCHEMA_VERSION, StateRow
 from spray_hil.trajectories import ReferenceSample, end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
@@ -463,7 +463,7 @@ class ControlLoop:
             run.history_u.append(out.voltage_v)
             run.history_c.append(fb.counts)
         if not self._sink.empty:
-            self._sink.log_state(self._state(
+            self._sink.log_state_row(self._state_row(
                 k, t_ns, out, ref, fb, jitter, latency, compute, run.overruns,
             ))
         if self._on_cycle is not None:
@@ -521,29 +521,29 @@ class ControlLoop:
         fault = "" if stop is None else stop.reason
         return LoopResult(cycles, metrics, timing, fault, self._stop_reason, trace, run.history_u, run.history_c)
 
-    def _state(
+    def _state_row(
         self, k: int, t_ns: int, out: ControlOutput, ref: ReferenceSample, fb: WheelFeedback,
         jitter_ns: int, latency_ns: int, compute_ns: int, overruns: int,
-    ) -> LoopState:
-        """The cycle's LoopState (the one place the loop builds it)."""
-        left, right = (self._wheel_state(w, fb, i) for i, w in enumerate((out.left, out.right)))
-        p = out.pose
-        return LoopState(
-            schema_version=SCHEMA_VERSION, robot=self.cfg.robot.name, t_ns=t_ns, cycle=k,
-            controller=self.cfg.controller.kind, scenario=self.scenario,
-            ref_x_m=ref.x_m, ref_y_m=ref.y_m, ref_theta_rad=ref.theta_rad, x_m=p.x_m, y_m=p.y_m, theta_rad=p.theta_rad,
-            err_x_m=out.pose_error[0], err_y_m=out.pose_error[1], err_theta_rad=out.pose_error[2],
-            position_error_m=math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m), left=left, right=right,
-            period_ns=self.period_ns, jitter_ns=jitter_ns, latency_ns=latency_ns, compute_ns=compute_ns,
-            overruns=overruns, safe_state=False, fault="",
-        )
+    ) -> StateRow:
+        """The cycle's LoopState as its row (the one place the loop builds it; order: ROW_FIELDS).
 
-    def _wheel_state(self, w: WheelInternals, fb: WheelFeedback, i: int) -> WheelState:
-        e = w.estimate
-        return WheelState(
-            motor_angle_rad=e.angle_rad, wheel_angle_rad=e.angle_rad * self._wheel_per_motor,
-            motor_speed_rad_s=e.speed_rad_s, wheel_speed_rad_s=e.speed_rad_s * self._wheel_per_motor,
-            desired_motor_angle_rad=w.desired_angle_rad, error_rad=w.error_rad, error_rate_rad_s=w.error_rate_rad_s,
-            error_accel_rad_s2=w.error_accel_rad_s2, sliding_s=w.sliding_s, voltage_v=w.voltage_v,
-            current_a=fb.current_a[i], drive_state=_STATE_NAMES[fb.drive_state[i]], fault_flags=int(fb.fault_flags[i]),
+        One tuple instead of three frozen objects: the recorder packs it as it is, telemetry
+        builds the LoopState in its own thread for the samples it publishes.
+        """
+        p, lw, rw = out.pose, out.left, out.right
+        le, re_ = lw.estimate, rw.estimate
+        g = self._wheel_per_motor
+        current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
+        return (
+            SCHEMA_VERSION, self.cfg.robot.name, t_ns, k, self.cfg.controller.kind, self.scenario,
+            ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
+            out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m),
+            # left, then right: WHEEL_FIELDS
+            le.angle_rad, le.angle_rad * g, le.speed_rad_s, le.speed_rad_s * g, lw.desired_angle_rad,
+            lw.error_rad, lw.error_rate_rad_s, lw.error_accel_rad_s2, lw.sliding_s, lw.voltage_v,
+            current[0], _STATE_NAMES[state[0]], int(flags[0]),
+            re_.angle_rad, re_.angle_rad * g, re_.speed_rad_s, re_.speed_rad_s * g, rw.desired_angle_rad,
+            rw.error_rad, rw.error_rate_rad_s, rw.error_accel_rad_s2, rw.sliding_s, rw.voltage_v,
+            current[1], _STATE_NAMES[state[1]], int(flags[1]),
+            self.period_ns, jitter_ns, latency_ns, compute_ns, overruns, False, "",
         )

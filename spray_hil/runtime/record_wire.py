@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import json
 import struct
-from operator import attrgetter
+from operator import attrgetter, itemgetter
 from typing import Any, Final
 
 from spray_hil.frames import CanFrame
-from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, FaultEvent, LoopState, WheelState
+from spray_hil.state import LOOP_FIELDS, ROW_INDEX, WHEEL_FIELDS, FaultEvent, LoopState, StateRow, WheelState
 
 FRAME, STATE, FAULT, EVENT, COUNTS, HELLO = range(6)
 KINDS: Final = ("frames", "states", "faults", "events")
@@ -77,6 +77,13 @@ def pack_state(log_time_ns: int, state: LoopState) -> bytes:
     return StatePacker().pack(log_time_ns, state)
 
 
+# the same numbers and strings taken from a LoopState row (spray_hil.state.ROW_FIELDS)
+_row_numbers: Final = itemgetter(*(ROW_INDEX[LOOP_FIELDS[i][0]] for i in _LOOP_NUM), *(
+    ROW_INDEX[f"{wheel}.{WHEEL_FIELDS[i][0]}"] for wheel in ("left", "right") for i in _WHEEL_NUM))
+_row_strings: Final = itemgetter(*(ROW_INDEX[LOOP_FIELDS[i][0]] for i in _LOOP_STR), *(
+    ROW_INDEX[f"{wheel}.{WHEEL_FIELDS[i][0]}"] for wheel in ("left", "right") for i in _WHEEL_STR))
+
+
 class StatePacker:
     """:func:`pack_state` that encodes the state's strings only when they change.
 
@@ -92,12 +99,18 @@ class StatePacker:
         self._tail = b""
 
     def pack(self, log_time_ns: int, state: LoopState) -> bytes:
-        strings = _get_strings(state)
+        return self._pack(log_time_ns, _get_numbers(state), _get_strings(state))
+
+    def pack_row(self, log_time_ns: int, row: StateRow) -> bytes:
+        """:meth:`pack` of the LoopState whose row (spray_hil.state.ROW_FIELDS) this is: the same bytes."""
+        return self._pack(log_time_ns, _row_numbers(row), _row_strings(row))
+
+    def _pack(self, log_time_ns: int, numbers: tuple[Any, ...], strings: tuple[str, ...]) -> bytes:
         if strings != self._strings:
             encoded = [s.encode() for s in strings]
             self._strings, self._lengths, self._tail = strings, tuple(map(len, encoded)), b"".join(encoded)
         return _STATE_HEAD.pack(STATE, _STATE_NUMS.size + len(self._tail), log_time_ns,
-                                *_get_numbers(state), *self._lengths) + self._tail
+                                *numbers, *self._lengths) + self._tail
 
 
 def _strings(*texts: str) -> bytes:

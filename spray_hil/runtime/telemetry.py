@@ -63,7 +63,7 @@ from spray_hil.frames import CanFrame
 from spray_hil.hil_config import TelemetryConfig
 from spray_hil.runtime.handoff import drain_until_closed
 from spray_hil.schemas import SCHEMA_FILES, schema_bytes
-from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, dumps_compact, to_json_bytes
+from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, StateRow, dumps_compact, state_from_row, to_json_bytes
 from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
 
 ROBOT_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
@@ -180,6 +180,10 @@ class TelemetryStats:
     last_error: str
 
 
+def _as_state(sample: LoopState | StateRow) -> LoopState:
+    return sample if isinstance(sample, LoopState) else state_from_row(sample)
+
+
 class TelemetryPublisher:
     """Publishes decimated LoopState samples and fault events of one robot over Zenoh.
 
@@ -212,10 +216,12 @@ class TelemetryPublisher:
         self._every = max(1, round(loop_rate_hz / cfg.rate_hz))
         self._countdown = 1  # the first state goes out at once
         # (sample, wall-clock Unix ns when the loop handed it over): the Zenoh timestamp
-        self._queue: deque[tuple[LoopState, int]] = deque(maxlen=cfg.queue_size)
+        # a LoopState, or the row of one (spray_hil.state.ROW_FIELDS), built into one in this
+        # publisher's thread: the loop's thread never builds the objects of a sample it publishes
+        self._queue: deque[tuple[LoopState | StateRow, int]] = deque(maxlen=cfg.queue_size)
         self._faults: deque[tuple[FaultEvent, int]] = deque(maxlen=FAULT_QUEUE_SIZE)
         self._wake = threading.Event()
-        self._latest: LoopState | None = None
+        self._latest: LoopState | StateRow | None = None
         self._last_fault: FaultEvent | None = None
         self._config_json: bytes | None = None
         self._offered = self._taken = self._published = self._errors = 0
@@ -281,6 +287,10 @@ class TelemetryPublisher:
         self._queue.append((state, self._wall_clock_ns()))  # a full deque drops its oldest entry
         self._wake.set()
 
+    def offer_row(self, row: StateRow) -> None:
+        """:meth:`offer` of the LoopState whose row this is (spray_hil.state.ROW_FIELDS)."""
+        self.offer(row)  # type: ignore[arg-type]  # the queue and the status take either
+
     def offer_fault(self, t_ns: int, source: str, code: str, reason: str) -> None:
         """Queue a fault event for publication (not decimated, never blocks)."""
         event = FaultEvent(t_ns, source, code, reason)
@@ -295,6 +305,7 @@ class TelemetryPublisher:
     # telemetry carries; frames (bus rate) and supervisor events belong to the flight
     # log only, so a live viewer's link is never filled with them.
     log_state = offer
+    log_state_row = offer_row
     log_fault = offer_fault
 
     def log_frame(self, direction: str, frame: CanFrame) -> None:
@@ -326,7 +337,8 @@ class TelemetryPublisher:
 
     def status(self) -> dict[str, Any]:
         """What the status queryable answers."""
-        latest, last_fault = self._latest, self._last_fault
+        latest = None if self._latest is None else _as_state(self._latest)
+        last_fault = self._last_fault
         summary = None
         if latest is not None:
             summary = {k: getattr(latest, k) for k in (
@@ -361,7 +373,7 @@ class TelemetryPublisher:
             except IndexError:  # pragma: no cover - only this thread pops
                 break
             self._taken += 1
-            if self._put(self._state_pub, lambda: to_json_bytes(state), state_ns):
+            if self._put(self._state_pub, lambda: to_json_bytes(_as_state(state)), state_ns):
                 self._published += 1
 
     def _put(self, publisher: zenoh.Publisher, encode: Callable[[], bytes], unix_ns: int) -> bool:

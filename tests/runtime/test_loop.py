@@ -27,7 +27,7 @@ from spray_hil.protocol import NmtCommand, NmtCommandCode, VoltageCommand, decod
 from spray_hil.hil_config import HilConfig
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.simulator import simulate
-from spray_hil.state import LoopState
+from spray_hil.state import ROW_FIELDS, LoopState, state_from_row
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
 from spray_hil.runtime.rig import config_with_hil
@@ -120,6 +120,44 @@ def test_states_reach_every_sink_once_per_cycle_and_match_the_simulator(
     assert np.array_equal(u, simulate(cfg, "straight", DURATION_S).trace.voltage_v)  # the sinks change nothing
     assert all(s.latency_ns >= 0 and s.jitter_ns == 0 and s.overruns == 0 for s in rec.states)
     assert res.timing["cycles"] == n and res.timing["missed_feedback"] == 0 and res.timing["overruns"] == 0
+
+
+class RowSink(ListSink):
+    """A sink that takes rows (as the flight recorder and telemetry do); keeps them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: list[tuple[Any, ...]] = []
+
+    def log_state_row(self, row: tuple[Any, ...]) -> None:
+        self.rows.append(row)
+
+
+def test_the_row_a_cycle_hands_the_sinks_is_the_cycles_state_field_by_field(
+    setup: tuple[Config, HilConfig], channel: str, drives: VirtualDrives,
+) -> None:
+    cfg, hil = setup
+    rows, objs, outs = RowSink(), ListSink(), []
+    with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+        ControlLoop(cfg, hil, "straight", pair, duration_s=DURATION_S, telemetry=rows, recorder=objs,
+                    install_signal_handlers=False, on_cycle=lambda k, out: outs.append(out)).run()
+    assert rows.states == [] and len(rows.rows) == len(objs.states) == len(outs) > 0
+    g = 1.0 / cfg.drive.gear_ratio
+    for row, state, out in zip(rows.rows, objs.states, outs):
+        assert state_from_row(row) == state  # the other sink was handed the LoopState of the same row
+        by_name = dict(zip((n for n, _ in ROW_FIELDS), row))
+        for side, wheel, internals, volts in (("left", state.left, out.left, out.voltage_v[0]),
+                                              ("right", state.right, out.right, out.voltage_v[1])):
+            assert by_name[f"{side}.voltage_v"] == wheel.voltage_v == volts == internals.voltage_v
+            assert by_name[f"{side}.motor_angle_rad"] == internals.estimate.angle_rad
+            assert by_name[f"{side}.wheel_speed_rad_s"] == internals.estimate.speed_rad_s * g
+            assert by_name[f"{side}.sliding_s"] == internals.sliding_s
+            assert by_name[f"{side}.drive_state"] == wheel.drive_state
+        assert (state.x_m, state.y_m, state.theta_rad) == (out.pose.x_m, out.pose.y_m, out.pose.theta_rad)
+        assert (state.err_x_m, state.err_y_m, state.err_theta_rad) == out.pose_error
+        assert state.period_ns == cfg.controller.period_ns and state.fault == "" and not state.safe_state
+    # the first cycle's counts come from the SYNC before ENABLE
+    assert [s.left.drive_state for s in objs.states] == ["DISABLED"] + ["ENABLED"] * (len(outs) - 1)
 
 
 def test_no_drives_is_a_startup_safety_stop_recorded_once(

@@ -23,7 +23,7 @@ from spray_hil.frames import EXT_ID_MAX, STD_ID_MAX, CanFrame
 from spray_hil.runtime import record_wire as wire
 from spray_hil.runtime.mcap_writer import FastWriter
 from spray_hil.runtime.recorder_proc import can_frame_json, frame_record_json, state_values_json
-from spray_hil.state import LOOP_FIELDS, WHEEL_FIELDS, example_state, to_json_bytes
+from spray_hil.state import LOOP_FIELDS, ROW_FIELDS, WHEEL_FIELDS, example_state, row_of, state_from_row, to_json_bytes
 
 
 def _body(record: bytes) -> bytes:
@@ -163,3 +163,13 @@ def test_pose_and_transform_json_carry_the_values_and_leave_non_finite_out(t_ns:
         assert pose["pose"]["orientation"]["z"] == math.sin(yaw / 2) == tf["rotation"]["z"]
     else:
         assert "z" not in pose["pose"]["orientation"] and "w" not in tf["rotation"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(states())
+def test_a_state_row_packs_to_the_same_bytes_and_reads_back_as_the_state(state) -> None:  # noqa: ANN001
+    row = row_of(state)
+    assert len(row) == len(ROW_FIELDS)
+    assert wire.StatePacker().pack_row(7, row) == wire.pack_state(7, state)
+    back = state_from_row(row)
+    assert to_json_bytes(back) == to_json_bytes(state)  # NaN-safe equality of every field
