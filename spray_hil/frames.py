@@ -97,6 +97,8 @@ class CanFrame:
         Raises :class:`FrameError` for what classical CAN cannot carry (a DLC above 8, an
         11-bit frame with a larger id, a negative time).
         """
+        if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC and timestamp_ns >= 0:
+            return cls(id_word, data[:dlc], timestamp_ns=timestamp_ns)  # no flag bit: a standard data frame
         if not 0 <= dlc <= MAX_DLC:
             raise FrameError(f"raw frame 0x{id_word:08X}: dlc {dlc} outside 0..8")
         error = bool(id_word & CAN_ERR_FLAG)

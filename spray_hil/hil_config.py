@@ -105,6 +105,9 @@ class RealtimeConfig(Frozen):
     gc: Literal["freeze", "disable", "default"] = Field(
         "freeze", description="garbage collector during the run: freeze start-up objects, disable, or leave it"
     )
+    blas_threads: int = Field(
+        1, ge=0, le=1024, description="native thread pools (OpenBLAS, OpenMP) limited to this many threads; 0 leaves them"
+    )
 
     @field_validator("cpus")
     @classmethod

@@ -16,8 +16,10 @@ alive-counter window, watchdog) live in :mod:`spray_hil.drive_logic`.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from typing import NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -276,17 +278,19 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
+_COMMAND_BODY = struct.Struct("<hHH")
+
+
 def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
     _check_node(msg.node_id, cfg)
     _check_uint("alive", msg.alive, ALIVE_MODULUS)
     _check_uint("session", msg.session, SESSION_MODULUS)
     volts = _finite("voltage_v", msg.voltage_v)
     raw = round(volts / VOLTAGE_SCALE_V)
-    if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
+    if abs(raw) > _derived(cfg).voltage_raw_limit:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
     word = msg.alive | (_CMD_ENABLE if msg.enable else 0)
-    body = raw.to_bytes(2, "little", signed=True) + word.to_bytes(2, "little") + msg.session.to_bytes(2, "little")
-    return _seal(cfg.command_id(msg.node_id), body, timestamp_ns)
+    return _seal(cfg.command_base_id + msg.node_id, _COMMAND_BODY.pack(raw, word, msg.session), timestamp_ns)
 
 
 def current_to_raw(current_a: float) -> tuple[int, bool]:
@@ -358,30 +362,37 @@ _ENCODERS = {
 
 
 # ------------------------------------------------------------------ decode
-# id(cfg) → (cfg, table): a cache keyed by the config's identity, checked by ``is``. An
+class _Derived(NamedTuple):
+    """What the codec derives from a config once: the id table and the command's raw voltage bound."""
+
+    ids: dict[int, tuple[str, int]]
+    voltage_raw_limit: int
+
+
+# id(cfg) → (cfg, derived): a cache keyed by the config's identity, checked by ``is``. An
 # lru_cache keyed by the (frozen, hashable) model hashes all its fields on every lookup,
 # which is a good part of a decode; a run holds one config for its whole life.
-_ID_TABLES: dict[int, tuple[ProtocolConfig, dict[int, tuple[str, int]]]] = {}
+_DERIVED: dict[int, tuple[ProtocolConfig, _Derived]] = {}
 
 
-def _id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
-    hit = _ID_TABLES.get(id(cfg))
+def _derived(cfg: ProtocolConfig) -> _Derived:
+    hit = _DERIVED.get(id(cfg))
     if hit is not None and hit[0] is cfg:
         return hit[1]
-    table = _build_id_table(cfg)
-    if len(_ID_TABLES) >= 32:
-        _ID_TABLES.clear()
-    _ID_TABLES[id(cfg)] = (cfg, table)
-    return table
-
-
-def _build_id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
     table = {cfg.nmt_id: ("nmt", BROADCAST_NODE), cfg.sync_id: ("sync", BROADCAST_NODE)}
     for node in cfg.node_ids:
         table[cfg.command_id(node)] = ("command", node)
         table[cfg.feedback_id(node)] = ("feedback", node)
         table[cfg.heartbeat_id(node)] = ("heartbeat", node)
-    return table
+    derived = _Derived(table, round(cfg.voltage_limit_v / VOLTAGE_SCALE_V))
+    if len(_DERIVED) >= 32:
+        _DERIVED.clear()
+    _DERIVED[id(cfg)] = (cfg, derived)
+    return derived
+
+
+def _id_table(cfg: ProtocolConfig) -> dict[int, tuple[str, int]]:
+    return _derived(cfg).ids
 
 
 _DLC = {"nmt": DLC_NMT, "sync": DLC_SYNC, "feedback": DLC_FEEDBACK, "command": DLC_COMMAND, "heartbeat": DLC_HEARTBEAT}
@@ -423,7 +434,7 @@ def _decode_command(frame: CanFrame, node: int, cfg: ProtocolConfig) -> VoltageC
     if word & _CMD_RESERVED:
         raise FrameRejected(RejectReason.RESERVED_BITS, f"bytes 2-3 = 0x{word:04X} have reserved bits 13..15 set", frame)
     raw = int.from_bytes(data[0:2], "little", signed=True)
-    if abs(raw) > round(cfg.voltage_limit_v / VOLTAGE_SCALE_V):
+    if abs(raw) > _derived(cfg).voltage_raw_limit:
         raise FrameRejected(
             RejectReason.OUT_OF_RANGE, f"voltage {raw * VOLTAGE_SCALE_V:.3f} V beyond ±{cfg.voltage_limit_v} V", frame
         )

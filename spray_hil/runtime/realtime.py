@@ -1,4 +1,4 @@
-"""Real-time process settings: scheduling class, CPU affinity, locked memory, garbage collector.
+"""Real-time process settings: scheduling class, CPU affinity, locked memory, thread pools, garbage collector.
 
 Applied where the OS permits and reported where it does not, as ros2_control's
 ``realtime_tools`` does: a controller started without the capability (``CAP_SYS_NICE``,
@@ -12,6 +12,11 @@ Why each one:
 * CPU affinity keeps the loop's cache warm and lets a user give it a core of its own.
 * ``mlockall`` keeps page faults (a first touch of a buffer, memory reclaimed under pressure)
   out of the cycle.
+* Native thread pools: numpy and scipy call OpenBLAS, which runs a call on a pool of worker
+  threads, one per core, that spin and wait for each other. On a loaded machine one 10 × 10
+  matrix exponential of the plant (a new discretization as the tank drains, every ~10 s) then
+  took 3–4 ms of CPU instead of 0.2 ms, on the drives' SYNC path. The loop's matrices are tiny:
+  one thread is always faster there (``blas_threads``, through threadpoolctl).
 * The garbage collector: the loop allocates small objects every cycle; a full collection of
   a long run's heap can take milliseconds. ``freeze`` moves everything allocated during
   start-up out of the collector's view (``gc.freeze``), so a collection only walks the young
@@ -73,6 +78,14 @@ def apply_realtime(cfg: RealtimeConfig) -> RealtimeReport:
             report.applied["mlockall"] = "current+future"
         else:
             report.refused["mlockall"] = err + " (needs CAP_IPC_LOCK or a memlock limit)"
+    if cfg.blas_threads > 0:
+        try:
+            from threadpoolctl import threadpool_limits
+
+            pools = threadpool_limits(limits=cfg.blas_threads).get_original_num_threads()
+            report.applied["blas_threads"] = f"{cfg.blas_threads} ({', '.join(sorted(pools)) or 'no pool loaded'})"
+        except Exception as exc:  # noqa: BLE001 - a library without a pool API: reported, the run goes on
+            report.refused["blas_threads"] = f"{type(exc).__name__}: {exc}"
     if cfg.gc == "freeze":
         gc.collect()
         gc.freeze()
