@@ -53,6 +53,7 @@ from spray_hil.tank import SloshCoefficients, drained_per_step_l, slosh_loads, t
 
 _SPRAYING_SPEED_M_S = 0.05
 _REDISCRETIZE_LITRES = 0.25
+_PREDICT_STEPS = 400  # physics substeps ahead a re-discretization is prepared by prefetch()
 
 # aux: the plant's float state besides x
 (
@@ -361,6 +362,9 @@ class RobotPlant:
         self._white: Any = self._store([0.0] * 2)
         self._white_next: tuple[int, Any] | None = None  # (block, its numbers) drawn ahead by prefetch()
         self._soil: Any = self._store(list(self._dist.soil_modes))
+        # (liquid discretized now, liquid of the next re-discretization, its parameters as list and as stored)
+        self._discretized_next: tuple[float, float, list[float], Any] | None = None
+        self._par_k: Any = None
         self._rediscretize()
 
     # ------------------------------------------------------------ model parts
@@ -387,6 +391,16 @@ class RobotPlant:
     def _rediscretize(self) -> None:
         """Exact ZOH of the linear drive train for the current liquid mass."""
         liquid = float(self._aux[_LIQUID])
+        ahead = self._discretized_next
+        self._discretized_next = None
+        if ahead is not None and ahead[0] == self._par[_DISCRETIZED_L] and ahead[1] == liquid:
+            self._par, self._par_k = ahead[2], ahead[3]  # prepared by prefetch() for exactly this liquid
+            return
+        self._par = self._discretization(liquid)
+        self._par_k = self._store(self._par)
+
+    def _discretization(self, liquid: float) -> list[float]:
+        """The inner loop's parameters with Φ, Γ and the rolling resistance for ``liquid`` litres."""
         a, b = drive_train_matrices(self._cfg, self._motors, liquid if self._tank_cfg else None, self._slosh)
         aug = np.zeros((10, 10))
         aug[:6, :6] = a * self._dt
@@ -397,11 +411,11 @@ class RobotPlant:
             raise SprayHilError("RobotPlant: the drive-train model has angle feedback; the inner loop assumes none")
         # rows ωL, ωR, iL, iR, then θL, θR (as increments); columns [ωL, ωR, iL, iR | uL, uR, τL, τR]
         block = e[[2, 3, 4, 5, 0, 1], 2:10]
-        p = self._par
+        p = list(self._par)
         p[_PHI:_PHI + 48] = block.ravel().tolist()
         p[_DISCRETIZED_L] = liquid
         p[_ROLLING] = rolling_resistance_n_m(self._cfg, liquid)
-        self._par_k: Any = self._store(p)
+        return p
 
     # ------------------------------------------------------------------- step
 
@@ -442,6 +456,36 @@ class RobotPlant:
         nxt = int(self._aux[_WHITE_BLOCK]) + 1
         if nxt >= 1 and (self._white_next is None or self._white_next[0] != nxt):
             self._white_next = (nxt, self._store(self._dist.draw_white_block(nxt)))
+        self._prefetch_discretization()
+
+    def _prefetch_discretization(self) -> None:
+        """Near the next re-discretization: compute it now for the liquid it will be made at.
+
+        The inner loop stops for one when the tank has drained 0.25 L since the last, and the
+        only thing that drains it is ``max(0, L − drained)`` once per spraying substep: walking
+        that subtraction from the liquid now gives, bit for bit, the liquid it will stop at,
+        whenever the spraying happens. Done only within ``_PREDICT_STEPS`` substeps of it (a
+        walk of at most that many subtractions); :meth:`_rediscretize` takes the result only if
+        the liquid is exactly the predicted one, so a wrong prediction costs the time it took.
+        """
+        if self._tank_cfg is None or not self._drain:
+            return
+        par = self._par
+        disc, drained = par[_DISCRETIZED_L], par[_DRAINED]
+        ahead = self._discretized_next
+        if ahead is not None and ahead[0] == disc:
+            return  # already prepared for this band
+        liquid = float(self._aux[_LIQUID])
+        if drained <= 0.0 or liquid - (disc - _REDISCRETIZE_LITRES) > _PREDICT_STEPS * drained:
+            return
+        for _ in range(_PREDICT_STEPS + 2):
+            if abs(liquid - disc) > _REDISCRETIZE_LITRES:
+                p = self._discretization(liquid)
+                self._discretized_next = (disc, liquid, p, self._store(p))
+                return
+            if liquid == 0.0:
+                return  # empty before the band's end: no re-discretization comes
+            liquid = max(0.0, liquid - drained)
 
     def kernel_state(self) -> tuple[Any, Any]:
         """(x, aux) as the inner loop takes them (float64 arrays compiled, lists in pure Python).
