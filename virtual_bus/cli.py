@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--client-queue", type=int, default=4096, help="frames queued per client")
     p.add_argument("--handshake-timeout", type=float, default=30.0, help="0 disables")
     p.add_argument("--max-clients", type=int, default=128)
+    p.add_argument("--tcp-only", action="store_true",
+                   help="no local socket beside the TCP port (sprayhub clients on this machine then use TCP)")
     p.add_argument("--log-level", default="WARNING")
     p.add_argument("--realtime-priority", type=int, default=0, metavar="0..99",
                    help="run the hub SCHED_FIFO at this priority (0: normal scheduler); refused ones are reported")
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                             emulate_bitrate=args.emulate_bitrate, faults=faults, channels=args.channel,
                             client_queue_frames=args.client_queue, max_clients=args.max_clients,
                             handshake_timeout_s=args.handshake_timeout or None,
-                            stats_path=args.stats_file, stats_interval_s=args.stats_interval)
+                            stats_path=args.stats_file, stats_interval_s=args.stats_interval,
+                            local_socket=not args.tcp_only)
     except ConfigError as exc:
         print(f"socketcand-hub: error: {exc}", file=sys.stderr)
         return 2
@@ -83,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             report = apply_realtime(RealtimeConfig(priority=args.realtime_priority, lock_memory=False))
             if report.refused:
                 print(f"socketcand-hub: real-time settings not applied: {report.summary()}", file=sys.stderr)
-        print(f"{READY_PREFIX} host={h.host} port={h.port} pid={os.getpid()}", flush=True)
+        local = "" if h.local_address is None else " local=" + h.local_address.replace("\0", "@")
+        print(f"{READY_PREFIX} host={h.host} port={h.port} pid={os.getpid()}{local}", flush=True)
 
     try:
         run(hub.serve(ready=ready))

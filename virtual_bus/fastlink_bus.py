@@ -21,6 +21,7 @@ import can
 
 from spray_hil.frames import RawFrame
 from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
+from spray_hil.virtual_bus.local_link import connect_local
 from spray_hil.virtual_bus.fastlink import (
     BINARY_COMMAND,
     EFF_FLAG,
@@ -50,24 +51,30 @@ def filter_command(can_filters: can.typechecking.CanFilters) -> bytes:
 
 
 class SprayHubBus(can.BusABC):
-    """A CAN channel of the spray-hil hub over its binary link (TCP on loopback)."""
+    """A CAN channel of the spray-hil hub over its binary link (its local socket, or TCP)."""
 
     def __init__(self, channel: str = "can0", host: str = "127.0.0.1", port: int = SOCKETCAND_DEFAULT_PORT,
                  connect_timeout: float = 5.0, can_filters: can.typechecking.CanFilters | None = None,
-                 **kwargs: Any) -> None:
+                 local_socket: bool = True, **kwargs: Any) -> None:
         self.channel = channel
-        self.channel_info = f"sprayhub on {channel}@{host}:{port}"
-        try:
-            sock = socket.create_connection((host, int(port)), timeout=connect_timeout)
-        except OSError as exc:
-            raise can.CanInitializationError(f"{self.channel_info}: cannot connect: {exc}") from exc
+        # a hub on this machine is reached through its local socket when it has one
+        # (virtual_bus/local_link.py); ``local_socket=False`` keeps to TCP
+        sock = connect_local(host, int(port), connect_timeout) if local_socket else None
+        self.link = "tcp" if sock is None else "unix"
+        self.channel_info = f"sprayhub on {channel}@{host}:{port}" + ("" if sock is None else " (local socket)")
+        if sock is None:
+            try:
+                sock = socket.create_connection((host, int(port)), timeout=connect_timeout)
+            except OSError as exc:
+                raise can.CanInitializationError(f"{self.channel_info}: cannot connect: {exc}") from exc
         self._sock = sock
         self._pending = bytearray()
         self._queue: deque[can.Message] = deque()
         self._batch: list[bytes] | None = None
         self._closed = False
         try:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self.link == "tcp":
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._expect(b"< hi >")
             sock.sendall(f"< open {channel} >".encode("ascii"))
             self._expect(b"< ok >")

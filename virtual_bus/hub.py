@@ -48,6 +48,8 @@ from spray_hil.virtual_bus.attached import AttachedNode, LocalPort
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
 from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
+from spray_hil.virtual_bus.local_link import LOOPBACK_HOSTS, local_address
+from spray_hil.virtual_bus.local_link import supported as local_link_supported
 from spray_hil.virtual_bus.session import CLIENT_KEYS, ClientSession, SessionLimits
 
 __all__ = ["STATS_SCHEMA", "FineEpollSelector", "LoopClock", "SocketcandHub", "new_event_loop", "run"]
@@ -121,7 +123,7 @@ class SocketcandHub:
                  handshake_grace_s: float = 0.2, handshake_timeout_s: float | None = 30.0,
                  max_clients: int = 128, socket_sndbuf_bytes: int | None = 128 * 1024,
                  stats_path: str | Path | None = None,
-                 stats_interval_s: float | None = None) -> None:
+                 stats_interval_s: float | None = None, local_socket: bool = True) -> None:
         def at_least(value: float | None, low: float, optional: bool = False) -> bool:
             return (optional and value is None) or (value is not None and value >= low)
 
@@ -143,6 +145,9 @@ class SocketcandHub:
                 raise ConfigError(f"SocketcandHub: invalid channel name {name!r} "
                                   "([A-Za-z0-9_.-], at most 16 characters)")
         self.host, self.port, self.faults = host, port, faults
+        # also listen on the local socket of the TCP port (virtual_bus/local_link.py) when bound to loopback
+        self.local_socket = local_socket and host in LOOPBACK_HOSTS and local_link_supported()
+        self.local_address: str | None = None
         self.bitrate_bps, self.emulate_bitrate = bitrate_bps, emulate_bitrate
         self.client_queue_frames, self.tx_queue_frames = client_queue_frames, tx_queue_frames
         self.max_message_chars, self.handshake_grace_s = max_message_chars, handshake_grace_s
@@ -226,6 +231,13 @@ class SocketcandHub:
         except OSError as exc:
             raise BusError(f"socketcand hub cannot listen on {self.host}:{self.port}: {exc}") from exc
         self.port = server.sockets[0].getsockname()[1]
+        local = None
+        if self.local_socket:
+            try:
+                local = await self._aloop.create_unix_server(self._make_session, local_address(self.port))
+                self.local_address = local_address(self.port)
+            except OSError as exc:  # taken (another hub's stale port?) or refused: TCP serves alone
+                log.warning("socketcand hub: no local socket for port %d (%s); TCP only", self.port, exc)
         ticker = asyncio.ensure_future(self._stats_ticker()) if self.stats_interval_s else None
         try:
             if ready is not None:
@@ -233,6 +245,8 @@ class SocketcandHub:
             await self._stop.wait()
         finally:
             server.close()
+            if local is not None:
+                local.close()
             if ticker is not None:
                 ticker.cancel()
             for port in self._ports:

@@ -110,7 +110,8 @@ class ClientSession(asyncio.BufferedProtocol):
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
         peer = transport.get_extra_info("peername")
-        self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+        # a client of the local socket has no address of its own (virtual_bus/local_link.py)
+        self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else (str(peer) or "local socket")
         transport.set_write_buffer_limits(high=_TRANSPORT_HIGH_WATER)
         sock = transport.get_extra_info("socket")
         if sock is not None and self.limits.socket_sndbuf_bytes is not None:

@@ -6,8 +6,8 @@ The loop wakes exactly as :class:`~spray_hil.runtime.loop.ControlLoop` does
 nothing else: its lateness and CPU per cycle are what any loop at that rate pays on this machine
 at this moment. ``spray-hil bench hil`` runs it in the same invocation as the rig and reports
 the rig beside it. :func:`round_trip` is the other floor of a HIL cycle: at each deadline a
-cycle's worth of bytes (three 24-byte records) goes over a TCP loopback connection to a child
-process that answers at once with two records, as the hub with its attached drives does with
+cycle's worth of bytes (three 24-byte records) goes over a Unix stream socket (the hub's local
+socket's kind; ``round_trip_tcp_us``: TCP loopback) to a child process that answers at once with two records, as the hub with its attached drives does with
 no work in between; its round trip and CPU are what one hop with a wake-up on each side costs
 here. ``python -m spray_hil.bench.floor --rate HZ --duration S [--config C]`` prints
 one JSON object.
@@ -51,40 +51,56 @@ def bare_loop(rate_hz: float, duration_s: float, spin_ns: int = 0) -> dict[str, 
     }
 
 
-def round_trip(rate_hz: float, duration_s: float, realtime: Any = None) -> dict[str, Any]:
-    """Deadline-paced ping-pong with a forked echo process over TCP loopback (see the module docstring)."""
+def round_trip(rate_hz: float, duration_s: float, realtime: Any = None, link: str = "unix") -> dict[str, Any]:
+    """Deadline-paced ping-pong with a forked echo process (see the module docstring).
+
+    ``link``: ``unix``, a Unix stream socket — what a ``sprayhub`` client on the hub's machine
+    uses (virtual_bus/local_link.py) — or ``tcp``, TCP loopback with Nagle off.
+    """
     import os
     import socket
 
+    if link not in ("unix", "tcp"):
+        raise ValueError(f"round_trip: link must be 'unix' or 'tcp', got {link!r}")
     period_ns = int(round(1e9 / rate_hz))
     n = max(1, int(duration_s * rate_hz))
-    server = socket.create_server(("127.0.0.1", 0))
+    if link == "tcp":
+        server = socket.create_server(("127.0.0.1", 0))
+    else:
+        server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        server.bind(f"\0spray-hil-floor/{os.getpid()}/{time.monotonic_ns()}")  # abstract: no file
+        server.listen(1)
     pid = os.fork()
     if pid == 0:  # the echo: one read, one write, nothing else
         try:
             if realtime is not None:
                 apply_realtime(realtime)
             conn, _ = server.accept()
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if link == "tcp":
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             answer = bytes(48)
             while conn.recv(4096):
                 conn.send(answer)
         finally:
             os._exit(0)
     try:
-        return _ping(pid, server, n, period_ns)
+        return {"link": link, **_ping(pid, server, n, period_ns, link)}
     finally:
         server.close()
 
 
-def _ping(pid: int, server: Any, n: int, period_ns: int) -> dict[str, Any]:
+def _ping(pid: int, server: Any, n: int, period_ns: int, link: str) -> dict[str, Any]:
     import os
     import socket
 
     from spray_hil.bench.procfs import cpu_s
 
-    sock = socket.create_connection(server.getsockname())
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    if link == "tcp":
+        sock = socket.create_connection(server.getsockname())
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    else:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.connect(server.getsockname())
     rtt = np.full(n, 0, dtype=np.int64)
     request = bytes(72)
     for _ in range(50):  # the connection, the echo's first wake-ups and page faults are start-up
@@ -129,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = apply_realtime(cfg.hil.realtime)
     result = bare_loop(args.rate, args.duration, cfg.hil.loop.spin_us * 1000)
-    result["round_trip_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime)
+    # the link the rig's sprayhub clients use on this machine, and TCP loopback beside it
+    result["round_trip_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime, "unix")
+    result["round_trip_tcp_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime, "tcp")
     result["realtime"] = report.as_dict()
     print(json.dumps(result))
     return 0

@@ -143,7 +143,7 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,
         "floor": {"lateness_us": floor["lateness_us"], "late_periods": floor["late_periods"],
                   "cycles": floor["cycles"], "cpu_us_per_cycle": floor["cpu_us_per_cycle"],
-                  "round_trip_us": floor.get("round_trip_us")},
+                  "round_trip_us": floor.get("round_trip_us"), "round_trip_tcp_us": floor.get("round_trip_tcp_us")},
         "realtime": {"controller": summary.get("realtime"), "floor": floor.get("realtime")},
         "bus_load": ch.get("bus_load"), "bus_bitrate_bps": stats.get("bitrate_bps"),
         "frames_routed": ch.get("frames_routed"), "emulate_bitrate": emulate_bitrate, "faults": faults,

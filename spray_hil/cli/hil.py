@@ -171,7 +171,8 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     try:
         hub.start()
         hub.attach(port, drives)
-        print(f"{READY_PREFIX} host={hub.host} port={hub.port} pid={os.getpid()}", flush=True)
+        local = "" if hub.local_address is None else " local=" + hub.local_address.replace("\0", "@")
+        print(f"{READY_PREFIX} host={hub.host} port={hub.port} pid={os.getpid()}{local}", flush=True)
         print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids} "
               f"bus=attached", flush=True)
         stop.wait(args.duration)

@@ -18,11 +18,15 @@ def test_bare_loop_reports_every_period() -> None:
     assert 0 <= out["late_periods"] <= 50 and out["cpu_us_per_cycle"] > 0
 
 
-def test_round_trip_reaches_a_real_echo_process() -> None:
-    out = round_trip(500.0, 0.1)
+@pytest.mark.parametrize("link", ["unix", "tcp"])
+def test_round_trip_reaches_a_real_echo_process(link: str) -> None:
+    out = round_trip(500.0, 0.1, link=link)
+    assert out["link"] == link
     assert 0 < out["p50"] <= out["p99"] <= out["max"]
     assert out["cpu_us_per_cycle"]["caller"] > 0
     assert out["cpu_us_per_cycle"]["echo"] is not None  # read from the child's /proc entry before it exited
+    with pytest.raises(ValueError, match="link"):
+        round_trip(500.0, 0.1, link="carrier-pigeon")
 
 
 def test_layouts() -> None:

@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 
 from spray_hil.errors import FrameError
 from spray_hil.frames import CanFrame
+from spray_hil.virtual_bus.local_link import local_address
+from spray_hil.virtual_bus.local_link import supported as local_link_supported
 from spray_hil.virtual_bus.fastlink import RECORD_SIZE, decode_record, encode_record, split_records
 from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
 from spray_hil.virtual_bus.hub import SocketcandHub
@@ -179,3 +181,40 @@ def test_raw_receive_reports_a_closed_hub(hub: SocketcandHub, fast_factory: obje
     with pytest.raises(can.CanOperationError, match="closed"):
         for _ in range(100):
             a.recv_raw(0.05)
+
+
+@pytest.mark.skipif(not local_link_supported(), reason="no abstract Unix sockets on this OS: TCP only")
+def test_a_client_on_the_hubs_machine_takes_its_local_socket_and_shares_the_bus_with_tcp_clients(
+        hub: SocketcandHub) -> None:
+    assert hub.local_address == local_address(hub.port)
+    local = SprayHubBus(channel="can0", host="127.0.0.1", port=hub.port)
+    tcp = SprayHubBus(channel="can0", host="127.0.0.1", port=hub.port, local_socket=False)
+    ascii_client = can.Bus(interface="socketcand", channel="can0", host=hub.host, port=hub.port)
+    try:
+        assert (local.link, tcp.link) == ("unix", "tcp") and "local socket" in local.channel_info
+        hub.wait_for_clients(3)
+        local.send_raw([(0x181, b"\x01\x02")])
+        assert _drain_raw(tcp, 1)[0][:2] == (0x181, 2)
+        assert _drain(ascii_client, 1)[0].arbitration_id == 0x181
+        tcp.send(can.Message(arbitration_id=0x201, data=b"\x07", is_extended_id=False))
+        assert _drain_raw(local, 1)[0][:2] == (0x201, 1)
+        peers = sorted(c["peer"] for c in hub.stats()["clients"])
+        assert "local socket" in peers and sum(p.startswith("127.0.0.1:") for p in peers) == 2
+    finally:
+        for bus in (local, tcp, ascii_client):
+            bus.shutdown()
+
+
+def test_a_tcp_only_hub_has_no_local_socket_and_clients_fall_back_to_tcp() -> None:
+    with SocketcandHub(port=0, local_socket=False) as tcp_hub:
+        assert tcp_hub.local_address is None
+        bus = SprayHubBus(channel="can0", host="127.0.0.1", port=tcp_hub.port)
+        try:
+            assert bus.link == "tcp"
+        finally:
+            bus.shutdown()
+
+
+def test_a_hub_bound_beyond_loopback_offers_no_local_socket() -> None:
+    # the local socket is for a loopback hub only: a hub given another address keeps to TCP
+    assert not SocketcandHub(host="10.0.0.1", port=0).local_socket  # constructed, never started
