@@ -122,8 +122,9 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
         if args.reconnect:
             raise ConfigError("drive-sim: --reconnect makes no sense with --host-bus (the bus lives in this process)")
         return _serve_on_own_hub(cfg, args, faults)
-    if args.emulate_bitrate:
-        raise ConfigError("drive-sim: --emulate-bitrate is a setting of the bus: give it with --host-bus or to the hub")
+    if args.emulate_bitrate or args.tcp_only:
+        raise ConfigError("drive-sim: --emulate-bitrate and --tcp-only are settings of the bus: give them with "
+                          "--host-bus or to the hub")
     bus = open_bus(hil.transport)
     drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -163,7 +164,8 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     realtime = _apply_realtime(hil, "drive-sim")
     listen = t.port if args.bus_port is None else args.bus_port
     hub = SocketcandHub(t.host, listen, bitrate_bps=t.bitrate_bps,
-                        emulate_bitrate=args.emulate_bitrate, faults=faults, channels=[t.channel])
+                        emulate_bitrate=args.emulate_bitrate, faults=faults, channels=[t.channel],
+                        local_socket=not args.tcp_only)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -555,6 +557,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                      PORT))
     p.add_argument("--emulate-bitrate", action="store_true",
                    help="with --host-bus: serialise frames at the bus bit rate, lowest pending id first")
+    p.add_argument("--tcp-only", action="store_true",
+                   help="with --host-bus: no local socket beside the TCP port (clients on this machine then use TCP)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     p.add_argument("--cia402-modes", type=_modes_arg, metavar="BITS",
                    help="cia402 family: supported drive modes 0x6502 to advertise (default: the EDS's, CST)")

@@ -109,7 +109,7 @@ def test_module_entry_point_runs_in_a_child() -> None:
     (["drive-sim", "--host-bus", "--reconnect"],
      "spray-hil drive-sim: error: drive-sim: --reconnect makes no sense with --host-bus (the bus lives in this process)"),
     (["drive-sim", "--emulate-bitrate"],
-     "spray-hil drive-sim: error: drive-sim: --emulate-bitrate is a setting of the bus: give it with --host-bus or to the hub"),
+     "spray-hil drive-sim: error: drive-sim: --emulate-bitrate and --tcp-only are settings of the bus: give them with --host-bus or to the hub"),
     (["demo", "--layout", "attached", "--config", "asr-cia402"],
      "spray-hil demo: error: rig layout 'attached' is not available for the cia402 drive family: use 'separate'"),
 ])
