@@ -48,6 +48,9 @@ drive:
   counter_bits: 32
   supply_voltage_v: 24.0
   current_limit_a: 5.5
+  # the drives close the current loop: the controller commands current targets (A), sent as
+  # target torque 0x6071 in per mille of the rated torque (docs/cia402.md)
+  command: current
 controller:
   kind: ssmc
   # 500 Hz: one cycle (2 commands, SYNC, 2 feedbacks) is 535 bits worst case, so

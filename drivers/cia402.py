@@ -11,11 +11,11 @@ in 0x6061, NMT start. :meth:`enable` walks the 402 state machine to OPERATION EN
 canopen's :class:`~canopen.profiles.p402.BaseNode402`; :meth:`disable` is the safe state: quick
 stop, then disable voltage.
 
-Cyclic (:meth:`cycle`): RPDO1 to both nodes, SYNC, then both nodes' TPDO1 and TPDO2. The controller
-still hands in terminal voltages (:class:`~spray_hil.drivers.base.WheelCommand`); until the laws
-command torque (docs/cia402.md, "What is left") they are turned into the torque the motor would
-develop with that voltage, Kt·(u − Ke·ω)/Ra, from the last measured speed, in per mille of the
-rated torque the drive reported.
+Cyclic (:meth:`cycle`): RPDO1 to both nodes, SYNC, then both nodes' TPDO1 and TPDO2. This family
+needs ``drive.command: current``: the controller's output (:class:`~spray_hil.drivers.base.WheelCommand`,
+in the drive's units) is the motor current target in A, sent as target torque 0x6071 = Kt·i* in
+per mille of the rated torque the drive reported (:func:`spray_hil.cia402.target_torque_per_mille`,
+the encoding the offline simulator applies too).
 
 EMCY frames and the error register 0x1001 surface as FAULT with ``fault_flags`` = our fault class in
 bits 0–7 and the EMCY error code in bits 8–23 (:func:`spray_hil.cia402.fault_word`); a drive whose
@@ -41,8 +41,8 @@ from spray_hil.cia402 import (
     CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, ERROR_REGISTER, MAX_TORQUE,
     MODE_NAMES, MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY, MOTOR_RATED_CURRENT, MOTOR_RATED_TORQUE,
     POSITION_ACTUAL, PRODUCER_HEARTBEAT, STATUSWORD, SUPPORTED_DRIVE_MODES, TARGET_TORQUE, TORQUE_ACTUAL,
-    VELOCITY_ACTUAL, Cia402Config, State402, fault_flags_of_emcy, fault_word, mode_supported, per_mille,
-    state_of_statusword,
+    VELOCITY_ACTUAL, Cia402Config, State402, fault_flags_of_emcy, fault_word, max_torque_per_mille, mode_supported,
+    state_of_statusword, target_torque_per_mille,
 )
 from spray_hil.config import Config, DriveConfig, MotorConfig
 from spray_hil.drivers.base import DriveAction, DriveHealth, DrivePair, NodeHealth, RawWheelFeedback, WheelCommand
@@ -99,6 +99,8 @@ class Cia402DrivePair(DrivePair):
              on_frame: FrameTap | None = None, **_: Any) -> Cia402DrivePair:
         if config is None:
             raise ConfigError("hil.loop.driver: cia402 needs the run configuration (hil.cia402, motor, drive)")
+        if config.drive.command != "current":  # the config refuses it too; a hand-built one might not
+            raise ConfigError("hil.loop.driver: cia402 commands current targets: drive.command must be 'current'")
         bus = open_bus(transport)
         return cls(bus, config.hil.cia402, motor=config.motor, drive=config.drive, period_ns=config.controller.period_ns,
                    on_frame=on_frame)
@@ -169,9 +171,7 @@ class Cia402DrivePair(DrivePair):
         self.net.send_periodic(0x700 + cia.master_node_id, bytes([0x05]), cia.master_heartbeat_ms / 1000.0)
 
     def _max_torque_per_mille(self) -> int:
-        if self._cia.max_torque_per_mille is not None:
-            return self._cia.max_torque_per_mille
-        return min(32767, round(1000 * self._drive.current_limit_a / self._cia.rated_current_a))
+        return max_torque_per_mille(self._cia, self._drive.current_limit_a)
 
     def _map_pdos(self, node: BaseNode402) -> None:
         def configure() -> None:
@@ -289,21 +289,16 @@ class Cia402DrivePair(DrivePair):
             pdo["Target torque"].raw = 0 if torques is None else torques[i]
             pdo.transmit()
 
-    def _torque_for(self, i: int, volts: float) -> int:
-        """Per mille of rated torque the motor develops at ``volts`` (the interim voltage bridge)."""
-        m = self._motor
-        speed = self._speed_rad_s(i)
-        current = (volts - m.back_emf_v_s_per_rad * speed) / m.resistance_ohm
-        return per_mille(m.torque_constant_n_m_per_a * current, self.rated_torque_n_m[i], self._max_torque_per_mille())
-
-    def _speed_rad_s(self, i: int) -> float:
-        raw = self.nodes[i].tpdo_values.get(VELOCITY_ACTUAL, 0)
-        return raw * 2.0 * 3.141592653589793 / self._drive.encoder_counts_per_rev
+    def _torque_for(self, i: int, current_a: float) -> int:
+        """Target torque 0x6071 for a motor current target: Kt·i* in per mille of the rated torque read back."""
+        return target_torque_per_mille(current_a, self.rated_torque_n_m[i], self._motor.torque_constant_n_m_per_a,
+                                       self._max_torque_per_mille())
 
     def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
         self._raise_if_link_down()
         deadline = self._clock() + timeout_ns
         if command is not None:
+            # a WheelCommand is in the drive's units: for this family (drive.command: current) amps
             torques = (self._torque_for(0, command.left_v), self._torque_for(1, command.right_v)) if command.enable else (0, 0)
             self._send_rpdos(torques)
         with self._cond:

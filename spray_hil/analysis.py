@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from spray_hil.config import Config
 from spray_hil.controller import law_class, nominal_wheel_model
-from spray_hil.motor import coefficients, effective_inertia
+from spray_hil.motor import drive_coefficients, effective_inertia
 from spray_hil.observer import WheelEstimate, WheelObserver, discretize
 from spray_hil.plant import mismatched_motor
 from spray_hil.wheel_law import WheelLaw, WheelReference
@@ -59,7 +59,7 @@ class _Loop:
         self.observer = WheelObserver(self.model, cfg.controller.observer)
         plant_motor = mismatched_motor(cfg.motor, mismatch)
         inertia = effective_inertia(cfg) - cfg.motor.rotor_inertia_kg_m2 + plant_motor.rotor_inertia_kg_m2
-        self.phi, self.gamma = discretize(coefficients(plant_motor, inertia), period_s)
+        self.phi, self.gamma = discretize(drive_coefficients(cfg, plant_motor, inertia), period_s)
         self.n_law = len(self.law.get_state())
         self.size = 3 + 4 + 2 + self.n_law
 

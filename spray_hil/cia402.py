@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import math
 from enum import Enum
-from typing import Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, field_validator
 
 from spray_hil.config_base import Frozen
 from spray_hil.protocol import FaultFlags
+
+if TYPE_CHECKING:
+    from spray_hil.config import Config
 
 # ------------------------------------------------------------ object dictionary
 CONTROLWORD = 0x6040
@@ -228,6 +232,108 @@ def per_mille(value: float, rated: float, limit: int = 32767) -> int:
     """``value`` as a CiA 402 per-mille INTEGER16 of ``rated`` (rounded, clamped to ±limit)."""
     raw = round(1000.0 * value / rated) if math.isfinite(value) else 0
     return max(-limit, min(limit, raw))
+
+
+# ------------------------------------------------------------- the CST drive
+# One implementation of what a CiA 402 drive in cyclic synchronous torque mode does with its
+# target: the virtual drive (virtual_bus/cia402_sim.py) and the offline simulator
+# (spray_hil/simulator.py) call the functions below, the driver (drivers/cia402.py) the
+# encoding, so a lockstep HIL run and the offline run see the same voltages, bit for bit.
+
+
+def rated_torque_mnm(torque_constant_n_m_per_a: float, rated_current_a: float) -> int:
+    """0x6076 as the virtual drive reports it: Kt × rated current in whole mN·m (at least 1)."""
+    return max(1, round(torque_constant_n_m_per_a * rated_current_a * 1000))
+
+
+def target_torque_per_mille(current_a: float, rated_torque_n_m: float, torque_constant_n_m_per_a: float,
+                            max_per_mille: int) -> int:
+    """The RPDO's target torque 0x6071 for a current target: Kt·i* in per mille of the rated torque.
+
+    Clamped to ±``max_per_mille`` (0x6072) as the drive would; a non-finite target becomes 0.
+    """
+    return per_mille(torque_constant_n_m_per_a * current_a, rated_torque_n_m, max_per_mille)
+
+
+def current_of_target(raw: int, rated_torque_n_m: float, torque_constant_n_m_per_a: float) -> float:
+    """The drive's current target for 0x6071 = ``raw``: the torque over the motor's Kt."""
+    return raw / 1000.0 * rated_torque_n_m / torque_constant_n_m_per_a
+
+
+@dataclass(frozen=True, slots=True)
+class CstDrive:
+    """The constants of one CST drive's output stage (the nominal motor its loop is tuned on)."""
+
+    rated_torque_n_m: float  # 0x6076
+    torque_constant_n_m_per_a: float
+    limit_a: float  # the smaller of the current limit and max torque 0x6072
+    bandwidth_hz: float
+    resistance_ohm: float
+    inductance_h: float
+    back_emf_v_s_per_rad: float
+    supply_v: float
+    period_s: float
+
+
+#: what the power stage does over the coming period
+CST_OFF, CST_TRACK, CST_BRAKE = 0, 1, 2
+#: motor speed below which a quick stop has ended (the drive brakes with full current above it)
+STOPPED_RAD_S = 2.0
+
+
+def cst_output_v(drive: CstDrive, action: int, target_raw: int, current_a: float, speed_rad_s: float) -> float:
+    """The mean motor voltage a CST drive applies over the period that starts at this SYNC.
+
+    ``action``: CST_TRACK (OPERATION ENABLED in CST: follow 0x6071 = ``target_raw``), CST_BRAKE
+    (QUICK STOP ACTIVE: full current against the motion until nearly stopped), CST_OFF (0 V).
+    The target is limited to ±``limit_a`` and reached by the current loop
+    (:func:`current_loop_voltage_v`) from the motor's current and speed at the SYNC.
+    """
+    if action == CST_OFF:
+        return 0.0
+    if action == CST_TRACK:
+        target_a = current_of_target(target_raw, drive.rated_torque_n_m, drive.torque_constant_n_m_per_a)
+    else:
+        target_a = -speed_rad_s * drive.limit_a / STOPPED_RAD_S if abs(speed_rad_s) >= STOPPED_RAD_S else 0.0
+    target_a = max(-drive.limit_a, min(drive.limit_a, target_a))
+    return current_loop_voltage_v(
+        target_a, current_a, speed_rad_s, drive.period_s, drive.bandwidth_hz, drive.resistance_ohm,
+        drive.inductance_h, drive.back_emf_v_s_per_rad, drive.supply_v,
+    )
+
+
+def max_torque_per_mille(cia: Cia402Config, current_limit_a: float) -> int:
+    """0x6072 as the driver writes it: the configured value, or the drive's current limit over rated."""
+    if cia.max_torque_per_mille is not None:
+        return cia.max_torque_per_mille
+    return min(32767, round(1000 * current_limit_a / cia.rated_current_a))
+
+
+def drive_limit_a(max_per_mille: int, rated_torque_n_m: float, torque_constant_n_m_per_a: float,
+                  current_limit_a: float) -> float:
+    """The current a CST drive allows: its current limit, or max torque 0x6072 over Kt if lower."""
+    return min(current_limit_a, max_per_mille / 1000.0 * rated_torque_n_m / torque_constant_n_m_per_a)
+
+
+def cst_drive_of(cfg: Config, max_per_mille: int | None = None) -> CstDrive:
+    """The virtual CST drive of ``cfg`` (both nodes: the loops are tuned on the nominal motor).
+
+    ``max_per_mille``: 0x6072 as the drive holds it (default: what the driver writes).
+    """
+    m, cia = cfg.motor, cfg.hil.cia402
+    kt = m.torque_constant_n_m_per_a
+    rated = rated_torque_mnm(kt, cia.rated_current_a) / 1000.0
+    pm = max_torque_per_mille(cia, cfg.drive.current_limit_a) if max_per_mille is None else max_per_mille
+    return CstDrive(
+        rated, kt, drive_limit_a(pm, rated, kt, cfg.drive.current_limit_a), cia.current_loop_bandwidth_hz,
+        m.resistance_ohm, m.inductance_h, m.back_emf_v_s_per_rad, cfg.drive.supply_voltage_v,
+        cfg.controller.period_ns * 1e-9,
+    )
+
+
+def drive_current_limit_a(cfg: Config) -> float:
+    """The current the configured CST drive allows (the controller's command range)."""
+    return cst_drive_of(cfg).limit_a
 
 
 # ---------------------------------------------------------------------- config

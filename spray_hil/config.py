@@ -91,6 +91,10 @@ class DriveConfig(Frozen):
     supply_voltage_v: float = Field(24.0, gt=0, le=600)
     current_limit_a: float = Field(5.5, gt=0, le=1000)
     command_resolution_v: float = Field(0.001, ge=0, le=1, description="voltage step the drive's command carries")
+    command: Literal["voltage", "current"] = Field(
+        "voltage", description="what the drive is commanded in: terminal voltage (our protocol) or current target "
+        "(a CiA 402 drive in CST closing its own current loop); picks the controller's plant model, its limit and "
+        "units, and the offline simulator's drive front-end (docs/cia402.md)")
 
 
 # ---------------------------------------------------------------- controller
@@ -284,6 +288,12 @@ class Config(Frozen):
                 f"encoder moves {per_period:.0f} counts per control period, which needs at least "
                 f"{int(2 * per_period).bit_length() + 1} bits to unwrap"
             )
+        driver = self.hil.loop.driver
+        if driver == "cia402" and self.drive.command != "current":
+            raise ValueError("hil.loop.driver: cia402 commands the drives' current (CST): set drive.command: current")
+        if self.drive.command == "current" and driver != "cia402":
+            raise ValueError(f"drive.command: current needs a drive family that closes the current loop "
+                             f"(hil.loop.driver: cia402), not {driver!r}")
         hil = _derived(self.hil, protocol=protocol, drive_logic=_derived(logic, supply_voltage_v=supply))
         # pydantic refuses a replacement instance from a top-level validator; this one is still
         # being built (nothing else holds it), so setting the field in place keeps it immutable to callers

@@ -32,7 +32,7 @@ from spray_hil.config import Config, ControllerKind
 from spray_hil.errors import ConfigError
 from spray_hil.guidance import Guidance, feedforward_of, navigation_of
 from spray_hil.kinematics import Pose, odometry_increment, odometry_step
-from spray_hil.motor import coefficients, effective_inertia
+from spray_hil.motor import command_limit, drive_coefficients, effective_inertia
 from spray_hil.observer import WheelEstimate, WheelModel, WheelObserver, make_wheel_model
 from spray_hil.trajectories import ReferenceSample, Trajectory
 from spray_hil.wheel_law import WheelLaw, WheelReference
@@ -57,11 +57,15 @@ def law_class(kind: str) -> type[WheelLaw]:
 
 
 def nominal_wheel_model(cfg: Config, period_s: float | None = None) -> WheelModel:
-    """The controller's model of one drive: paper motor constants, reflected robot inertia."""
+    """The controller's model of one drive: paper motor constants, reflected robot inertia.
+
+    For ``drive.command: voltage`` eq. 17 from terminal voltage; for ``current`` the mechanics
+    behind the drive's current loop from the current target (:func:`spray_hil.motor.drive_coefficients`).
+    The model's command limit is then in the drive's units (V or A), and so is every law's output.
+    """
     t = cfg.controller.period_ns * 1e-9 if period_s is None else period_s
-    k = coefficients(cfg.motor, effective_inertia(cfg))
-    vmax = cfg.controller.voltage_margin * cfg.drive.supply_voltage_v
-    return make_wheel_model(k, t, cfg.drive.encoder_counts_per_rev, vmax)
+    k = drive_coefficients(cfg, inertia_kg_m2=effective_inertia(cfg))
+    return make_wheel_model(k, t, cfg.drive.encoder_counts_per_rev, command_limit(cfg))
 
 
 class DriveOutput(IntEnum):

@@ -8,6 +8,15 @@ The paper's third-order model of one drive, from voltage ``u`` to motor angle
 
     A1 = La·J,  A2 = La·B + Ra·J,  A3 = Ra·B + Kt·Ke,  C = Kt
 
+Behind a drive that closes the current loop (``drive.command: current``, a CiA 402 drive in CST)
+the controller commands the current target i* and the plant is the mechanics behind the loop
+(:func:`current_commanded_coefficients`, docs/cia402.md "Control in the drive's units"):
+
+    (J/ωc)·θ‴ + (J + B/ωc)·θ″ + B·θ′ = Kt·i*      (the loop a first-order lag to ωc)
+
+the same structure as eq. 17 with other coefficients, so one set of sampled-data machinery
+(observer, sliding surface, analysis) serves both drive types.
+
 Design notes §3.4: the encoder sits on the motor shaft and the wheel turns 1/N
 as fast (N = 33). The robot body's inertia reaches the motor divided by N²;
 :func:`effective_inertia` adds it to J for the controller's per-wheel model.
@@ -15,11 +24,13 @@ as fast (N = 33). The robot body's inertia reaches the motor divided by N²;
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from spray_hil.cia402 import drive_current_limit_a
 from spray_hil.config import Config, MotorConfig
 
 
@@ -57,6 +68,42 @@ def coefficients(motor: MotorConfig, inertia_kg_m2: float | None = None) -> Moto
     la, ra, b = motor.inductance_h, motor.resistance_ohm, motor.viscous_damping_n_m_s_per_rad
     kt, ke = motor.torque_constant_n_m_per_a, motor.back_emf_v_s_per_rad
     return MotorCoefficients(a1=la * j, a2=la * b + ra * j, a3=ra * b + kt * ke, c=kt)
+
+
+def current_commanded_coefficients(
+    motor: MotorConfig, bandwidth_hz: float, inertia_kg_m2: float | None = None
+) -> MotorCoefficients:
+    """A1, A2, A3, C of the plant from current target i* (A) to motor angle behind a current loop.
+
+    J·θ″ + B·θ′ = Kt·i with i = i*/(1 + s/ωc), ωc = 2π·``bandwidth_hz``, gives
+    (J/ωc)·θ‴ + (J + B/ωc)·θ″ + B·θ′ = Kt·i*: A1 = J/ωc, A2 = J + B/ωc, A3 = B, C = Kt.
+    The back-EMF term Kt·Ke/Ra of eq. 17 is gone: the current loop compensates it.
+    """
+    j = motor.rotor_inertia_kg_m2 if inertia_kg_m2 is None else inertia_kg_m2
+    wc = 2.0 * math.pi * bandwidth_hz
+    b = motor.viscous_damping_n_m_s_per_rad
+    return MotorCoefficients(a1=j / wc, a2=j + b / wc, a3=b, c=motor.torque_constant_n_m_per_a)
+
+
+def drive_coefficients(cfg: Config, motor: MotorConfig | None = None, inertia_kg_m2: float | None = None) -> MotorCoefficients:
+    """The controller's per-wheel plant for what the drive is commanded in (``drive.command``)."""
+    m = cfg.motor if motor is None else motor
+    if cfg.drive.command == "current":
+        return current_commanded_coefficients(m, cfg.hil.cia402.current_loop_bandwidth_hz, inertia_kg_m2)
+    return coefficients(m, inertia_kg_m2)
+
+
+def command_limit(cfg: Config) -> float:
+    """The largest command the controller may send, in the drive's units (V, or A for ``current``).
+
+    ``controller.voltage_margin`` is the share of the drive's range: of the supply for a voltage
+    drive, of the current the drive allows (its current limit and max torque 0x6072) for a
+    current-commanded one.
+    """
+    margin = cfg.controller.voltage_margin
+    if cfg.drive.command == "current":
+        return margin * drive_current_limit_a(cfg)
+    return margin * cfg.drive.supply_voltage_v
 
 
 def liquid_mass_kg(cfg: Config, liquid_l: float | None = None) -> float:

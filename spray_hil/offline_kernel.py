@@ -85,9 +85,13 @@ N_PAR = 59
 _LAW_KINDS = {"ssmc": LAW_SSMC, "smc": LAW_SMC, "pid": LAW_PID, "fuzzy": LAW_FUZZY}
 
 
-def supports(kind: str, trajectory: object) -> bool:
-    """Whether :func:`run_cycles` covers this controller kind on this trajectory."""
-    return kind in _LAW_KINDS and isinstance(trajectory, (StraightLine, Circle, ComparisonCurve, GreenhouseRows))
+def supports(kind: str, trajectory: object, drive_command: str = "voltage") -> bool:
+    """Whether :func:`run_cycles` covers this controller kind on this trajectory and drive type.
+
+    Only the voltage-commanded drive: a current-commanded (CiA 402 CST) drive's front-end runs
+    in the Python loop of :func:`spray_hil.simulator.simulate`.
+    """
+    return drive_command == "voltage" and kind in _LAW_KINDS and isinstance(trajectory, (StraightLine, Circle, ComparisonCurve, GreenhouseRows))
 
 
 def _reference(t_s: float, traj: int, p0: float, p1: float, p2: float, segments: Any) -> tuple[float, ...]:
@@ -237,8 +241,9 @@ def kernel_constants(
     ctrl: TrackingController, plant: RobotPlant, trajectory: object
 ) -> tuple[list[float], list[float], list[float], list[float]]:
     """(controller state, controller constants, rows segment table, fuzzy surface) of a controller and a plant, as lists."""
-    if not supports(ctrl.kind, trajectory):
-        raise ValueError(f"offline kernel: controller {ctrl.kind!r} on {type(trajectory).__name__} runs in the Python loop")
+    if not supports(ctrl.kind, trajectory, ctrl.cfg.drive.command):
+        raise ValueError(f"offline kernel: controller {ctrl.kind!r} on {type(trajectory).__name__} with drive.command "
+                         f"{ctrl.cfg.drive.command!r} runs in the Python loop")
     cs = [0.0] * N_STATE
     obs_l, obs_r = ctrl.observers
     cs[_Z_L:_Z_L + 4], cs[_Z_R:_Z_R + 4] = obs_l.get_state(), obs_r.get_state()

@@ -5,6 +5,13 @@ at cycle k the plant's encoder counts at t_k go to
 :meth:`~spray_hil.controller.TrackingController.step`; the plant then advances
 over [t_k, t_{k+1}) with the voltage committed in cycle k−1 (the synchronous
 drive semantics). A lockstep HIL run therefore reproduces this loop.
+
+With ``drive.command: current`` the controller's output is a current target and the drives are
+CiA 402 drives in CST: it is encoded as the RPDO carries it (target torque in per mille of the
+rated torque, :func:`spray_hil.cia402.target_torque_per_mille`, as the driver does) and the
+drive's current loop turns it into the mean motor voltage for the period
+(:func:`spray_hil.cia402.cst_output_v`, as the virtual drive does), from the motor's current and
+speed at the SYNC. The compiled kernel covers only the voltage drive; this runs the Python loop.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
+from spray_hil.cia402 import CST_TRACK, cst_drive_of, cst_output_v, max_torque_per_mille, target_torque_per_mille
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import TrackingController
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
@@ -50,9 +58,11 @@ def simulate(
     """
     traj = make_trajectory(scenario, cfg.scenario)
     period_ns = cfg.controller.period_ns
-    use_kernel = offline_kernel.supports(cfg.controller.kind, traj) and kernel is not False and jit_available()
+    use_kernel = (offline_kernel.supports(cfg.controller.kind, traj, cfg.drive.command) and kernel is not False
+                  and jit_available())
     if kernel and not use_kernel:
-        raise ConfigError(f"simulate(kernel=True): no compiled kernel for controller {cfg.controller.kind!r} (or numba missing)")
+        raise ConfigError(f"simulate(kernel=True): no compiled kernel for controller {cfg.controller.kind!r} "
+                          f"with drive.command {cfg.drive.command!r} (or numba missing)")
     plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9, jit=True if use_kernel else None)
     ctrl = TrackingController(cfg, traj, traj.initial_pose)
     ctrl.reset(plant.encoder_counts())
@@ -70,6 +80,7 @@ def simulate(
         return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))
     rec = TraceRecorder(n)
     u_active = (0.0, 0.0)
+    front = _CstFrontEnd(cfg) if cfg.drive.command == "current" else None
     every = max(1, n // 100)
     for k in range(n):
         t_ns = k * period_ns
@@ -82,7 +93,10 @@ def simulate(
             out.voltage_v, plant.currents_a(), (out.left.sliding_s, out.right.sliding_s),
             (float(plant.x[2]), float(plant.x[3])),
         )
-        plant.step(*u_active)
+        if front is None:
+            plant.step(*u_active)
+        else:
+            plant.step(*front.voltages(u_active, plant))
         u_active = out.voltage_v
         if progress is not None and k % every == 0:
             progress(k, n)
@@ -90,3 +104,21 @@ def simulate(
         progress(n, n)
     trace = path_errors(rec.trace(), traj)
     return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))
+
+
+class _CstFrontEnd:
+    """Two CiA 402 drives in CST between the controller's current targets and the plant."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.drive = cst_drive_of(cfg)
+        # what the driver writes to 0x6072 and reads back from 0x6076 (the virtual drive reports it)
+        self.max_per_mille = max_torque_per_mille(cfg.hil.cia402, cfg.drive.current_limit_a)
+
+    def voltages(self, current_targets_a: tuple[float, float], plant: RobotPlant) -> tuple[float, float]:
+        """The voltages over the period from this SYNC, for the targets sent before it."""
+        d, x = self.drive, plant.x
+        out = []
+        for i, target in enumerate(current_targets_a):
+            raw = target_torque_per_mille(target, d.rated_torque_n_m, d.torque_constant_n_m_per_a, self.max_per_mille)
+            out.append(cst_output_v(d, CST_TRACK, raw, float(x[4 + i]), float(x[2 + i])))
+        return out[0], out[1]

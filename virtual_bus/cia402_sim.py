@@ -9,10 +9,11 @@ entries say, EMCY on every fault with the error register 0x1001 and error code 0
 heartbeat consumer (0x1016) of the controller whose timeout triggers the abort connection option
 0x6007.
 
-In cyclic synchronous torque mode (CST) the drive's current loop
-(:func:`spray_hil.cia402.current_loop_voltage_v`, bandwidth ``hil.cia402.current_loop_bandwidth_hz``)
-turns the target torque 0x6071 latched at SYNC k into the terminal voltage the plant integrates
-over [t_k, t_k+1). Time modes as :mod:`spray_hil.virtual_bus.drive_sim`: lockstep advances the plant
+In cyclic synchronous torque mode (CST) the drive's output stage
+(:func:`spray_hil.cia402.cst_output_v`: target torque → current target, limits, quick-stop braking,
+the current loop of bandwidth ``hil.cia402.current_loop_bandwidth_hz``) turns the target torque
+0x6071 latched at SYNC k into the mean terminal voltage the plant integrates over [t_k, t_k+1); the
+offline simulator calls the same function, so a lockstep run equals it bit for bit. Time modes as :mod:`spray_hil.virtual_bus.drive_sim`: lockstep advances the plant
 one period per SYNC, real time follows the wall clock (free-running 1.5 periods after the last SYNC).
 Watchdogs and heartbeats always use the wall clock.
 """
@@ -37,7 +38,8 @@ from spray_hil.cia402 import (
     ABORT_CONNECTION_OPTION, CONSUMER_HEARTBEAT, CONTROLWORD, CURRENT_ACTUAL, EMCY_HEARTBEAT_LOST, ERROR_CODE,
     ERROR_REGISTER, MAX_TORQUE, MODE_CST, MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY, MOTOR_RATED_CURRENT,
     MOTOR_RATED_TORQUE, POSITION_ACTUAL, STATUSWORD, SUPPORTED_DRIVE_MODES, TORQUE_ACTUAL, VELOCITY_ACTUAL,
-    Cia402StateMachine, State402, current_loop_voltage_v, mode_supported, per_mille,
+    CST_BRAKE, CST_OFF, CST_TRACK, STOPPED_RAD_S, Cia402StateMachine, CstDrive, State402, cst_drive_of, cst_output_v,
+    mode_supported, per_mille, rated_torque_mnm,
 )
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drivers.cia402_net import Cia402Network, load_object_dictionary
@@ -48,7 +50,6 @@ from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import SyncClock, serve_bus
 
 _SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
-_STOPPED_RAD_S = 2.0  # motor speed below which a quick stop has ended
 _COMM_REGISTER_BIT, _GENERIC_REGISTER_BIT, _CURRENT_REGISTER_BIT = 0x10, 0x01, 0x02
 
 
@@ -103,6 +104,7 @@ class VirtualCia402Drives:
         self.plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, self.period_ns * 1e-9)
         copy.deepcopy(self.plant).step(0.0, 0.0)  # a JIT compile before the drive talks
         self.nodes: list[_Node] = []
+        self._drive, self._drive_pm = cst_drive_of(cfg), -1
         self.emcy_sent: list[dict[str, Any]] = []
         self.syncs = self.physics_steps = self.frames_rx = 0
         self._first_sync = True
@@ -186,8 +188,8 @@ class VirtualCia402Drives:
         for index in [i for i in local.data_store if 0x1000 <= i <= 0x1FFF]:
             del local.data_store[index]  # communication parameters back to their defaults
         local_node.sdo[MOTOR_RATED_CURRENT].raw = round(self.cia.rated_current_a * 1000)
-        rated_torque = self._cfg.motor.torque_constant_n_m_per_a * self.cia.rated_current_a
-        local_node.sdo[MOTOR_RATED_TORQUE].raw = max(1, round(rated_torque * 1000))
+        local_node.sdo[MOTOR_RATED_TORQUE].raw = rated_torque_mnm(self._cfg.motor.torque_constant_n_m_per_a,
+                                                                  self.cia.rated_current_a)
         local.nmt._state = 0
         local.nmt.send_command(0x80)  # INITIALISING → PRE-OPERATIONAL: boot-up sent, heartbeat started
         self.net.send_message(0x700 + node.node_id, [0])
@@ -260,25 +262,22 @@ class VirtualCia402Drives:
                             node.mode = mode if mode_supported(node.supported_modes, mode) else node.mode
         speed = float(self.plant.x[2 + i])
         current = float(self.plant.x[4 + i])
-        rated_a = self.cia.rated_current_a
-        limit_a = min(self._cfg.drive.current_limit_a, self._value(node, MAX_TORQUE) / 1000.0 * rated_a)
-        if node.sm.operation_enabled and node.mode == MODE_CST:
-            target_a = node.target_raw / 1000.0 * rated_a
-        elif node.sm.braking:
-            target_a = -speed * limit_a / _STOPPED_RAD_S  # full braking current until nearly stopped
-            if abs(speed) < _STOPPED_RAD_S:
-                before = node.sm.state
-                node.sm.stopped()
-                self._note(node, before)
-                target_a = 0.0
-        else:
-            target_a = 0.0
-        target_a = max(-limit_a, min(limit_a, target_a))
-        m = self._cfg.motor  # both drives' loops are tuned on the nominal motor
-        node.voltage_v = current_loop_voltage_v(
-            target_a, current, speed, self.period_ns * 1e-9, self.cia.current_loop_bandwidth_hz, m.resistance_ohm,
-            m.inductance_h, m.back_emf_v_s_per_rad, self._cfg.drive.supply_voltage_v,
-        ) if (node.sm.operation_enabled or node.sm.braking) else 0.0
+        if node.sm.braking and abs(speed) < STOPPED_RAD_S:
+            before = node.sm.state
+            node.sm.stopped()
+            self._note(node, before)
+        # enabled in another mode than CST: the current loop holds zero current
+        raw = node.target_raw if node.mode == MODE_CST else 0
+        action = CST_TRACK if node.sm.operation_enabled else CST_BRAKE if node.sm.braking else CST_OFF
+        # the physics of the drive's output exists once, in spray_hil.cia402 (the offline simulator calls it too)
+        node.voltage_v = cst_output_v(self._drive_of(node), action, raw, current, speed)
+
+    def _drive_of(self, node: _Node) -> CstDrive:
+        """The output stage's constants with max torque 0x6072 as the dictionary holds it now."""
+        pm = self._value(node, MAX_TORQUE)
+        if pm != self._drive_pm:
+            self._drive, self._drive_pm = cst_drive_of(self._cfg, pm), pm
+        return self._drive
 
     # ---------------------------------------------------------------- faults
 
