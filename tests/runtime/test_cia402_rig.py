@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import signal
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
+from spray_hil.config import load_config_file
+from spray_hil.drivers.cia402 import Cia402DrivePair
+from spray_hil.drivers.transport import TransportConfig
 from spray_hil.runtime import rig
+from spray_hil.runtime.loop import ControlLoop
+from spray_hil.simulator import simulate
 
 pytestmark = pytest.mark.processes
 CONFIG = "asr-cia402"
@@ -17,9 +24,7 @@ def _drives(port: int, *extra: str) -> rig.Child:
     return rig.start_drives(port, "lockstep", *extra, config=CONFIG, scenario="straight")
 
 
-def test_controller_brings_the_drives_up_to_operation_enabled_and_back_to_a_safe_state() -> None:
-    # tracking is not asserted: the interim voltage→torque bridge does not track yet
-    # (docs/cia402.md, "What is left"); bring-up, the cyclic exchange and the safe stop are
+def test_controller_brings_the_drives_up_tracks_the_line_and_returns_to_a_safe_state() -> None:
     hub, port = rig.start_hub()
     try:
         drives = _drives(port)
@@ -30,6 +35,10 @@ def test_controller_brings_the_drives_up_to_operation_enabled_and_back_to_a_safe
             summary = rig.last_json(done.stdout)
             assert done.returncode == 0, done.stderr
             assert summary["fault"] == "" and summary["timing"]["cycles"] >= 3000
+            # from P(0) = [0, 0, π/3], 1 m off the line y = 1, onto it within the 6 s (odometry's view):
+            # the controller commands current in the drive's units (docs/cia402.md)
+            assert summary["final_position_error_m"] < 0.02
+            assert summary["path_settling_time_s"] < 4.0
         finally:
             sim = rig.last_json(drives.stop().stdout)
         # once the controller stops its heartbeat (its shutdown, which may take longer than the drives'
@@ -99,3 +108,29 @@ def test_emcy_in_a_run_is_a_safe_stop_with_the_code() -> None:
         assert sim["nodes"][0]["state"] == "SWITCH ON DISABLED"
     finally:
         hub.stop()
+
+
+def test_lockstep_hil_over_the_hub_equals_the_offline_simulation_of_the_cst_drive(tmp_path: Path) -> None:
+    """Three processes' worth of path (hub, virtual CiA 402 drives, this controller over socketcand):
+    the controller's current targets equal simulate()'s for the same drive type, bit for bit."""
+    cfg_path = rig.config_with_hil(CONFIG, {"loop": {"time_mode": "lockstep", "lockstep_feedback_timeout_s": 10.0}},
+                                   tmp_path)
+    hub, port = rig.start_hub()
+    try:
+        drives = rig.start_drives(port, "lockstep", config=cfg_path, scenario="curve")
+        try:
+            cfg = load_config_file(cfg_path)
+            transport = TransportConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+            with Cia402DrivePair.open(transport=transport, protocol=cfg.hil.protocol, config=cfg) as pair:
+                res = ControlLoop(cfg, cfg.hil, "curve", pair, duration_s=1.5, keep_history=True,
+                                  install_signal_handlers=False).run()
+        finally:
+            sim_out = rig.last_json(drives.stop().stdout)
+    finally:
+        hub.stop()
+    sim = simulate(cfg, "curve", 1.5)
+    u_hil = np.array(res.commands)
+    assert u_hil.shape == sim.trace.voltage_v.shape
+    assert np.array_equal(u_hil, sim.trace.voltage_v)
+    assert np.abs(u_hil).max() > 0.5  # amps: the robot really moved
+    assert sim_out["syncs"] == res.cycles + 1
