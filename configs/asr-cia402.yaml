@@ -61,10 +61,13 @@ controller:
   # encoder quantization into the voltage (the geared drive rejects load itself)
   ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
   guidance: {lookahead_m: 0.25}
-  # baselines tuned by tools/tune_baselines.py on scenarios outside the comparison (docs/tuning.md)
-  pid: {kp_v_per_rad: 2.281, ki_v_per_rad_s: 23.75, kd_v_s_per_rad: 0.01281, derivative_filter_hz: 100.0}
+  # The drive is commanded in amps (drive.command: current): every law's output and its gains are
+  # in A where the field names say V (kp_v_per_rad is A/rad here, beta_v A, output_scale_v A;
+  # docs/cia402.md). SSMC's c1, c2, κ are unit-free through the model; the baselines re-tuned for
+  # this plant by tools/tune_baselines.py on the scenarios outside the comparison (docs/tuning.md)
+  pid: {kp_v_per_rad: 5.229, ki_v_per_rad_s: 17.29, kd_v_s_per_rad: 0.05431, derivative_filter_hz: 100.0}
   fuzzy: {error_scale_rad: 4.33, rate_scale_rad_s: 221.2, integral_gain_v_per_rad_s: 43.3, output_scale_v: 22.8, feedforward: false}
-  smc: {c1: 6.5, c2: 25.0, beta_v: 0.02774}
+  smc: {c1: 3.777, c2: 8.16, beta_v: 0.135}
 scenario:
   duration_s: 12.0
   straight_speed_m_s: 0.3

@@ -20,12 +20,13 @@ each sample and the voltage applied at once (no observer, no delay).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from spray_hil.config import Config
+from spray_hil.config import COMPARED_LAWS, Config
 from spray_hil.controller import law_class, nominal_wheel_model
 from spray_hil.motor import drive_coefficients, effective_inertia
 from spray_hil.observer import WheelEstimate, WheelObserver, discretize
@@ -48,6 +49,12 @@ class LoopEigen:
     @property
     def stable(self) -> bool:
         return self.spectral_radius < 1.0
+
+    @property
+    def verdict(self) -> str:
+        """"yes", "NO", or "marginal" for a radius within 1e-6 of 1 (sgn-SMC's linear part: s(k+1) = s(k))."""
+        r = self.spectral_radius
+        return "marginal" if abs(r - 1.0) < 1e-6 else "yes" if r < 1.0 else "NO"
 
 
 class _Loop:
@@ -111,21 +118,34 @@ def literal_ideal_eigenvalues(cfg: Config, rate_hz: float) -> LoopEigen:
     return LoopEigen("ssmc-literal (ideal: true state, no delay)", rate_hz, np.linalg.eigvals(_jacobian(step, 3)))
 
 
-def analyze(cfg: Config, rates_hz: list[float] | None = None, mismatches: tuple[float, ...] = (-0.2, 0.2)) -> list[LoopEigen]:
-    """Eigenvalues for the configured law, the paper's literal law, and the mismatch cases.
+def analyze(
+    cfg: Config, rates_hz: list[float] | None = None, mismatches: tuple[float, ...] = (-0.2, 0.2),
+    laws: Sequence[str] | None = None,
+) -> list[LoopEigen]:
+    """Eigenvalues for every law of the comparison, the paper's literal law, and the mismatch cases.
 
-    For the ssmc kind both SSMC variants of the comparison: the configured (tuned) law, and
-    ``ssmc-paper`` (the paper's surface, ``controller.ssmc_paper``), each with the mismatches.
+    ``laws``: names of :data:`~spray_hil.config.COMPARED_LAWS` (default: all of them, the
+    configured kind first); ``ssmc-paper`` is the ssmc law with the paper's surface
+    (``controller.ssmc_paper``). sgn-SMC is analysed as its linear part, the discrete
+    equivalent control with β = 0: the sgn term is a relay (no linearization exists at s = 0),
+    so its loop has the eigenvalue 1 of s(k+1) = s(k) — it reaches the surface only by switching.
     """
     rates = rates_hz or [cfg.controller.rate_hz]
     kind = cfg.controller.kind if cfg.controller.kind != "ssmc-literal" else "ssmc"
-    variants = [(kind, cfg)] + ([("ssmc-paper", cfg.with_law("ssmc-paper"))] if kind == "ssmc" else [])
+    names = list(laws) if laws is not None else [kind] + [n for n in COMPARED_LAWS if n != kind]
     out: list[LoopEigen] = []
     for rate in rates:
-        for name, vcfg in variants:
-            out.append(closed_loop_eigenvalues(vcfg, kind, rate, name=name))
+        for name in names:
+            vcfg = cfg.with_law(name)  # type: ignore[arg-type]
+            law_kind = vcfg.controller.kind
+            label = name
+            if law_kind == "smc":
+                c = vcfg.controller
+                vcfg = vcfg.model_copy(update={"controller": c.model_copy(update={"smc": c.smc.model_copy(update={"beta_v": 0.0})})})
+                label = "smc (β = 0: its linear part)"
+            out.append(closed_loop_eigenvalues(vcfg, law_kind, rate, name=label))
             for m in mismatches:
-                out.append(closed_loop_eigenvalues(vcfg, kind, rate, m, name=name))
+                out.append(closed_loop_eigenvalues(vcfg, law_kind, rate, m, name=label))
         out.append(closed_loop_eigenvalues(cfg, "ssmc-literal", rate))
         out.append(literal_ideal_eigenvalues(cfg, rate))
     return out

@@ -141,13 +141,21 @@ def result_json(res: SimResult, cfg: Config, figures: Sequence[Path] = ()) -> di
     return out
 
 
-def metrics_table(rows: Sequence[dict[str, Any]], title: str) -> Table:
+def command_unit(cfg: Config | None) -> str:
+    """The unit of the controller's output: V for a voltage drive, A for ``drive.command: current``."""
+    return "A" if cfg is not None and cfg.drive.command == "current" else "V"
+
+
+def metrics_table(rows: Sequence[dict[str, Any]], title: str, unit: str = "V") -> Table:
+    """``unit``: of the command (:func:`command_unit`); the effort columns are labelled with it."""
     from rich.table import Table
 
     table = Table(title=title)
     table.add_column("controller")
     for col in METRIC_COLUMNS:
-        table.add_column(col[1], justify="right")
+        label = col[1].replace("[V/s]", f"[{unit}/s]") if col[0] == "control_total_variation_v_per_s" else (
+            col[1].replace("[V]", f"[{unit}]") if col[0] == "peak_voltage_v" else col[1])
+        table.add_column(label, justify="right")
     for row in rows:
         cells = []
         for col in METRIC_COLUMNS:

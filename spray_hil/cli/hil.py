@@ -31,6 +31,7 @@ from spray_hil.cli.common import (
     SERVE_DURATION_S,
     TIME_MODES,
     bounded_help,
+    command_unit,
     metrics_table,
 )
 from spray_hil.config import Config, resolve_config, with_overrides
@@ -448,7 +449,7 @@ def _viewer_hint(cfg: Config, args: argparse.Namespace) -> str:
 def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run") -> None:
     console = Console()
     if "rms_position_error_m" in summary:
-        console.print(metrics_table([summary], f"{title}: {summary['scenario']} — {cfg.robot.name} (pose from odometry)"))
+        console.print(metrics_table([summary], f"{title}: {summary['scenario']} — {cfg.robot.name} (pose from odometry)", command_unit(cfg)))
     t = summary.get("timing")
     if t:
         table = Table(title="loop timing")

@@ -74,7 +74,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from rich.console import Console
 
         console = Console()
-        console.print(metrics_table([summary], f"replay of {path.name}: {scenario}"))
+        recorded = (log.config or {}).get("config", {})
+        unit = "A" if recorded.get("drive", {}).get("command") == "current" else "V"
+        console.print(metrics_table([summary], f"replay of {path.name}: {scenario}", unit))
         console.print(f"{len(log.states)} states, {len(log.frames)} CAN frames, {len(log.faults)} faults"
                       + (" — log truncated (recovered up to its last complete chunk)" if log.truncated else ""))
         for f in log.faults:

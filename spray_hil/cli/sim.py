@@ -18,6 +18,7 @@ from spray_hil.cli.common import (
     add_common,
     bounded_help,
     load,
+    command_unit,
     metrics_table,
     progress_for,
     result_json,
@@ -48,7 +49,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(json.dumps(result_json(res, cfg, files)))
     else:
         console = Console()
-        console.print(metrics_table([result_json(res, cfg)], f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm"))
+        console.print(metrics_table([result_json(res, cfg)], f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm", command_unit(cfg)))
         console.print(f"figures: {', '.join(str(f) for f in files)}")
     return 0
 
@@ -76,7 +77,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
     else:
         console = Console()
-        console.print(metrics_table(rows, f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm"))
+        console.print(metrics_table(rows, f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm", command_unit(cfg)))
         console.print(f"figures: {', '.join(str(f) for f in files)}")
     return 0
 
@@ -89,7 +90,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     results = analyze(cfg, rates)
     if args.json:
         print(json.dumps([
-            {"label": e.label, "rate_hz": e.rate_hz, "spectral_radius": e.spectral_radius, "stable": e.stable,
+            {"label": e.label, "rate_hz": e.rate_hz, "spectral_radius": e.spectral_radius, "stable": e.stable, "verdict": e.verdict,
              "eigenvalues": [[float(z.real), float(z.imag)] for z in e.eigenvalues]}
             for e in results
         ]))
@@ -101,7 +102,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     for e in results:
         dom = sorted(e.eigenvalues, key=abs, reverse=True)[:3]
         table.add_row(
-            f"{e.rate_hz:g}", e.label, f"{e.spectral_radius:.6g}", "yes" if e.stable else "[bold red]NO[/]",
+            f"{e.rate_hz:g}", e.label, f"{e.spectral_radius:.6g}", "[bold red]NO[/]" if e.verdict == "NO" else e.verdict,
             ", ".join(f"{z.real:.4g}{z.imag:+.3g}j" for z in dom),
         )
     console.print(table)

@@ -81,3 +81,58 @@ def test_config_refuses_equal_or_out_of_range_node_ids() -> None:
         Cia402Config(node_ids=(3, 3))
     with pytest.raises(ValueError):
         Cia402Config(node_ids=(0, 200))
+
+
+# ------------------------------------------------------------- the CST drive
+
+from hypothesis import given, strategies as st  # noqa: E402
+
+from spray_hil.cia402 import (  # noqa: E402
+    CST_BRAKE, CST_OFF, CST_TRACK, STOPPED_RAD_S, CstDrive, cst_drive_of, cst_output_v, current_of_target,
+    max_torque_per_mille, rated_torque_mnm, target_torque_per_mille,
+)
+from spray_hil.config import resolve_config  # noqa: E402
+
+_DRIVE = CstDrive(rated_torque_n_m=0.074, torque_constant_n_m_per_a=0.0255, limit_a=5.5, bandwidth_hz=1000.0,
+                  resistance_ohm=0.628, inductance_h=1e-4, back_emf_v_s_per_rad=0.067, supply_v=24.0, period_s=0.002)
+
+
+@given(st.floats(-5.0, 5.0))
+def test_a_current_target_survives_the_per_mille_encoding_within_half_a_step(current_a: float) -> None:
+    raw = target_torque_per_mille(current_a, 0.074, 0.0255, 32767)
+    step_a = 0.074 / 0.0255 / 1000.0  # one per mille of rated torque, in amps
+    assert abs(current_of_target(raw, 0.074, 0.0255) - current_a) <= 0.5 * step_a + 1e-12
+
+
+def test_the_encoding_clamps_to_max_torque_and_refuses_non_finite_targets() -> None:
+    assert target_torque_per_mille(100.0, 0.074, 0.0255, 1897) == 1897
+    assert target_torque_per_mille(-100.0, 0.074, 0.0255, 1897) == -1897
+    assert target_torque_per_mille(math.nan, 0.074, 0.0255, 1897) == 0
+
+
+def test_cst_output_tracks_through_the_current_loop_brakes_against_motion_and_is_zero_when_off() -> None:
+    raw = target_torque_per_mille(2.0, _DRIVE.rated_torque_n_m, _DRIVE.torque_constant_n_m_per_a, 32767)
+    target_a = current_of_target(raw, _DRIVE.rated_torque_n_m, _DRIVE.torque_constant_n_m_per_a)
+    u = cst_output_v(_DRIVE, CST_TRACK, raw, 0.5, 100.0)
+    assert u == current_loop_voltage_v(target_a, 0.5, 100.0, 0.002, 1000.0, 0.628, 1e-4, 0.067, 24.0)
+    assert cst_output_v(_DRIVE, CST_OFF, raw, 0.5, 100.0) == 0.0
+    # braking: full current against the motion, so less than the back EMF moving forward
+    assert cst_output_v(_DRIVE, CST_BRAKE, raw, 0.0, 100.0) < 0.067 * 100.0
+    assert cst_output_v(_DRIVE, CST_BRAKE, raw, 0.0, -100.0) > -0.067 * 100.0
+    assert cst_output_v(_DRIVE, CST_BRAKE, 0, 0.0, 0.5 * STOPPED_RAD_S) == pytest.approx(0.067 * STOPPED_RAD_S / 2)
+
+
+def test_cst_output_limits_the_target_to_the_drives_current() -> None:
+    big = target_torque_per_mille(50.0, _DRIVE.rated_torque_n_m, _DRIVE.torque_constant_n_m_per_a, 32767)
+    limited = current_loop_voltage_v(5.5, 0.0, 0.0, 0.002, 1000.0, 0.628, 1e-4, 0.067, 24.0)
+    assert cst_output_v(_DRIVE, CST_TRACK, big, 0.0, 0.0) == limited
+
+
+def test_the_cia402_config_derives_the_drive_from_the_motor_and_hil_section() -> None:
+    cfg = resolve_config("asr-cia402")
+    drive = cst_drive_of(cfg)
+    assert rated_torque_mnm(0.0255, 2.9) == 74 and drive.rated_torque_n_m == 0.074
+    assert max_torque_per_mille(cfg.hil.cia402, 5.5) == 1897
+    assert drive.limit_a == 5.5  # 1897 ‰ of 74 mN·m over Kt is 5.505 A, above the current limit
+    assert drive.period_s == 0.002 and drive.bandwidth_hz == cfg.hil.cia402.current_loop_bandwidth_hz
+    assert cst_drive_of(cfg, max_per_mille=1000).limit_a == pytest.approx(0.074 / 0.0255)

@@ -237,3 +237,14 @@ def test_a_recorded_config_is_validated_with_the_same_messages() -> None:
         config_from_dict(recorded, "run.mcap: recorded config")
     assert str(exc.value) == ("run.mcap: recorded config: hil.loop.time_mode: Input should be 'realtime' or "
                               "'lockstep' (got 'sometimes')")
+
+
+def test_what_the_drive_is_commanded_in_matches_the_drive_family() -> None:
+    cia = resolve_config("asr-cia402")
+    assert cia.drive.command == "current" and resolve_config("asr").drive.command == "voltage"
+    with pytest.raises(ConfigError, match="hil.loop.driver: cia402 commands the drives' current"):
+        with_overrides(cia, {"drive": {"command": "voltage"}})
+    with pytest.raises(ConfigError, match="drive.command: current needs a drive family that closes the current loop"):
+        with_overrides(resolve_config("asr"), {"drive": {"command": "current"}})
+    with pytest.raises(ConfigError, match=r"drive\.command"):
+        with_overrides(cia, {"drive": {"command": "torque"}})

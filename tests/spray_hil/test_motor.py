@@ -10,7 +10,7 @@ import scipy.signal
 
 from spray_hil.config import Config, DisturbanceConfig, load_config_file
 from spray_hil.kinematics import Pose
-from spray_hil.motor import coefficients, motor_inertia_matrix, top_speed_m_s
+from spray_hil.motor import coefficients, current_commanded_coefficients, drive_coefficients, motor_inertia_matrix, top_speed_m_s
 from spray_hil.plant import RobotPlant
 
 from conftest_paths import CONFIGS
@@ -99,3 +99,48 @@ def test_encoder_quantization() -> None:
     plant.x[0] = 2 * math.pi * 1.5 + 1e-9
     plant.x[1] = -1e-9
     assert plant.encoder_counts() == (3072, -1)
+
+
+def test_current_commanded_plant_is_the_mechanics_behind_a_first_order_current_loop() -> None:
+    """(J/ωc)θ‴ + (J + B/ωc)θ″ + Bθ′ = Kt·i*: poles 0, −B/J and −ωc; as ωc → ∞, Jθ″ + Bθ′ = Kt·i."""
+    m = Config().motor
+    j, b, kt = 1.3e-4, m.viscous_damping_n_m_s_per_rad, m.torque_constant_n_m_per_a
+    k = current_commanded_coefficients(m, 1000.0, j)
+    wc = 2 * math.pi * 1000.0
+    assert (k.a1, k.a2, k.a3, k.c) == pytest.approx((j / wc, j + b / wc, b, kt))
+    assert np.allclose(np.sort(k.poles()), np.sort([0.0, -b / j, -wc]), rtol=1e-6)
+    fast = current_commanded_coefficients(m, 1e9, j)
+    assert fast.a1 == pytest.approx(0.0, abs=1e-12) and fast.a2 == pytest.approx(j) and fast.a3 == b
+
+
+def test_the_controllers_current_model_predicts_the_plant_behind_the_cst_drive() -> None:
+    """A current-target step through the CST drive front-end into the no-load paper plant (coaxial, no
+    body): the motor's speed follows the controller's model within 5 %.
+
+    Not exactly: the drive applies one mean voltage per period with the back EMF of the speed at the
+    SYNC, so while the motor accelerates the rising back EMF costs it ~4 % of the current (the
+    controller's observer takes that as an input disturbance; docs/cia402.md)."""
+    from spray_hil.cia402 import CST_TRACK, cst_drive_of, cst_output_v, target_torque_per_mille
+    from spray_hil.config import with_overrides
+    from spray_hil.observer import discretize
+
+    base = load_config_file(CONFIGS / "paper.yaml")
+    cfg = with_overrides(base, {"drive": {"command": "current"}, "hil": {"loop": {"driver": "cia402"}}})
+    drive = cst_drive_of(cfg)
+    dt = drive.period_s
+    plant = _no_load_plant(cfg, dt)
+    k = drive_coefficients(cfg)
+    phi, gamma = discretize(k, dt)
+    raw = target_torque_per_mille(0.5, drive.rated_torque_n_m, drive.torque_constant_n_m_per_a, 32767)
+    applied_a = raw / 1000.0 * drive.rated_torque_n_m / drive.torque_constant_n_m_per_a
+    x = np.zeros(3)
+    speeds, model = [], []
+    for _ in range(200):
+        u = cst_output_v(drive, CST_TRACK, raw, float(plant.x[4]), float(plant.x[2]))
+        plant.step(u, u)
+        x = phi @ x + gamma * applied_a
+        speeds.append(float(plant.x[2]))
+        model.append(float(x[1]))
+    assert max(speeds) > 20.0  # the motor spun up
+    assert np.max(np.abs(np.array(speeds) - np.array(model))) < 0.05 * max(speeds)
+    assert abs(float(plant.x[4]) - applied_a) < 0.05 * applied_a  # the current sits near its target

@@ -101,3 +101,29 @@ def test_eigenvalues_contain_the_designed_modes() -> None:
 def test_analyze_reports_every_case() -> None:
     labels = [e.label for e in analyze(Config())]
     assert labels[0] == "ssmc" and any("literal" in lab for lab in labels) and any("+20%" in lab for lab in labels)
+
+
+@pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0, 2000.0])
+def test_ssmc_on_the_current_commanded_plant_is_stable_by_construction(rate: float) -> None:
+    """Behind a CiA 402 current loop: the s-dynamics' λ and the sampled surface, with ±20 % motor mismatch."""
+    from spray_hil.config import resolve_config
+
+    cfg = resolve_config("asr-cia402")
+    nominal = closed_loop_eigenvalues(cfg, "ssmc", rate)
+    t = 1.0 / rate
+    for z in [*np.exp(t * np.roots([1.0, cfg.controller.ssmc.c1, cfg.controller.ssmc.c2])),
+              math.exp(-cfg.controller.ssmc.reaching_rate_per_s * t)]:
+        # the sampled zeros of S·(zI − Φ)⁻¹·Γ sit on the sampled surface (within 1.2e-4 at 250 Hz)
+        assert np.min(np.abs(nominal.eigenvalues - z)) < 2e-4
+    for mismatch in (-0.2, 0.2):
+        assert closed_loop_eigenvalues(cfg, "ssmc", rate, mismatch).stable
+
+
+def test_analyze_covers_every_law_of_the_comparison() -> None:
+    from spray_hil.config import resolve_config
+
+    by = {e.label: e for e in analyze(resolve_config("asr-cia402"))}
+    for label in ("ssmc", "ssmc-paper", "fuzzy", "pid"):
+        assert by[label].stable and by[f"{label} (plant +20%)"].stable, label
+    assert by["smc (β = 0: its linear part)"].verdict == "marginal"
+    assert not by["ssmc-literal"].stable
