@@ -9,8 +9,10 @@
 # Values the paper does not give (docs/design.md §2), and why:
 # - supply 24 V: the usual battery bus of 70 W servo drives; top speed then
 #   24 V × 14.89 rad/s/V / 33 × 0.05 m ≈ 0.54 m/s.
-# - current limit 5.5 A: 70 W / 24 V ≈ 2.9 A continuous, ~2× peak for acceleration
-#   (the drive's inner current loop; it caps motor torque at 0.14 N·m, 4.6 N·m at the wheel).
+# - current limit 5.5 A: 70 W / 24 V ≈ 2.9 A rated (continuous), ~1.9× rated as the peak
+#   for acceleration (the drive's inner current loop; it caps motor torque at 0.14 N·m,
+#   4.6 N·m at the wheel). configs/paper.yaml uses the same 24 V / 5.5 A, so every
+#   controller on both configs runs under equal limits (docs/results.md).
 # - encoder 2048 counts/rev after quadrature on the motor shaft (512-line encoder):
 #   67 584 counts per wheel turn, 4.6 µm of travel per count.
 # - body 40 kg, yaw inertia 2 kg·m², rolling resistance 0.04 on greenhouse soil.
@@ -57,14 +59,17 @@ controller:
   # 500 Hz loads a 500 kbit/s bus to 54 % and a 1 Mbit/s bus to 27 %; 1 kHz fits
   # only at 1 Mbit/s (54 %), see docs/protocol.md
   rate_hz: 500
-  # kappa = 60 1/s: 12x the surface's natural frequency; faster reaching only feeds
-  # encoder quantization into the voltage (the geared drive rejects load itself)
-  ssmc: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
+  # every law, SSMC included, tuned by tools/tune_baselines.py for this plant on scenarios outside
+  # the comparison (docs/tuning.md, "CiA 402"). SSMC: a slower surface (wn = 3.0 rad/s,
+  # zeta = 0.70) with faster reaching, as on the voltage drive
+  ssmc: {c1: 4.251, c2: 9.1, gamma: 0.95, reaching_rate_per_s: 199.6}
+  # the paper's surface (c1 = 6.5, c2 = 25: wn = 5 rad/s) at kappa = 60 1/s: the ssmc-paper variant
+  ssmc_paper: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
   guidance: {lookahead_m: 0.25}
   # The drive is commanded in amps (drive.command: current): every law's output and its gains are
   # in A where the field names say V (kp_v_per_rad is A/rad here, beta_v A, output_scale_v A;
-  # docs/cia402.md). SSMC's c1, c2, κ are unit-free through the model; the baselines re-tuned for
-  # this plant by tools/tune_baselines.py on the scenarios outside the comparison (docs/tuning.md)
+  # docs/cia402.md). SSMC's c1, c2, κ are unit-free through the model. Fuzzy: the voltage drive's
+  # scales read in A; the tuner's search from its start point ended worse (cost 0.035 against 0.017)
   pid: {kp_v_per_rad: 5.229, ki_v_per_rad_s: 17.29, kd_v_s_per_rad: 0.05431, derivative_filter_hz: 100.0}
   fuzzy: {error_scale_rad: 4.33, rate_scale_rad_s: 221.2, integral_gain_v_per_rad_s: 43.3, output_scale_v: 22.8, feedforward: false}
   smc: {c1: 3.777, c2: 8.16, beta_v: 0.135}

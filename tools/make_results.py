@@ -27,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 from spray_hil.analysis import analyze  # noqa: E402
 from spray_hil.config import COMPARED_LAWS, Config, load_config_file, with_overrides  # noqa: E402
 from spray_hil.effort import GAIN_SCALES, EffortPoint, dominating, effort_point, rms_current_a, scaled_overrides  # noqa: E402
-from spray_hil.motor import top_speed_m_s  # noqa: E402
+from spray_hil.cia402 import max_torque_per_mille  # noqa: E402
+from spray_hil.motor import command_limit, top_speed_m_s  # noqa: E402
 from spray_hil.cli.figures import plot_compare, plot_run  # noqa: E402
 from spray_hil.simulator import simulate  # noqa: E402
 
@@ -69,10 +70,11 @@ def fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
     return f"{v * scale:.{digits}f}"
 
 
-def table(rows: list[tuple[str, Any]]) -> list[str]:
+def table(rows: list[tuple[str, Any]], unit: str = "V") -> list[str]:
+    """``unit``: of the controller's output u (V, or A for a current-commanded drive)."""
     out = [
-        "| controller | settle [s] | path settle [s] | RMS pos. err. [mm] | max pos. err. [mm] | RMS θ err. [mrad] | TV [V/s] "
-        "| peak \\|u\\| [V] | peak \\|i\\| [A] | RMS \\|i\\| [A] |",
+        f"| controller | settle [s] | path settle [s] | RMS pos. err. [mm] | max pos. err. [mm] | RMS θ err. [mrad] | TV [{unit}/s] "
+        f"| peak \\|u\\| [{unit}] | peak \\|i\\| [A] | RMS \\|i\\| [A] |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, res in rows:
@@ -111,14 +113,14 @@ def limits(cfgs: dict[str, Config]) -> list[str]:
 LAW_STYLE = {"ssmc": ("C0", "o"), "ssmc-paper": ("C9", "s"), "smc": ("C3", "v"), "fuzzy": ("C2", "D"), "pid": ("C1", "^")}
 
 
-def plot_fronts(config: str, scenario: str, points: list[EffortPoint], path: Path) -> Path:
+def plot_fronts(config: str, scenario: str, points: list[EffortPoint], path: Path, unit: str = "V") -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
-    for ax, attr, xlabel in ((axes[0], "total_variation_v_per_s", "control total variation [V/s]"),
+    for ax, attr, xlabel in ((axes[0], "total_variation_v_per_s", f"control total variation [{unit}/s]"),
                              (axes[1], "rms_current_a", "RMS motor current [A]")):
         for law in CONTROLLERS:
             pts = sorted((p for p in points if p.law == law and p.finite), key=lambda p: p.scale)
@@ -144,11 +146,11 @@ def plot_fronts(config: str, scenario: str, points: list[EffortPoint], path: Pat
     return path
 
 
-def _pt(p: EffortPoint) -> str:
-    return f"{p.rms_error_m * 1e3:.2f} mm, {p.total_variation_v_per_s:.0f} V/s, {p.rms_current_a:.2f} A"
+def _pt(p: EffortPoint, unit: str = "V") -> str:
+    return f"{p.rms_error_m * 1e3:.2f} mm, {p.total_variation_v_per_s:.0f} {unit}/s, {p.rms_current_a:.2f} A"
 
 
-def fronts(front: dict[tuple[str, str], list[EffortPoint]]) -> list[str]:
+def fronts(front: dict[tuple[str, str], list[EffortPoint]], configs: tuple[str, ...] = CONFIGS, unit: str = "V") -> list[str]:
     out = [
         "## Effort against error",
         "",
@@ -160,29 +162,29 @@ def fronts(front: dict[tuple[str, str], list[EffortPoint]]) -> list[str]:
         "in error, total variation and RMS current and better in one.",
         "",
     ]
-    for c in CONFIGS:
+    for c in configs:
         out += [f"### {c}.yaml", "", "| scenario | law | as configured: error, TV, RMS i | lowest error on the sweep (g): error, TV, RMS i |",
                 "|---|---|---|---|"]
         verdicts, figs = [], []
         for s in SCENARIOS:
             pts = front[(c, s)]
-            figs.append(plot_fronts(c, s, pts, FIG / c / "fronts" / f"{s}.png"))
+            figs.append(plot_fronts(c, s, pts, FIG / c / "fronts" / f"{s}.png", unit))
             for law in CONTROLLERS:
                 mine = [p for p in pts if p.law == law and p.finite]
                 tuned = next((p for p in mine if p.scale == 1.0), None)
                 best = min(mine, key=lambda p: p.rms_error_m) if mine else None
-                out.append(f"| {s} | {law} | {_pt(tuned) if tuned else '—'} | "
-                           f"{f'{_pt(best)} (g = {best.scale:g})' if best else '—'} |")
+                out.append(f"| {s} | {law} | {_pt(tuned, unit) if tuned else '—'} | "
+                           f"{f'{_pt(best, unit)} (g = {best.scale:g})' if best else '—'} |")
             ssmc = next((p for p in pts if p.law == "ssmc" and p.scale == 1.0), None)
             if ssmc is None or not ssmc.finite:
                 verdicts.append(f"- {s}: ssmc as configured did not finish")
                 continue
             beaten = dominating(ssmc, [p for p in pts if p.law in ("smc", "fuzzy", "pid")])
             if beaten:
-                verdicts.append(f"- {s}: ssmc as configured ({_pt(ssmc)}) is **dominated** by " + "; ".join(
-                    f"{p.law} at g = {p.scale:g} ({_pt(p)})" for p in beaten[:4]) + (" …" if len(beaten) > 4 else ""))
+                verdicts.append(f"- {s}: ssmc as configured ({_pt(ssmc, unit)}) is **dominated** by " + "; ".join(
+                    f"{p.law} at g = {p.scale:g} ({_pt(p, unit)})" for p in beaten[:4]) + (" …" if len(beaten) > 4 else ""))
             else:
-                verdicts.append(f"- {s}: no baseline point dominates ssmc as configured ({_pt(ssmc)})")
+                verdicts.append(f"- {s}: no baseline point dominates ssmc as configured ({_pt(ssmc, unit)})")
         out += ["", *verdicts, "", " ".join(f"![{c} {f.stem}](figures/{f.relative_to(FIG).as_posix()})" for f in figs), ""]
     return out
 
@@ -190,7 +192,11 @@ def fronts(front: dict[tuple[str, str], list[EffortPoint]]) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cia402", action="store_true",
+                    help="instead: docs/results-cia402.md, the same comparison for the current-commanded (CiA 402 CST) drive")
     args = ap.parse_args()
+    if args.cia402:
+        return main_cia402(args.jobs)
     t0 = time.monotonic()
     cfgs = {c: load_config_file(ROOT / "configs" / f"{c}.yaml") for c in CONFIGS}
     jobs = [(c, s, k, {}) for c in CONFIGS for s in SCENARIOS for k in CONTROLLERS]
@@ -348,15 +354,91 @@ def robustness(results: dict[Any, Any]) -> list[str]:
     return out + ["", "Motor mismatch scales the right motor's Kt and Ke by (1+x) and its Ra by (1−x) (`spray_hil/plant.py`).", ""]
 
 
-def eigen() -> list[str]:
+def eigen(configs: tuple[str, ...] = CONFIGS) -> list[str]:
     out = ["## Sampled-data stability (`spray-hil analyze`)", "", "| config | rate [Hz] | loop | spectral radius | stable |", "|---|---:|---|---:|---|"]
-    for c in CONFIGS:
+    for c in configs:
         cfg: Config = load_config_file(ROOT / "configs" / f"{c}.yaml")
         for e in analyze(cfg, [250.0, 500.0, 1000.0, 2000.0]):
-            out.append(f"| {c} | {e.rate_hz:g} | {e.label} | {e.spectral_radius:.6g} | {'yes' if e.stable else '**no**'} |")
+            verdict = "**no**" if e.verdict == "NO" else e.verdict
+            out.append(f"| {c} | {e.rate_hz:g} | {e.label} | {e.spectral_radius:.6g} | {verdict} |")
     return out + ["", "The realized law is the discrete reaching law s(k+1) = e^(−κT)·s(k) on the exact ZOH model",
                   "(derivation in `spray_hil/sliding_mode.py`); the literal eq. 20 is unstable at every rate, even with the",
-                  "true state measured and no delay.", ""]
+                  "true state measured and no delay. sgn-SMC is analysed as its linear part (β = 0): the eigenvalue 1 of",
+                  "s(k+1) = s(k) is *marginal*, the sgn term (a relay, no linearization at s = 0) does the reaching.", ""]
+
+
+CIA402 = "asr-cia402"
+
+
+def main_cia402(jobs_n: int) -> int:
+    """docs/results-cia402.md: every law on every scenario behind CiA 402 drives in CST (``drive.command:
+    current``), the fronts, SSMC's robustness sweeps and the eigenvalues — and the voltage drive's
+    asr numbers beside them (same robot, same scenarios, same seed)."""
+    t0 = time.monotonic()
+    c = CIA402
+    cfg = load_config_file(ROOT / "configs" / f"{c}.yaml")
+    jobs = [(k_c, s, k, {}) for k_c in (c, "asr") for s in SCENARIOS for k in CONTROLLERS]
+    sweeps = []
+    for m in (-0.2, 0.2):
+        sweeps.append((c, "curve", "ssmc", {"scenario": {"disturbance": {"curve": {**cfg.disturbance_for("curve").model_dump(), "motor_mismatch": m}}}}))
+    for rate in (250.0, 1000.0):
+        sweeps.append((c, "curve", "ssmc", {"controller": {"rate_hz": rate}}))
+    front_jobs = [(c, s, k, g) for s in SCENARIOS for k in CONTROLLERS for g in GAIN_SCALES if g != 1.0]
+    with ProcessPoolExecutor(jobs_n) as pool:
+        results = dict(pool.map(_run, jobs + sweeps))
+        front_points = list(pool.map(_front_run, front_jobs, chunksize=4))
+    front: dict[tuple[str, str], list[EffortPoint]] = {(c, s): [] for s in SCENARIOS}
+    for (_, s, _, _), p in zip(front_jobs, front_points):
+        front[(c, s)].append(p)
+    for s in SCENARIOS:
+        for k in CONTROLLERS:
+            r = results[(c, s, k, "[]")]
+            front[(c, s)].append(effort_point(k, 1.0, r.trace, r.metrics))
+    n_runs = len(jobs) + len(sweeps) + len(front_jobs)
+    limit_a = command_limit(cfg)
+    lines = [
+        "# Results behind CiA 402 drives: the torque-commanded plant",
+        "",
+        "Generated by `tools/make_results.py --cia402`; every number and figure below comes from that run",
+        f"({n_runs} closed-loop simulations, {time.monotonic() - t0:.0f} s on the build machine). The same robot,",
+        "scenarios, disturbances and seed as `asr` in [results.md](results.md), but the drives are CiA 402 drives in",
+        "cyclic synchronous torque mode (`configs/asr-cia402.yaml`, `drive.command: current`): each closes its",
+        f"current loop ({cfg.hil.cia402.current_loop_bandwidth_hz:g} Hz), the controller commands the motor current",
+        "(A), the RPDO carries it as target torque in per mille of the rated torque, and every law runs on the",
+        "mechanical plant behind the current loop (derivation: [cia402.md](cia402.md)). The offline loop is the",
+        "one a lockstep HIL run reproduces bit for bit (`tests/runtime/test_cia402_rig.py`). Metrics as in",
+        "results.md; **u, TV and peak |u| are in amps here** (the controller's output), currents are the motor's.",
+        "",
+        "## Actuator limits",
+        "",
+        f"Supply {cfg.drive.supply_voltage_v:g} V and current limit {cfg.drive.current_limit_a:g} A as `asr`; the controller",
+        f"commands at most {cfg.controller.voltage_margin:g} × the drive's allowed current = {limit_a:.3f} A "
+        f"(max torque 0x6072 = {max_torque_per_mille(cfg.hil.cia402, cfg.drive.current_limit_a)} ‰ of the rated torque).",
+        "PID, fuzzy and sgn-SMC gains are in A (re-tuned for this plant, docs/tuning.md); SSMC's c1, c2, κ are unit-free.",
+        "",
+    ]
+    for s in SCENARIOS:
+        rows = [(k, results[(c, s, k, "[]")]) for k in CONTROLLERS]
+        traces = [(k, results[(c, s, k, "[]")].trace) for k in CONTROLLERS]
+        figs = plot_compare(traces, f"{c}: {s}", FIG / c / s)
+        lines += [f"## {s}", "", f"CiA 402 drive (current-commanded, u in A):", ""] + table(rows, "A") + [""]
+        lines += ["Own-protocol voltage drive (`asr`, u in V), for reference:", ""]
+        lines += table([(k, results[("asr", s, k, "[]")]) for k in CONTROLLERS]) + [""]
+        lines += [" ".join(f"![{f.stem}](figures/{f.relative_to(FIG).as_posix()})" for f in figs[:3]), ""]
+    lines += fronts(front, (c,), "A")
+    out = ["## Robustness of SSMC (comparison curve)", "", "| case | settle [s] | RMS pos. err. [mm] | TV [A/s] |", "|---|---:|---:|---:|"]
+    for key, res in results.items():
+        kc, s, k, ov = key
+        if ov == "[]" or kc != c:
+            continue
+        label = "rate " + ov.split("'rate_hz': ")[1].split("}")[0] + " Hz" if "rate_hz" in ov else "mismatch " + ov.split("'motor_mismatch': ")[1].split(",")[0].split("}")[0]
+        mm = res.metrics
+        out.append(f"| {label} | {fmt(mm['settling_time_s'])} | {fmt(mm['rms_position_error_m'], 1e3)} | {fmt(mm['control_total_variation_v_per_s'], 1, 1)} |")
+    lines += out + [""]
+    lines += eigen((c,))
+    (DOCS / "results-cia402.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {DOCS / 'results-cia402.md'} in {time.monotonic() - t0:.0f} s")
+    return 0
 
 
 if __name__ == "__main__":

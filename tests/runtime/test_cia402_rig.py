@@ -38,7 +38,7 @@ def test_controller_brings_the_drives_up_tracks_the_line_and_returns_to_a_safe_s
             # from P(0) = [0, 0, π/3], 1 m off the line y = 1, onto it within the 6 s (odometry's view):
             # the controller commands current in the drive's units (docs/cia402.md)
             assert summary["final_position_error_m"] < 0.02
-            assert summary["path_settling_time_s"] < 4.0
+            assert summary["path_settling_time_s"] < 5.0
         finally:
             sim = rig.last_json(drives.stop().stdout)
         # once the controller stops its heartbeat (its shutdown, which may take longer than the drives'
