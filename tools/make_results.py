@@ -420,7 +420,7 @@ def main_cia402(jobs_n: int) -> int:
     for s in SCENARIOS:
         rows = [(k, results[(c, s, k, "[]")]) for k in CONTROLLERS]
         traces = [(k, results[(c, s, k, "[]")].trace) for k in CONTROLLERS]
-        figs = plot_compare(traces, f"{c}: {s}", FIG / c / s)
+        figs = plot_compare(traces, f"{c}: {s}", FIG / c / s, "A")
         lines += [f"## {s}", "", f"CiA 402 drive (current-commanded, u in A):", ""] + table(rows, "A") + [""]
         lines += ["Own-protocol voltage drive (`asr`, u in V), for reference:", ""]
         lines += table([(k, results[("asr", s, k, "[]")]) for k in CONTROLLERS]) + [""]

@@ -23,8 +23,11 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def plot_run(trace: RunTrace, title: str, out_dir: Path) -> list[Path]:
-    """Trajectory (Fig. 6/10), x/y/θ tracking (Figs. 7–9), errors (Fig. 11), voltages."""
+def plot_run(trace: RunTrace, title: str, out_dir: Path, unit: str = "V") -> list[Path]:
+    """Trajectory (Fig. 6/10), x/y/θ tracking (Figs. 7–9), errors (Fig. 11), commands.
+
+    ``unit``: of the controller's output (V, or A for a current-commanded drive).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     t, p, r = trace.t_s, trace.pose, trace.reference
     files = []
@@ -63,7 +66,7 @@ def plot_run(trace: RunTrace, title: str, out_dir: Path) -> list[Path]:
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     axes[0].plot(t, trace.voltage_v[:, 0], lw=0.8, label="left")
     axes[0].plot(t, trace.voltage_v[:, 1], lw=0.8, label="right")
-    axes[0].set_ylabel("voltage [V]")
+    axes[0].set_ylabel("voltage [V]" if unit == "V" else f"command [{unit}]")
     axes[0].legend()
     axes[1].plot(t, trace.current_a[:, 0], lw=0.8, label="left")
     axes[1].plot(t, trace.current_a[:, 1], lw=0.8, label="right")
@@ -76,7 +79,7 @@ def plot_run(trace: RunTrace, title: str, out_dir: Path) -> list[Path]:
     return files
 
 
-def plot_compare(traces: Sequence[tuple[str, RunTrace]], title: str, out_dir: Path) -> list[Path]:
+def plot_compare(traces: Sequence[tuple[str, RunTrace]], title: str, out_dir: Path, unit: str = "V") -> list[Path]:
     """Overlays of all controllers (the paper's Figs. 14 and 15, plus errors and voltages)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
@@ -103,9 +106,9 @@ def plot_compare(traces: Sequence[tuple[str, RunTrace]], title: str, out_dir: Pa
     fig, axes = plt.subplots(len(traces), 1, figsize=(7, 1.8 * len(traces) + 0.6), sharex=True, squeeze=False)
     for ax, (name, tr) in zip(axes[:, 0], traces):
         ax.plot(tr.t_s, tr.voltage_v[:, 0], color=_STYLE.get(name), lw=0.6)
-        ax.set_ylabel(f"{name}\nu_left [V]")
+        ax.set_ylabel(f"{name}\nu_left [{unit}]")
         ax.grid(True, alpha=0.3)
-    axes[0, 0].set_title(f"{title}: left drive voltage (chattering)")
+    axes[0, 0].set_title(f"{title}: left drive {'voltage' if unit == 'V' else 'command'} (chattering)")
     axes[-1, 0].set_xlabel("t [s]")
     files.append(_save(fig, out_dir / "compare_voltage.png"))
     return files

@@ -345,7 +345,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
         if out_dir is not None and trace is not None and trace.t_s.size > 1:
             from spray_hil.cli.figures import plot_run
 
-            summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir)]
+            summary["figures"] = [str(f) for f in plot_run(trace, f"HIL {scenario} / {cfg.controller.kind}", out_dir, command_unit(cfg))]
     finally:
         if watch is not None:
             watch.set()

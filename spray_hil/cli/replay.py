@@ -67,16 +67,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.out:
         from spray_hil.cli.figures import plot_run
 
-        summary["figures"] = [str(f) for f in plot_run(trace, f"replay {scenario} / {controller}", Path(args.out))]
+        summary["figures"] = [str(f) for f in plot_run(trace, f"replay {scenario} / {controller}", Path(args.out), _unit(log))]
     if args.json:
         print(json.dumps(summary, default=str))
     else:
         from rich.console import Console
 
         console = Console()
-        recorded = (log.config or {}).get("config", {})
-        unit = "A" if recorded.get("drive", {}).get("command") == "current" else "V"
-        console.print(metrics_table([summary], f"replay of {path.name}: {scenario}", unit))
+        console.print(metrics_table([summary], f"replay of {path.name}: {scenario}", _unit(log)))
         console.print(f"{len(log.states)} states, {len(log.frames)} CAN frames, {len(log.faults)} faults"
                       + (" — log truncated (recovered up to its last complete chunk)" if log.truncated else ""))
         for f in log.faults:
@@ -128,3 +126,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--can", action="store_true", help="print the CAN frames in candump log format")
     p.add_argument("--channel", default="can0", help="channel name for --can (default can0)")
     p.set_defaults(func=cmd_replay)
+
+
+def _unit(log: Any) -> str:
+    """The controller's output unit in the recorded run: A for ``drive.command: current``, else V."""
+    recorded = (log.config or {}).get("config", {})
+    return "A" if recorded.get("drive", {}).get("command") == "current" else "V"

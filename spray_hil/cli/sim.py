@@ -40,7 +40,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     res = run_one(cfg, args.scenario, args.duration, f"{args.scenario}/{args.controller}", not args.json)
     res = dataclasses.replace(res, controller=args.controller)  # ssmc-paper runs as kind ssmc: keep the law's name
     out_dir = Path(args.out)
-    files = plot_run(res.trace, f"{args.scenario} / {args.controller}", out_dir)
+    files = plot_run(res.trace, f"{args.scenario} / {args.controller}", out_dir, command_unit(cfg))
     if args.log:
         from spray_hil.cli.replay import write_sim_log
 
@@ -69,7 +69,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     results = compare(cfg, args.scenario, args.duration, not args.json)
-    files = plot_compare([(r.controller, r.trace) for r in results], args.scenario, Path(args.out))
+    files = plot_compare([(r.controller, r.trace) for r in results], args.scenario, Path(args.out), command_unit(cfg))
     rows = [result_json(r, cfg.with_law(r.controller)) for r in results]  # type: ignore[arg-type]
     if args.json:
         for row in rows:

@@ -142,3 +142,14 @@ def test_vectorized_straight_path_distance_is_the_scalar_one() -> None:
     rng = np.random.default_rng(3)
     x, y = rng.normal(0.0, 2.0, 500), rng.normal(1.0, 0.5, 500)
     assert np.array_equal(traj.path_distances(x, y), [traj.path_distance(float(a), float(b)) for a, b in zip(x, y)])
+
+
+def test_a_current_commanded_drive_runs_in_the_python_loop() -> None:
+    """The CST drive front-end (docs/cia402.md) is not in the compiled kernel: supports() says so."""
+    cfg = load_builtin_config("asr-cia402")
+    line = make_trajectory("straight", cfg.scenario)
+    assert offline_kernel.supports("ssmc", line, "voltage") and not offline_kernel.supports("ssmc", line, "current")
+    with pytest.raises(ConfigError, match="with drive.command 'current'"):
+        simulate(cfg, "straight", 0.1, kernel=True)
+    res = simulate(cfg, "straight", 0.2)
+    assert res.trace.t_s.size == 100 and np.abs(res.trace.voltage_v).max() > 1.0  # amps: the start's full push
