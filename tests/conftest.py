@@ -76,6 +76,9 @@ _REALTIME_MODULES = {
     "safety/test_safety_supervise.py",
     "telemetry_e2e/test_e2e_disk_full.py",
 }
+_REALTIME_TESTS = {
+    "runtime/test_cia402_rig.py": {"test_a_silent_drive_in_real_time_is_a_safe_stop_that_names_it"},
+}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -84,7 +87,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         name = item.originalname if isinstance(item, pytest.Function) else item.name
         if rel in _PROCESS_MODULES or rel.split("/")[0] in _PROCESS_FOLDERS or name in _PROCESS_TESTS.get(rel, ()):
             item.add_marker(pytest.mark.processes)
-        if rel in _REALTIME_MODULES:
+        if rel in _REALTIME_MODULES or name in _REALTIME_TESTS.get(rel, ()):
             item.add_marker(pytest.mark.realtime)
         if rel in _SLOW_MODULES or name in _SLOW_TESTS.get(rel, ()):
             item.add_marker(pytest.mark.slow)

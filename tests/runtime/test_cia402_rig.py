@@ -134,3 +134,30 @@ def test_lockstep_hil_over_the_hub_equals_the_offline_simulation_of_the_cst_driv
     assert np.array_equal(u_hil, sim.trace.voltage_v)
     assert np.abs(u_hil).max() > 0.5  # amps: the robot really moved
     assert sim_out["syncs"] == res.cycles + 1
+
+
+def test_a_silent_drive_in_real_time_is_a_safe_stop_that_names_it(tmp_path: Path) -> None:
+    """The right drive goes silent (no TPDO, no heartbeat; fault script): within 1.5 heartbeat periods the
+    controller stops safely, naming that node, and the other drive is brought back to a safe state."""
+    script = tmp_path / "silent.yaml"
+    script.write_text("drive_silent:\n  - {node: 2, start_s: 5.0, duration_s: 60.0}\n")
+    cfg_path = rig.config_with_hil(CONFIG, rig.relaxed_hil(), tmp_path)
+    hub, port = rig.start_hub()
+    try:
+        drives = rig.start_drives(port, "realtime", "--faults", str(script), config=cfg_path, scenario="straight")
+        try:
+            ctl = rig.start_controller(port, "realtime", "--duration", "30", "--no-telemetry", "--no-log",
+                                       config=cfg_path, scenario="straight")
+            done = ctl.wait(120)
+        finally:
+            sim = rig.last_json(drives.stop().stdout)
+    finally:
+        hub.stop()
+    summary = rig.last_json(done.stdout)
+    assert done.returncode == 3, done.stderr
+    fault = summary["fault"]
+    assert "feedback missing" in fault and "node 2 TPDO1" in fault and "node 1" not in fault, fault
+    assert summary["timing"]["cycles"] > 1000  # it ran until the silence (5 s after the drives' first frame)
+    assert sim["muted_frames"] > 0
+    # the safe stop reached the drive that still listens: quick stop, then disable voltage
+    assert sim["nodes"][0]["state"] == "SWITCH ON DISABLED"
