@@ -60,19 +60,19 @@ controller:
   # only at 1 Mbit/s (54 %), see docs/protocol.md
   rate_hz: 500
   # every law, SSMC included, tuned by tools/tune_baselines.py for this plant on scenarios outside
-  # the comparison (docs/tuning.md, "CiA 402"). SSMC: a slower surface (wn = 3.0 rad/s,
-  # zeta = 0.70) with faster reaching, as on the voltage drive
-  ssmc: {c1: 4.251, c2: 9.1, gamma: 0.95, reaching_rate_per_s: 199.6}
+  # the comparison (docs/tuning.md, "CiA 402 drives"). SSMC: close to the paper's surface
+  # (wn = 4.3 rad/s, zeta = 0.91) at about its reaching rate
+  ssmc: {c1: 7.718, c2: 18.18, gamma: 0.95, reaching_rate_per_s: 66.19}
   # the paper's surface (c1 = 6.5, c2 = 25: wn = 5 rad/s) at kappa = 60 1/s: the ssmc-paper variant
   ssmc_paper: {c1: 6.5, c2: 25.0, gamma: 0.95, reaching_rate_per_s: 60.0}
   guidance: {lookahead_m: 0.25}
   # The drive is commanded in amps (drive.command: current): every law's output and its gains are
   # in A where the field names say V (kp_v_per_rad is A/rad here, beta_v A, output_scale_v A;
   # docs/cia402.md). SSMC's c1, c2, κ are unit-free through the model. Fuzzy: the voltage drive's
-  # scales read in A; the tuner's search from its start point ended worse (cost 0.035 against 0.017)
-  pid: {kp_v_per_rad: 5.229, ki_v_per_rad_s: 17.29, kd_v_s_per_rad: 0.05431, derivative_filter_hz: 100.0}
+  # scales read in A; the tuner's search from its start point ended worse (cost 0.034 against 0.023)
+  pid: {kp_v_per_rad: 11.69, ki_v_per_rad_s: 15.72, kd_v_s_per_rad: 0.6014, derivative_filter_hz: 100.0}
   fuzzy: {error_scale_rad: 4.33, rate_scale_rad_s: 221.2, integral_gain_v_per_rad_s: 43.3, output_scale_v: 22.8, feedforward: false}
-  smc: {c1: 3.777, c2: 8.16, beta_v: 0.135}
+  smc: {c1: 8.403, c2: 19.51, beta_v: 0.1227}
 scenario:
   duration_s: 12.0
   straight_speed_m_s: 0.3

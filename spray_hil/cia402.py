@@ -20,7 +20,7 @@ from spray_hil.config_base import Frozen
 from spray_hil.protocol import FaultFlags
 
 if TYPE_CHECKING:
-    from spray_hil.config import Config
+    from spray_hil.config import Config, MotorConfig
 
 # ------------------------------------------------------------ object dictionary
 CONTROLWORD = 0x6040
@@ -262,7 +262,7 @@ def current_of_target(raw: int, rated_torque_n_m: float, torque_constant_n_m_per
 
 @dataclass(frozen=True, slots=True)
 class CstDrive:
-    """The constants of one CST drive's output stage (the nominal motor its loop is tuned on)."""
+    """The constants of one CST drive's output stage and of the motor its current loop regulates."""
 
     rated_torque_n_m: float  # 0x6076
     torque_constant_n_m_per_a: float
@@ -315,18 +315,24 @@ def drive_limit_a(max_per_mille: int, rated_torque_n_m: float, torque_constant_n
     return min(current_limit_a, max_per_mille / 1000.0 * rated_torque_n_m / torque_constant_n_m_per_a)
 
 
-def cst_drive_of(cfg: Config, max_per_mille: int | None = None) -> CstDrive:
-    """The virtual CST drive of ``cfg`` (both nodes: the loops are tuned on the nominal motor).
+def cst_drive_of(cfg: Config, max_per_mille: int | None = None, motor: MotorConfig | None = None) -> CstDrive:
+    """The virtual CST drive of ``cfg``.
 
-    ``max_per_mille``: 0x6072 as the drive holds it (default: what the driver writes).
+    ``max_per_mille``: 0x6072 as the drive holds it (default: what the driver writes). ``motor``:
+    the motor the drive's current loop regulates (default: the configured one). The loop makes
+    *that* motor's current follow the target — a real drive's PI loop, closed at many times the
+    control rate, reaches its target whatever the motor's resistance and back EMF — so its R, L and
+    Ke set the voltage; the target's conversion from torque uses the configured motor's Kt (the motor
+    data the drive was set up with). A mismatched motor then shows as a torque-constant error, as it would.
     """
     m, cia = cfg.motor, cfg.hil.cia402
+    real = m if motor is None else motor
     kt = m.torque_constant_n_m_per_a
     rated = rated_torque_mnm(kt, cia.rated_current_a) / 1000.0
     pm = max_torque_per_mille(cia, cfg.drive.current_limit_a) if max_per_mille is None else max_per_mille
     return CstDrive(
         rated, kt, drive_limit_a(pm, rated, kt, cfg.drive.current_limit_a), cia.current_loop_bandwidth_hz,
-        m.resistance_ohm, m.inductance_h, m.back_emf_v_s_per_rad, cfg.drive.supply_voltage_v,
+        real.resistance_ohm, real.inductance_h, real.back_emf_v_s_per_rad, cfg.drive.supply_voltage_v,
         cfg.controller.period_ns * 1e-9,
     )
 

@@ -365,6 +365,11 @@ class RobotPlant:
 
     # ------------------------------------------------------------ model parts
 
+    @property
+    def motors(self) -> tuple[MotorConfig, MotorConfig]:
+        """Each drive's own motor constants (left, right), as the physics uses them."""
+        return self._motors
+
     def _set_constants(self) -> None:
         cfg, p, n = self._cfg, self._par, self._cfg.drive.gear_ratio
         k = DriveConstants.of(cfg, self._motors)

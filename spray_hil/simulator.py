@@ -80,7 +80,7 @@ def simulate(
         return SimResult(scenario, cfg.controller.kind, trace, compute_metrics(trace, cfg.scenario.settle_tolerance_m))
     rec = TraceRecorder(n)
     u_active = (0.0, 0.0)
-    front = _CstFrontEnd(cfg) if cfg.drive.command == "current" else None
+    front = _CstFrontEnd(cfg, plant) if cfg.drive.command == "current" else None
     every = max(1, n // 100)
     for k in range(n):
         t_ns = k * period_ns
@@ -109,16 +109,18 @@ def simulate(
 class _CstFrontEnd:
     """Two CiA 402 drives in CST between the controller's current targets and the plant."""
 
-    def __init__(self, cfg: Config) -> None:
-        self.drive = cst_drive_of(cfg)
+    def __init__(self, cfg: Config, plant: RobotPlant) -> None:
         # what the driver writes to 0x6072 and reads back from 0x6076 (the virtual drive reports it)
-        self.max_per_mille = max_torque_per_mille(cfg.hil.cia402, cfg.drive.current_limit_a)
+        self.max_per_mille = pm = max_torque_per_mille(cfg.hil.cia402, cfg.drive.current_limit_a)
+        # each drive's current loop on its own motor, as the virtual drive builds it
+        self.drives = (cst_drive_of(cfg, pm, plant.motors[0]), cst_drive_of(cfg, pm, plant.motors[1]))
 
     def voltages(self, current_targets_a: tuple[float, float], plant: RobotPlant) -> tuple[float, float]:
         """The voltages over the period from this SYNC, for the targets sent before it."""
-        d, x = self.drive, plant.x
+        x = plant.x
         out = []
         for i, target in enumerate(current_targets_a):
+            d = self.drives[i]
             raw = target_torque_per_mille(target, d.rated_torque_n_m, d.torque_constant_n_m_per_a, self.max_per_mille)
             out.append(cst_output_v(d, CST_TRACK, raw, float(x[4 + i]), float(x[2 + i])))
         return out[0], out[1]

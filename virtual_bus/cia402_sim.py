@@ -104,7 +104,8 @@ class VirtualCia402Drives:
         self.plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, self.period_ns * 1e-9)
         copy.deepcopy(self.plant).step(0.0, 0.0)  # a JIT compile before the drive talks
         self.nodes: list[_Node] = []
-        self._drive, self._drive_pm = cst_drive_of(cfg), -1
+        # per node: the output stage with max torque 0x6072 as last read (-1: not yet)
+        self._drives: dict[int, tuple[int, CstDrive]] = {}
         self.emcy_sent: list[dict[str, Any]] = []
         self.syncs = self.physics_steps = self.frames_rx = 0
         self._first_sync = True
@@ -270,14 +271,15 @@ class VirtualCia402Drives:
         raw = node.target_raw if node.mode == MODE_CST else 0
         action = CST_TRACK if node.sm.operation_enabled else CST_BRAKE if node.sm.braking else CST_OFF
         # the physics of the drive's output exists once, in spray_hil.cia402 (the offline simulator calls it too)
-        node.voltage_v = cst_output_v(self._drive_of(node), action, raw, current, speed)
+        node.voltage_v = cst_output_v(self._drive_of(i, node), action, raw, current, speed)
 
-    def _drive_of(self, node: _Node) -> CstDrive:
-        """The output stage's constants with max torque 0x6072 as the dictionary holds it now."""
+    def _drive_of(self, i: int, node: _Node) -> CstDrive:
+        """Node ``i``'s output stage on its own motor, with max torque 0x6072 as the dictionary holds it now."""
         pm = self._value(node, MAX_TORQUE)
-        if pm != self._drive_pm:
-            self._drive, self._drive_pm = cst_drive_of(self._cfg, pm), pm
-        return self._drive
+        held = self._drives.get(i)
+        if held is None or held[0] != pm:
+            held = self._drives[i] = (pm, cst_drive_of(self._cfg, pm, self.plant.motors[i]))
+        return held[1]
 
     # ---------------------------------------------------------------- faults
 

@@ -144,3 +144,26 @@ def test_the_controllers_current_model_predicts_the_plant_behind_the_cst_drive()
     assert max(speeds) > 20.0  # the motor spun up
     assert np.max(np.abs(np.array(speeds) - np.array(model))) < 0.05 * max(speeds)
     assert abs(float(plant.x[4]) - applied_a) < 0.05 * applied_a  # the current sits near its target
+
+
+@pytest.mark.parametrize("mismatch", [-0.2, 0.2])
+def test_the_cst_drives_current_loop_regulates_a_mismatched_motors_current(mismatch: float) -> None:
+    """Each drive's loop regulates the current of the motor it drives (Ra, Ke off by ±20 %): the current
+    reaches its target on both sides; the mismatch is left to the torque constant."""
+    from spray_hil.cia402 import CST_TRACK, cst_drive_of, cst_output_v, target_torque_per_mille
+    from spray_hil.config import with_overrides
+
+    base = load_config_file(CONFIGS / "paper.yaml")
+    cfg = with_overrides(base, {"drive": {"command": "current"}, "hil": {"loop": {"driver": "cia402"}}})
+    plant = RobotPlant(cfg, DisturbanceConfig(slosh=False, drain=False, motor_mismatch=mismatch), Pose(0, 0, 0),
+                       cfg.controller.period_ns * 1e-9)
+    drives = [cst_drive_of(cfg, None, m) for m in plant.motors]
+    d = drives[0]
+    raw = target_torque_per_mille(0.5, d.rated_torque_n_m, d.torque_constant_n_m_per_a, 32767)
+    target_a = raw / 1000.0 * d.rated_torque_n_m / d.torque_constant_n_m_per_a
+    for _ in range(100):
+        plant.step(*(cst_output_v(drives[i], CST_TRACK, raw, float(plant.x[4 + i]), float(plant.x[2 + i])) for i in (0, 1)))
+    for i in (0, 1):
+        # within the few per cent the rising back EMF costs while accelerating (more for the stronger motor)
+        assert abs(float(plant.x[4 + i]) - target_a) < 0.08 * target_a, i
+    assert plant.motors[1].back_emf_v_s_per_rad != plant.motors[0].back_emf_v_s_per_rad
