@@ -18,6 +18,7 @@ from spray_hil.cli.common import (
     add_common,
     bounded_help,
     load,
+    command_unit,
     metrics_table,
     progress_for,
     result_json,
@@ -39,7 +40,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     res = run_one(cfg, args.scenario, args.duration, f"{args.scenario}/{args.controller}", not args.json)
     res = dataclasses.replace(res, controller=args.controller)  # ssmc-paper runs as kind ssmc: keep the law's name
     out_dir = Path(args.out)
-    files = plot_run(res.trace, f"{args.scenario} / {args.controller}", out_dir)
+    files = plot_run(res.trace, f"{args.scenario} / {args.controller}", out_dir, command_unit(cfg))
     if args.log:
         from spray_hil.cli.replay import write_sim_log
 
@@ -48,7 +49,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(json.dumps(result_json(res, cfg, files)))
     else:
         console = Console()
-        console.print(metrics_table([result_json(res, cfg)], f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm"))
+        console.print(metrics_table([result_json(res, cfg)], f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm", command_unit(cfg)))
         console.print(f"figures: {', '.join(str(f) for f in files)}")
     return 0
 
@@ -68,7 +69,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     results = compare(cfg, args.scenario, args.duration, not args.json)
-    files = plot_compare([(r.controller, r.trace) for r in results], args.scenario, Path(args.out))
+    files = plot_compare([(r.controller, r.trace) for r in results], args.scenario, Path(args.out), command_unit(cfg))
     rows = [result_json(r, cfg.with_law(r.controller)) for r in results]  # type: ignore[arg-type]
     if args.json:
         for row in rows:
@@ -76,7 +77,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
     else:
         console = Console()
-        console.print(metrics_table(rows, f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm"))
+        console.print(metrics_table(rows, f"{args.scenario} — {cfg.robot.name} — tolerance {cfg.scenario.settle_tolerance_m * 100:.0f} cm", command_unit(cfg)))
         console.print(f"figures: {', '.join(str(f) for f in files)}")
     return 0
 
@@ -89,7 +90,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     results = analyze(cfg, rates)
     if args.json:
         print(json.dumps([
-            {"label": e.label, "rate_hz": e.rate_hz, "spectral_radius": e.spectral_radius, "stable": e.stable,
+            {"label": e.label, "rate_hz": e.rate_hz, "spectral_radius": e.spectral_radius, "stable": e.stable, "verdict": e.verdict,
              "eigenvalues": [[float(z.real), float(z.imag)] for z in e.eigenvalues]}
             for e in results
         ]))
@@ -101,7 +102,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     for e in results:
         dom = sorted(e.eigenvalues, key=abs, reverse=True)[:3]
         table.add_row(
-            f"{e.rate_hz:g}", e.label, f"{e.spectral_radius:.6g}", "yes" if e.stable else "[bold red]NO[/]",
+            f"{e.rate_hz:g}", e.label, f"{e.spectral_radius:.6g}", "[bold red]NO[/]" if e.verdict == "NO" else e.verdict,
             ", ".join(f"{z.real:.4g}{z.imag:+.3g}j" for z in dom),
         )
     console.print(table)
