@@ -7,6 +7,14 @@ Two measurements (docs/performance.md, "Drive endpoint"):
                  python-can path (``_on_message`` + ``housekeeping`` per frame, feedback through
                  ``bus.send``) and, where this tree has it, as one raw batch (``serve_raw_batch``,
                  feedback through ``send_raw``); ``time.process_time`` per cycle, median of repeats.
+``--part attached``  the real-time layout's one process: ``drive-sim --host-bus`` (the hub with the
+                 drives on its own bus), driven by this process as the controller exactly as in
+                 ``--part rig``; its CPU from /proc. ``--repeats N`` runs it N times, alternating with
+                 ``--base DIR`` where given (A/B in the same minutes), and reports the medians.
+                 ``--profile``: the hub thread of the child is profiled with cProfile on its thread's
+                 CPU clock over the measured window only (SIGUSR1 starts it, SIGUSR2 dumps it) and
+                 the top functions are reported in µs per cycle (inflated by the profiler: read
+                 the ranking and the shares).
 ``--part rig``   a hub child and a ``drive-sim`` child on it (realtime mode); this process is the
                  controller on the ``sprayhub`` binary link, sending each cycle's three frames in one
                  write at ``--rate`` and waiting for both feedbacks. The drive child's CPU is read
@@ -25,7 +33,10 @@ import json
 import os
 import statistics
 import sys
+import signal
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -175,7 +186,9 @@ def _wakeups(pid: int) -> int | None:
     return total
 
 
-def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, duration_s: float) -> dict[str, object]:
+def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, duration_s: float,
+               window: Callable[[bool], None] | None = None) -> dict[str, object]:
+    """Play the controller; ``window(True)``/``window(False)`` mark the measured part's start and end."""
     sessions: dict[int, int] = {}
     states: dict[int, DriveState] = {}
     fb_ids = {proto.feedback_id(n) for n in proto.node_ids}  # type: ignore[attr-defined]
@@ -213,6 +226,8 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
         next_t = time.monotonic()
         for k in range(warm + cycles):
             if k == warm:
+                if window is not None:
+                    window(True)
                 cpu0, wall0, wake0 = cpu_s(pid), time.monotonic(), _wakeups(pid)
             next_t += period
             frames = [encode_command(VoltageCommand(n, 1.0, True, (k + 1) % 4096, sessions.get(n, 0)), proto)  # type: ignore[arg-type]
@@ -234,6 +249,8 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
             if left > 0:
                 time.sleep(left)
         cpu1, wall1, wake1 = cpu_s(pid), time.monotonic(), _wakeups(pid)
+        if window is not None:
+            window(False)
     finally:
         bus.shutdown()
     if cpu0 is None or cpu1 is None:
@@ -247,19 +264,137 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
             "states": {n: s.name for n, s in states.items()}}
 
 
+# the attached child under a profiler: cProfile on the hub thread's CPU clock, started by SIGUSR1 and
+# dumped by SIGUSR2 (each handler hands the switch to the hub's loop thread, where the work runs)
+_PROFILE_BOOT = """
+import cProfile, signal, sys, time
+import spray_hil.virtual_bus.hub as hub_module
+out = sys.argv.pop(1)
+hubs = []
+start = hub_module.SocketcandHub.start
+def keep(self, *a, **k):
+    hubs.append(self)
+    return start(self, *a, **k)
+hub_module.SocketcandHub.start = keep
+prof = cProfile.Profile()  # its own C clock: a Python-level CPU clock costs more per call than a 1 kHz cycle can carry
+def on(*_):
+    hubs[0]._aloop.call_soon_threadsafe(prof.enable)
+def off(*_):
+    def dump():
+        prof.disable()
+        prof.dump_stats(out)
+    hubs[0]._aloop.call_soon_threadsafe(dump)
+signal.signal(signal.SIGUSR1, on)
+signal.signal(signal.SIGUSR2, off)
+"""
+
+
+def _attached_argv(base: Path | None, profile_out: Path | None, *args: str) -> list[str]:
+    boot = ""
+    if base is not None:  # the editable install's finder would map spray_hil.* back to this tree
+        boot += ("import sys; sys.meta_path[:] = [f for f in sys.meta_path if 'editable' not in repr(f)]; "
+                 f"sys.path.insert(0, {str(base)!r})\n")
+    if profile_out is not None:
+        boot += _PROFILE_BOOT
+    boot += "\nimport runpy; runpy.run_module('spray_hil.cli', run_name='__main__')\n"
+    return [sys.executable, "-c", boot, *([str(profile_out)] if profile_out is not None else []),
+            "drive-sim", *args]
+
+
+def part_attached(rate_hz: float, duration_s: float, base: Path | None, profile: bool = False,
+                  top: int = 25) -> dict[str, object]:
+    """``drive-sim --host-bus`` (hub + drives, one process) driven at ``rate_hz``; its CPU per cycle from /proc."""
+    from spray_hil.runtime.rig import (DRIVES_READY, HUB_READY, Child, bus_args, config_with_hil, parse_hub_port,
+                                       relaxed_hil)
+
+    config = config_with_hil("asr", relaxed_hil())
+    cfg = load_config_file(config)
+    proto = cfg.hil.protocol
+    prof_out = Path(tempfile.mkdtemp(prefix="bench-attached-")) / "hub.pstats" if profile else None
+    # --rate: the drives' plant period is the control period (the config's own is 500 Hz)
+    argv = _attached_argv(base, prof_out, "--config", str(config), "--rate", f"{rate_hz:g}", "--host-bus",
+                          "--bus-port", "0", *bus_args(1, "realtime"))  # the listening port is --bus-port
+    with Child(argv, DRIVES_READY, name="drives+hub") as child:
+        hit = child._out.find(HUB_READY, prefix=True)
+        if hit is None:
+            raise SystemExit("drive-sim --host-bus printed no hub ready line")
+        port = parse_hub_port(hit[1])
+
+        def window(start: bool) -> None:
+            if prof_out is not None:
+                child.send_signal(signal.SIGUSR1 if start else signal.SIGUSR2)
+
+        result = _drive_rig(SprayHubBus(host="127.0.0.1", port=port), proto, child.pid, rate_hz, duration_s,
+                            window=window)
+        if prof_out is not None:
+            deadline = time.monotonic() + 10.0
+            while not prof_out.exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.2)  # the dump is written by the child's loop thread
+    if prof_out is not None:
+        result["profile"] = _profile_table(prof_out, int(result["cycles"]), top)  # type: ignore[call-overload]
+    return result
+
+
+def _profile_table(path: Path, cycles: int, top: int) -> dict[str, object]:
+    """The hub thread's profile in µs per cycle: total, and the top functions by own and by cumulative time."""
+    import pstats
+
+    stats = pstats.Stats(str(path))
+    rows = []
+    for (file, line, func), (_cc, nc, tt, ct, _callers) in stats.stats.items():  # type: ignore[attr-defined]
+        where = f"{Path(file).name}:{line}({func})" if line else func
+        rows.append((where, nc / cycles, tt / cycles * 1e6, ct / cycles * 1e6))
+    total = sum(r[2] for r in rows)
+
+    def fmt(sorted_rows: list[tuple[str, float, float, float]]) -> list[dict[str, object]]:
+        return [{"where": w, "calls_per_cycle": round(n, 2), "own_us": round(t, 1), "cum_us": round(c, 1)}
+                for w, n, t, c in sorted_rows[:top]]
+    return {"thread_cpu_us_per_cycle": round(total, 1),
+            "by_own": fmt(sorted(rows, key=lambda r: -r[2])),
+            "by_cumulative": fmt(sorted(rows, key=lambda r: -r[3]))}
+
+
+def attached_ab(rate_hz: float, duration_s: float, base: Path | None, repeats: int) -> dict[str, object]:
+    """``repeats`` attached runs of this tree, alternating with ``base``'s where given; medians of each."""
+    runs: dict[str, list[dict[str, object]]] = {"new": []}
+    if base is not None:
+        runs["base"] = []
+    for _ in range(repeats):
+        for which in runs:
+            runs[which].append(part_attached(rate_hz, duration_s, base if which == "base" else None))
+    out: dict[str, object] = {}
+    for which, results in runs.items():
+        cpu = [float(r["drives_cpu_us_per_cycle"]) for r in results]  # type: ignore[arg-type]
+        p50 = [float(r["latency_us"]["p50"]) for r in results if r["latency_us"]["p50"] is not None]  # type: ignore[index]
+        out[which] = {"cpu_us_per_cycle_median": round(statistics.median(cpu), 1), "cpu_us_per_cycle": cpu,
+                      "latency_p50_us_median": round(statistics.median(p50), 1) if p50 else None,
+                      "missed_feedback": [r["missed_feedback"] for r in results]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--part", choices=("step", "rig", "both", "floor"), default="both",
+    p.add_argument("--part", choices=("step", "rig", "both", "floor", "attached"), default="both",
                    help="floor: the rig with an endpoint that only answers SYNC (the I/O's own cost)")
     p.add_argument("--cycles", type=int, default=5000, help="per repeat of the step part")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--base", type=Path, help="source tree of the drive child for the rig part (before/after)")
+    p.add_argument("--profile", action="store_true", help="with --part attached: one profiled run (cProfile, CPU clock)")
+    p.add_argument("--top", type=int, default=25, help="rows of the profile")
     args = p.parse_args(argv)
     out: dict[str, object] = {"pid": os.getpid()}
     if args.part in ("step", "both"):
         out["step"] = part_step(args.cycles, args.repeats)
+    if args.part == "attached":
+        if args.profile:
+            out["attached_profile"] = part_attached(args.rate, args.duration, args.base.resolve() if args.base else None,
+                                                    profile=True, top=args.top)
+        else:
+            out["attached"] = attached_ab(args.rate, args.duration, args.base.resolve() if args.base else None,
+                                          args.repeats)
     if args.part == "floor":
         out["floor"] = part_rig(args.rate, args.duration, None, echo=True)
     if args.part in ("rig", "both"):
