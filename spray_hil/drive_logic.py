@@ -175,16 +175,20 @@ class DriveNode:
         ``decoded``: the frame already decoded (or its rejection) by an endpoint that serves
         several nodes from one bus, so that it is decoded once, not once per node.
         """
-        self.tick(now_ns)
         if decoded is None:
             try:
                 decoded = decode(frame, self._protocol)
             except FrameRejected as exc:
                 decoded = exc
         if isinstance(decoded, FrameRejected):
+            self.tick(now_ns)
             self._reject(decoded.reason, aimed_at_control=frame.arbitration_id in self._control_ids)
             return None
-        msg = decoded
+        return self.on_message(decoded, now_ns)
+
+    def on_message(self, msg: Message, now_ns: int) -> Message | None:
+        """:meth:`on_frame` for a frame that decoded to ``msg`` (an endpoint with its own raw-frame decoder)."""
+        self.tick(now_ns)
         if isinstance(msg, VoltageCommand) and msg.node_id == self._node_id:
             return msg if self._on_command(msg, now_ns) else None
         if isinstance(msg, NmtCommand) and msg.targets(self._node_id):
@@ -225,16 +229,22 @@ class DriveNode:
     # -------------------------------------------------------------- outputs
     def feedback(self, cycle: int, counts_raw: int, current_a: float) -> Feedback:
         """Feedback for SYNC(cycle): counts reduced to the encoder register width, current saturated."""
+        node, echo, counts, raw_i, state, fresh, clipped = self.feedback_fields(cycle, counts_raw, current_a)
+        return Feedback(node_id=node, cycle_echo=echo, counts_raw=counts, current_a=raw_i * CURRENT_SCALE_A,
+                        state=state, cmd_fresh=fresh, current_clipped=clipped)
+
+    def feedback_fields(self, cycle: int, counts_raw: int, current_a: float
+                        ) -> tuple[int, int, int, int, DriveState, bool, bool]:
+        """:meth:`feedback`'s fields, the current in raw units of 10 mA:
+        ``(node, cycle_echo, counts_raw, current_raw, state, cmd_fresh, current_clipped)``.
+
+        For an endpoint that encodes them without the :class:`Feedback` object
+        (:meth:`spray_hil.raw_codec.RawDriveCodec.feedback`).
+        """
         raw_i, clipped = current_to_raw(current_a)
-        return Feedback(
-            node_id=self._node_id,
-            cycle_echo=cycle % SYNC_MODULUS,
-            counts_raw=counts_raw % (1 << self._protocol.counts_width_bits),
-            current_a=raw_i * CURRENT_SCALE_A,
-            state=self._state,
-            cmd_fresh=self._cmd_fresh and self._state is DriveState.ENABLED,
-            current_clipped=clipped,
-        )
+        state = self._state
+        return (self._node_id, cycle % SYNC_MODULUS, counts_raw % (1 << self._protocol.counts_width_bits), raw_i,
+                state, self._cmd_fresh and state is DriveState.ENABLED, clipped)
 
     def heartbeat(self, now_ns: int) -> Heartbeat:
         """The next heartbeat (advances its sequence counter and the heartbeat timer)."""

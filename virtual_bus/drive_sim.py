@@ -53,6 +53,7 @@ from spray_hil.drive_logic import DriveLogicConfig, DriveNode
 from spray_hil.errors import BusError, FrameError
 from spray_hil.frames import STD_ID_MAX, CanFrame, RawFrame
 from spray_hil.plant import RobotPlant
+from spray_hil.raw_codec import RawDriveCodec
 from spray_hil.protocol import (
     DriveState,
     FaultFlags,
@@ -63,7 +64,6 @@ from spray_hil.protocol import (
     Sync,
     VoltageCommand,
     decode,
-    encode_feedback,
     encode_heartbeat,
 )
 from spray_hil.trajectories import make_trajectory
@@ -142,6 +142,8 @@ class VirtualDrives:
         # frames for a raw-capable bus (sprayhub) wait here and leave in one send_raw
         self._outbox: list[tuple[int, bytes]] = []
         self._raw = supports_raw(bus)
+        # the cycle's frames (commands, SYNC, feedback) without CanFrame objects; anything else: protocol.py
+        self._codec = RawDriveCodec(protocol)
 
     # ----------------------------------------------------------------- time
 
@@ -178,6 +180,13 @@ class VirtualDrives:
         except (can.CanError, OSError) as exc:
             raise BusError(f"virtual drives: send failed: {exc}") from exc
         self.stats.frames_tx += 1
+
+    def _send_payload(self, ident: int, data: bytes, now_ns: int) -> None:
+        """An 11-bit data frame our codec made, as :meth:`_send` sends a frame."""
+        if self._raw and self._bus is not None:
+            self._outbox.append((ident, data))
+            return
+        self._send(CanFrame(ident, data, timestamp_ns=now_ns))
 
     def _flush(self) -> None:
         """Everything :meth:`_send` queued for the raw path, in order, in one write."""
@@ -238,8 +247,9 @@ class VirtualDrives:
                 continue
             if now_ns >= node.next_due_ns():  # a change is announced before the feedback that shows it
                 self._heartbeat_if_due(i, now_ns)
-            fb = node.feedback(counter, counts[i] + self._glitch_offset[i], currents[i])
-            self._send(encode_feedback(fb, self._protocol, now_ns))
+            ident, data = self._codec.feedback(*node.feedback_fields(counter, counts[i] + self._glitch_offset[i],
+                                                                     currents[i]))
+            self._send_payload(ident, data, now_ns)
 
     def step_frame(self, frame: CanFrame, now_ns: int) -> None:
         """Feed one received frame to both drives (SYNC: physics, feedback)."""
@@ -250,10 +260,18 @@ class VirtualDrives:
         """Every frame of one wake-up of the raw-frame fast path, in order; what they cause leaves in one write.
 
         The same firmware steps as :meth:`step_frame` per frame; a frame CAN cannot carry is
-        counted as undecodable, as the python-can path counts it.
+        counted as undecodable, as the python-can path counts it. A valid command or SYNC is
+        decoded straight from the record (:class:`~spray_hil.raw_codec.RawDriveCodec`, the same
+        message as :func:`~spray_hil.protocol.decode`); every other frame takes the reference
+        decoder, which also says why it refuses one.
         """
+        fast = self._codec.decode
         for id_word, dlc, _ts, data in frames:
             if id_word <= STD_ID_MAX and dlc <= 8:  # a standard data frame: no flag to interpret
+                msg = fast(id_word, dlc, data)
+                if msg is not None:
+                    self._step_decoded(None, msg, now_ns)
+                    continue
                 frame = CanFrame(id_word, data[:dlc], timestamp_ns=now_ns)
             else:
                 try:
@@ -276,19 +294,26 @@ class VirtualDrives:
         return self._none  # feedback and heartbeats of drives: nothing for a drive to do
 
     def _step_frame(self, frame: CanFrame, now_ns: int) -> None:
-        if self._start_ns is None:
-            self._start_ns = now_ns
-        self.stats.frames_rx += 1
-        sync: Sync | None = None
         try:
             decoded: Message | FrameRejected = decode(frame, self._protocol)
         except FrameRejected as exc:
             decoded = exc
+        self._step_decoded(frame, decoded, now_ns)
+
+    def _step_decoded(self, frame: CanFrame | None, decoded: Message | FrameRejected, now_ns: int) -> None:
+        """One received frame, decoded; ``frame`` may be None only where ``decoded`` is a message (not refused)."""
+        if self._start_ns is None:
+            self._start_ns = now_ns
+        self.stats.frames_rx += 1
+        sync: Sync | None = None
         concerned = self._concerned(decoded)
         for i, node in enumerate(self.nodes):
             if not concerned[i] and now_ns < node.next_due_ns():
                 continue  # its watchdog and heartbeat are not due: the frame would change nothing
-            msg = node.on_frame(frame, now_ns, decoded)
+            if frame is None:
+                msg = node.on_message(decoded, now_ns)  # type: ignore[arg-type]
+            else:
+                msg = node.on_frame(frame, now_ns, decoded)
             self._note(i, msg, now_ns)
             if isinstance(msg, Sync):
                 sync = msg

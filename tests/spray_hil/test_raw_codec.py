@@ -1,0 +1,160 @@
+"""The drives' raw-frame codec against the reference codec (spray_hil/protocol.py), byte for byte."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spray_hil.drive_logic import DriveNode
+from spray_hil.frames import CanFrame
+from spray_hil.protocol import (
+    CURRENT_RAW_MAX,
+    CURRENT_RAW_MIN,
+    CURRENT_SCALE_A,
+    DriveState,
+    Feedback,
+    FrameRejected,
+    NmtCommand,
+    NmtCommandCode,
+    ProtocolConfig,
+    Sync,
+    VoltageCommand,
+    decode,
+    encode_command,
+    encode_feedback,
+    encode_nmt,
+    encode_sync,
+    frame_crc,
+)
+from spray_hil.raw_codec import RawDriveCodec
+
+CONFIGS = [ProtocolConfig(),
+           ProtocolConfig(sync_id=0x7F0, command_base_id=0x300, left_node_id=5, right_node_id=77, voltage_limit_v=12.0,
+                          counts_width_bits=16)]
+
+
+def _reference(cfg: ProtocolConfig, id_word: int, data: bytes) -> object:
+    try:
+        return decode(CanFrame(id_word, data), cfg)
+    except FrameRejected as exc:
+        return exc
+
+
+@st.composite
+def near_valid_frames(draw: st.DrawFn, cfg: ProtocolConfig) -> tuple[int, bytes]:
+    """Frames around the valid ones: every kind of id, right and wrong lengths, CRCs, reserved bits, voltages."""
+    kind = draw(st.sampled_from(["command", "sync", "other", "random"]))
+    if kind == "command":
+        node = draw(st.sampled_from(cfg.node_ids))
+        ident = cfg.command_id(node)
+        limit = round(cfg.voltage_limit_v / 0.001)
+        raw_v = draw(st.one_of(st.integers(-32768, 32767), st.sampled_from([-limit - 1, -limit, limit, limit + 1]),
+                               st.integers(-limit - 3, -limit + 3), st.integers(limit - 3, limit + 3)))
+        word = draw(st.one_of(st.integers(0, 0x1FFF), st.integers(0, 0xFFFF)))  # reserved bits clear, or anything
+        body = raw_v.to_bytes(2, "little", signed=True) + word.to_bytes(2, "little") + draw(st.binary(min_size=2,
+                                                                                                     max_size=2))
+    elif kind == "sync":
+        ident, body = cfg.sync_id, draw(st.binary(min_size=1, max_size=1))
+    elif kind == "other":
+        ident = draw(st.sampled_from([cfg.nmt_id, *(cfg.feedback_id(n) for n in cfg.node_ids),
+                                      *(cfg.heartbeat_id(n) for n in cfg.node_ids)]))
+        body = draw(st.binary(min_size=1, max_size=7))
+    else:
+        ident, body = draw(st.integers(0, 0x7FF)), draw(st.binary(max_size=7))
+    data = body + bytes(((frame_crc(ident, body) ^ draw(st.sampled_from([0, 0, 0, 1, 0x80]))),))
+    data = data[:draw(st.integers(0, len(data)))] if draw(st.integers(0, 9)) == 0 else data  # sometimes cut short
+    return ident, data
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(data=st.data())
+@settings(max_examples=400)
+def test_decode_is_the_reference_decode_or_defers_to_it(cfg: ProtocolConfig, data: st.DataObject) -> None:
+    ident, payload = data.draw(near_valid_frames(cfg))
+    codec = RawDriveCodec(cfg)
+    padded = payload.ljust(8, b"\xA5")  # a record's padding is never read
+    got = codec.decode(ident, len(payload), padded)
+    ref = _reference(cfg, ident, payload)
+    if got is None:  # deferred: only what the reference refuses, or a message this codec does not take
+        assert isinstance(ref, FrameRejected) or not isinstance(ref, (VoltageCommand, Sync))
+    else:
+        assert got == ref
+        assert type(got) is type(ref)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(node_pick=st.integers(0, 1), raw_v=st.integers(-32768, 32767), enable=st.booleans(),
+       alive=st.integers(0, 4095), session=st.integers(0, 0xFFFF), counter=st.integers(0, 255))
+def test_every_valid_command_and_sync_is_taken_by_the_fast_decoder(
+        cfg: ProtocolConfig, node_pick: int, raw_v: int, enable: bool, alive: int, session: int, counter: int) -> None:
+    codec = RawDriveCodec(cfg)
+    limit = round(cfg.voltage_limit_v / 0.001)
+    if abs(raw_v) <= limit:
+        frame = encode_command(VoltageCommand(cfg.node_ids[node_pick], raw_v * 0.001, enable, alive, session), cfg)
+        got = codec.decode(frame.arbitration_id, len(frame.data), frame.data + b"\0")
+        assert got is not None and got == decode(frame, cfg)
+    sync = encode_sync(Sync(counter), cfg)
+    assert codec.decode(sync.arbitration_id, 2, sync.data.ljust(8, b"\0")) == Sync(counter)
+
+
+def test_flagged_and_unknown_frames_are_left_to_the_reference() -> None:
+    cfg = ProtocolConfig()
+    codec = RawDriveCodec(cfg)
+    cmd = encode_command(VoltageCommand(1, 1.0, True, 5, 7), cfg)
+    nmt = encode_nmt(NmtCommand(NmtCommandCode.ENABLE, 1, 7), cfg)
+    for flag in (0x8000_0000, 0x4000_0000, 0x2000_0000):  # the same id with EFF, RTR or ERR set
+        assert codec.decode(cmd.arbitration_id | flag, 7, cmd.data + b"\0") is None
+    assert codec.decode(nmt.arbitration_id, len(nmt.data), nmt.data.ljust(8, b"\0")) is None  # NMT: the reference's
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(node_pick=st.integers(0, 1), echo=st.integers(0, 255), counts=st.integers(0, 2**32 - 1),
+       raw_i=st.integers(CURRENT_RAW_MIN, CURRENT_RAW_MAX), state=st.sampled_from(list(DriveState)),
+       fresh=st.booleans(), clipped=st.booleans())
+def test_feedback_bytes_are_the_reference_encoders(cfg: ProtocolConfig, node_pick: int, echo: int, counts: int,
+                                                   raw_i: int, state: DriveState, fresh: bool, clipped: bool) -> None:
+    codec = RawDriveCodec(cfg)
+    counts %= 1 << cfg.counts_width_bits
+    node = cfg.node_ids[node_pick]
+    ref = encode_feedback(Feedback(node, echo, counts, raw_i * CURRENT_SCALE_A, state, fresh, clipped), cfg)
+    assert codec.feedback(node, echo, counts, raw_i, state, fresh, clipped) == (ref.arbitration_id, ref.data)
+
+
+def test_every_current_code_survives_the_scale_round_trip() -> None:
+    """The fast encoder takes the raw current code; the reference re-derives it from code × 10 mA."""
+    cfg = ProtocolConfig()
+    codec = RawDriveCodec(cfg)
+    for raw_i in range(CURRENT_RAW_MIN, CURRENT_RAW_MAX + 1):
+        ref = encode_feedback(Feedback(1, 3, 12345, raw_i * CURRENT_SCALE_A, DriveState.ENABLED, True), cfg)
+        assert codec.feedback(1, 3, 12345, raw_i, DriveState.ENABLED, True, False)[1] == ref.data
+
+
+def test_feedback_outside_the_fields_a_node_makes_raises_as_the_reference() -> None:
+    cfg = ProtocolConfig()
+    codec = RawDriveCodec(cfg)
+    for args in ((9, 0, 0, 0), (1, 256, 0, 0), (1, 0, 2**32, 0), (1, 0, -1, 0), (1, 0, 0, CURRENT_RAW_MAX + 1)):
+        with pytest.raises(FrameRejected) as fast:
+            codec.feedback(*args, DriveState.ENABLED, False, False)  # type: ignore[arg-type]
+        with pytest.raises(FrameRejected) as ref:
+            encode_feedback(Feedback(args[0], args[1], args[2], args[3] * CURRENT_SCALE_A, DriveState.ENABLED), cfg)
+        assert str(fast.value) == str(ref.value)
+
+
+@given(counts=st.integers(-2**40, 2**40), current=st.floats(allow_nan=False, allow_infinity=False, width=64,
+                                                             min_value=-100.0, max_value=100.0),
+       cycle=st.integers(0, 10**6))
+def test_a_nodes_feedback_fields_encode_as_its_feedback(counts: int, current: float, cycle: int) -> None:
+    cfg = ProtocolConfig()
+    node = DriveNode(1, cfg)
+    ref = encode_feedback(node.feedback(cycle, counts, current), cfg)
+    assert RawDriveCodec(cfg).feedback(*node.feedback_fields(cycle, counts, current)) == (ref.arbitration_id, ref.data)
+
+
+def test_a_non_finite_current_is_refused_as_before() -> None:
+    node = DriveNode(1, ProtocolConfig())
+    for value in (math.nan, math.inf):
+        with pytest.raises(FrameRejected):
+            node.feedback_fields(0, 0, value)
