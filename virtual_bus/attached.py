@@ -14,8 +14,10 @@ ticked (``housekeeping_if_due``) by the loop instead of pulling frames from a py
 :class:`LocalPort` is both sides of that attachment: for the channel it is a
 :class:`~spray_hil.virtual_bus.channel.Receiver` (binary records in), for the drives it is
 their python-can bus (``send`` puts a frame on the channel). Everything runs on the hub's
-loop thread; frames routed to the port are handed to the node one loop iteration later, so
-a SYNC reaches every receiver before the feedback it causes.
+loop thread; frames routed to the port are handed to the node once the read that brought them
+has been routed to every receiver (:meth:`~spray_hil.virtual_bus.channel.Channel.hold_nodes`), or
+one loop iteration later when they come from a timer, so a SYNC reaches every receiver before
+the feedback it causes.
 """
 
 from __future__ import annotations
@@ -106,8 +108,12 @@ class LocalPort(can.BusABC):
         self._pending.extend(records)
         if not self._scheduled:  # one turn of the node for everything routed before it runs
             self._scheduled = True
-            assert self._loop is not None
-            self._loop.call_soon(self._deliver)
+            deferred = self._channel.deferred if self._channel is not None else None
+            if deferred is not None:  # a client's read: once it is routed to every receiver
+                deferred.append(self._deliver)
+            else:  # a timer's frames (emulated wire, faults) or an ASCII client's: next loop turn
+                assert self._loop is not None
+                self._loop.call_soon(self._deliver)
         return len(records)
 
     def pause_reading(self) -> None:

@@ -167,6 +167,8 @@ class Channel:
         self.bus_free_ns = 0
         self.closed = False
         self.batch: dict[Receiver, tuple[list[bytes], list[int]]] | None = None
+        #: while a client's read is routed (:meth:`hold_nodes`): in-process nodes to serve once it is
+        self.deferred: list[Callable[[], None]] | None = None
         self._end_of_frame = self._batched(self._deliver_due)  # type: ignore[method-assign]
         self._release_delayed = self._batched(self._release_delayed_now)  # type: ignore[method-assign]
         self._release_held = self._batched(self._release_held_now)  # type: ignore[method-assign]
@@ -323,6 +325,22 @@ class Channel:
         batch, self.batch = self.batch, None
         for receiver, (records, lens) in (batch or {}).items():
             self.c["frames_out"] += receiver.enqueue_records(records, lens)
+
+    # -- in-process nodes (virtual_bus/attached.py): served at the end of the read that fed them
+    def hold_nodes(self) -> None:
+        """Until :meth:`release_nodes`, an in-process node handed frames defers its turn here (not nested).
+
+        Why: the node then runs right after the read that routed its frames to every receiver (a
+        SYNC reaches them all before the feedback it causes), in the same turn of the event loop,
+        instead of one loop turn later (a ``call_soon`` and another pass through the selector).
+        """
+        self.deferred = []
+
+    def release_nodes(self) -> None:
+        """Serve the nodes deferred since :meth:`hold_nodes`, in the order their frames came."""
+        deferred, self.deferred = self.deferred, None
+        for serve in deferred or ():
+            serve()
 
     def _batched(self, callback: Callable[..., None]) -> Callable[..., None]:
         def run(*args: Any) -> None:

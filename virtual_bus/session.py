@@ -255,14 +255,18 @@ class ClientSession(asyncio.BufferedProtocol):
         del self.inbuf[:used]
         channel = self.channel
         assert channel is not None
-        if channel.direct and self.state != "closed":
-            self._forward(channel, records)
-            return
-        channel.begin_batch()  # what reaches the bus now (faults without emulation) leaves in one write
+        channel.hold_nodes()  # in-process nodes (attached drives) take their frames once all are routed
         try:
-            self._transmit_records(channel, records)
+            if channel.direct and self.state != "closed":
+                self._forward(channel, records)
+                return
+            channel.begin_batch()  # what reaches the bus now (faults without emulation) leaves in one write
+            try:
+                self._transmit_records(channel, records)
+            finally:
+                channel.end_batch()
         finally:
-            channel.end_batch()
+            channel.release_nodes()
 
     def _forward(self, channel: Channel, records: list[tuple[int, int, int, bytes]]) -> None:
         """The fast path: runs of well-formed records go to the bus as they are, the others one by one."""

@@ -192,6 +192,8 @@ def test_frames_already_here_are_taken_before_the_timers_run() -> None:
             calls.append("timers")
 
     class Channel:
+        deferred = None  # not inside a client's read: the port takes its turn on the loop
+
         def join(self, _port: object) -> None: ...
 
         def leave(self, _port: object) -> None: ...
