@@ -84,7 +84,7 @@ DUE_NOW = -(1 << 63)
 
 
 def _check_ns(now_ns: int) -> int:
-    if isinstance(now_ns, bool) or not isinstance(now_ns, int):
+    if type(now_ns) is not int and (isinstance(now_ns, bool) or not isinstance(now_ns, int)):  # a plain int first: cheap
         raise TypeError(f"now_ns must be an int of nanoseconds, got {type(now_ns).__name__}")
     return now_ns
 
@@ -103,6 +103,9 @@ class DriveNode:
         self._node_id = node_id
         self._protocol = protocol
         self._config = config or DriveLogicConfig()
+        # read on every frame (the config is frozen): attribute lookups a node woken per frame need not repeat
+        self._watchdog_timeout_ns = self._config.watchdog_timeout_ns
+        self._heartbeat_period_ns = self._config.heartbeat_period_ns
         self._state = DriveState.DISABLED
         self._faults = FaultFlags.NONE
         self._last_alive: int | None = None
@@ -215,7 +218,7 @@ class DriveNode:
         _check_ns(now_ns)
         if (
             self._state is DriveState.ENABLED
-            and now_ns - self._watchdog_ref_ns > self._config.watchdog_timeout_ns
+            and now_ns - self._watchdog_ref_ns > self._watchdog_timeout_ns
         ):
             self._fault(FaultFlags.WATCHDOG)
 
@@ -271,11 +274,14 @@ class DriveNode:
         time) while a change of state, fault flags or session has not been announced yet.
         Valid until the next input or heartbeat.
         """
-        if self._last_hb_ns is None or self._announced != (self._state, self._faults, self._session):
+        last = self._last_hb_ns
+        if last is None or self._announced != (self._state, self._faults, self._session):
             return DUE_NOW
-        due = self._last_hb_ns + self._config.heartbeat_period_ns
+        due = last + self._heartbeat_period_ns
         if self._state is DriveState.ENABLED:  # tick trips once now − ref > timeout, i.e. at ref + timeout + 1
-            due = min(due, self._watchdog_ref_ns + self._config.watchdog_timeout_ns + 1)
+            trip = self._watchdog_ref_ns + self._watchdog_timeout_ns + 1
+            if trip < due:
+                due = trip
         return due
 
     def heartbeat_due(self, now_ns: int) -> bool:
@@ -283,7 +289,7 @@ class DriveNode:
         _check_ns(now_ns)
         return (
             self._last_hb_ns is None
-            or now_ns - self._last_hb_ns >= self._config.heartbeat_period_ns
+            or now_ns - self._last_hb_ns >= self._heartbeat_period_ns
             or self._announced != (self._state, self._faults, self._session)
         )
 

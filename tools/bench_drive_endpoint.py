@@ -173,6 +173,17 @@ def part_rig(rate_hz: float, duration_s: float, base: Path | None, echo: bool = 
         hub.stop()
 
 
+def _user_sys_s(pid: int) -> tuple[float, float] | None:
+    """(utime, stime) of ``pid`` in seconds: Python's share and the kernel's (sockets, epoll, wake-ups)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(b")") + 2:].split()
+    tick = os.sysconf("SC_CLK_TCK")
+    return int(fields[11]) / tick, int(fields[12]) / tick
+
+
 def _wakeups(pid: int) -> int | None:
     """Voluntary context switches of every thread of ``pid``: how often it slept and woke."""
     total = 0
@@ -228,7 +239,7 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
             if k == warm:
                 if window is not None:
                     window(True)
-                cpu0, wall0, wake0 = cpu_s(pid), time.monotonic(), _wakeups(pid)
+                cpu0, wall0, wake0, us0 = cpu_s(pid), time.monotonic(), _wakeups(pid), _user_sys_s(pid)
             next_t += period
             frames = [encode_command(VoltageCommand(n, 1.0, True, (k + 1) % 4096, sessions.get(n, 0)), proto)  # type: ignore[arg-type]
                       for n in proto.node_ids] + [encode_sync(Sync(k % 256), proto)]  # type: ignore[attr-defined, arg-type]
@@ -248,7 +259,7 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
             left = next_t - time.monotonic()
             if left > 0:
                 time.sleep(left)
-        cpu1, wall1, wake1 = cpu_s(pid), time.monotonic(), _wakeups(pid)
+        cpu1, wall1, wake1, us1 = cpu_s(pid), time.monotonic(), _wakeups(pid), _user_sys_s(pid)
         if window is not None:
             window(False)
     finally:
@@ -259,6 +270,8 @@ def _drive_rig(bus: SprayHubBus, proto: object, pid: int, rate_hz: float, durati
     q = lambda p: round(latencies[min(len(latencies) - 1, int(p * len(latencies)))], 1) if latencies else None  # noqa: E731
     return {"cycles": cycles, "achieved_rate_hz": round(cycles / (wall1 - wall0), 1), "missed_feedback": missed,
             "drives_cpu_us_per_cycle": round((cpu1 - cpu0) / cycles * 1e6, 1),
+            "drives_user_sys_us_per_cycle": [round((b - a) / cycles * 1e6, 1) for a, b in zip(us0, us1)]
+            if us0 is not None and us1 is not None else None,
             "drives_wakeups_per_cycle": round((wake1 - wake0) / cycles, 2) if wake0 is not None and wake1 else None,
             "latency_us": {"p50": q(0.5), "p99": q(0.99), "max": q(1.0)},
             "states": {n: s.name for n, s in states.items()}}
@@ -324,8 +337,11 @@ def part_attached(rate_hz: float, duration_s: float, base: Path | None, profile:
             if prof_out is not None:
                 child.send_signal(signal.SIGUSR1 if start else signal.SIGUSR2)
 
-        result = _drive_rig(SprayHubBus(host="127.0.0.1", port=port), proto, child.pid, rate_hz, duration_s,
-                            window=window)
+        # the controller's own hub-side filters (its drives' feedback and heartbeats), as in the rig
+        from spray_hil.drivers.can_drive import listen_filters
+
+        bus = SprayHubBus(host="127.0.0.1", port=port, can_filters=listen_filters(proto))
+        result = _drive_rig(bus, proto, child.pid, rate_hz, duration_s, window=window)
         if prof_out is not None:
             deadline = time.monotonic() + 10.0
             while not prof_out.exists() and time.monotonic() < deadline:
@@ -367,7 +383,10 @@ def attached_ab(rate_hz: float, duration_s: float, base: Path | None, repeats: i
     for which, results in runs.items():
         cpu = [float(r["drives_cpu_us_per_cycle"]) for r in results]  # type: ignore[arg-type]
         p50 = [float(r["latency_us"]["p50"]) for r in results if r["latency_us"]["p50"] is not None]  # type: ignore[index]
+        split = [r["drives_user_sys_us_per_cycle"] for r in results if r["drives_user_sys_us_per_cycle"]]
         out[which] = {"cpu_us_per_cycle_median": round(statistics.median(cpu), 1), "cpu_us_per_cycle": cpu,
+                      "user_sys_us_per_cycle_median": [round(statistics.median(x[j] for x in split), 1)  # type: ignore[index]
+                                                       for j in (0, 1)] if split else None,
                       "latency_p50_us_median": round(statistics.median(p50), 1) if p50 else None,
                       "missed_feedback": [r["missed_feedback"] for r in results]}
     return out

@@ -116,6 +116,9 @@ def id_word(frame: CanFrame) -> int:
         fastlink.RTR_FLAG if frame.is_remote_frame else 0)
 
 
+_VERDICTS_KEPT = 4096  # id words whose filter verdict a receiver's cache keeps
+
+
 def accepts(filters: tuple[tuple[int, int], ...], word: int) -> bool:
     """Whether one of ``filters`` passes the id word (``CAN_RAW_FILTER``: word & mask == f & mask)."""
     return any(word & mask == f & mask for f, mask in filters)
@@ -167,6 +170,8 @@ class Channel:
         self.bus_free_ns = 0
         self.closed = False
         self.batch: dict[Receiver, tuple[list[bytes], list[int]]] | None = None
+        #: per filtered receiver: (its filters, id word -> accepted), the verdicts of the records fast path
+        self._accepted: dict[Receiver, tuple[tuple[tuple[int, int], ...], dict[int, bool]]] = {}
         #: while a client's read is routed (:meth:`hold_nodes`): in-process nodes to serve once it is
         self.deferred: list[Callable[[], None]] | None = None
         self._end_of_frame = self._batched(self._deliver_due)  # type: ignore[method-assign]
@@ -182,6 +187,7 @@ class Channel:
     def leave(self, receiver: Receiver) -> None:
         self.receivers.pop(receiver, None)
         self.paused.discard(receiver)
+        self._accepted.pop(receiver, None)
 
     def close(self) -> None:
         """Stop the wire and the fault timers (their callbacks then do nothing)."""
@@ -304,7 +310,20 @@ class Channel:
 
     def _forward_filtered(self, receiver: Receiver, records: list[tuple[int, int, int, bytes]],
                           out: list[bytes], lens: list[int], t_ns: int) -> None:
-        keep = [i for i, rec in enumerate(records) if accepts(receiver.filters, rec[0])]
+        filters = receiver.filters
+        cached = self._accepted.get(receiver)
+        if cached is None or cached[0] is not filters:  # new filters (or a new receiver): judge afresh
+            cached = self._accepted[receiver] = (filters, {})
+        verdicts = cached[1]
+        keep = []
+        for i, rec in enumerate(records):
+            ok = verdicts.get(rec[0])
+            if ok is None:
+                ok = accepts(filters, rec[0])
+                if len(verdicts) < _VERDICTS_KEPT:  # bounded: a client sweeping every id must not grow it
+                    verdicts[rec[0]] = ok
+            if ok:
+                keep.append(i)
         if not keep:
             return
         if receiver.binary:

@@ -140,6 +140,10 @@ class ClientSession(asyncio.BufferedProtocol):
 
     def buffer_updated(self, nbytes: int) -> None:
         self.c["tcp_bytes_in"] += nbytes
+        if self.binary and not self.inbuf and not nbytes % fastlink.RECORD_SIZE:
+            # whole records and nothing left from before (a control cycle's write): straight from the read buffer
+            self._route_records(list(fastlink.RECORD.iter_unpack(self.rxview[:nbytes])))
+            return
         self.inbuf += self.rxview[:nbytes]
         if self.binary:
             self._records_received()
@@ -253,6 +257,9 @@ class ClientSession(asyncio.BufferedProtocol):
         if not used:
             return
         del self.inbuf[:used]
+        self._route_records(records)
+
+    def _route_records(self, records: list[tuple[int, int, int, bytes]]) -> None:
         channel = self.channel
         assert channel is not None
         channel.hold_nodes()  # in-process nodes (attached drives) take their frames once all are routed

@@ -224,3 +224,20 @@ def test_a_late_timer_delivers_every_frame_whose_wire_time_passed_in_one_callbac
     clock.run_until(10**9)
     assert rx.ids() == [0x300 + i for i in range(5)]
     assert [t for t, _, _ in rx.got[3:]] == [4 * FRAME8_NS, 5 * FRAME8_NS]
+
+
+def test_the_records_path_follows_a_receivers_new_filters() -> None:
+    """Filter verdicts are remembered per receiver; new filters are judged afresh, not by the old verdicts."""
+    clock, channel, (sender, tap) = make(emulate=False, taps=2)
+    records = [(0x181, 8, 0, bytes(8)), (0x7F0, 8, 0, bytes(8)), (0x181, 8, 0, bytes(8))]
+    tap.filters = ((0x181, 0x7FF),)
+    channel.forward_records(records, sender)
+    assert tap.ids() == [0x181, 0x181]
+    tap.filters = ((0x7F0, 0x7FF),)
+    channel.forward_records(records, sender)
+    assert tap.ids() == [0x181, 0x181, 0x7F0]
+    channel.leave(tap)
+    channel.join(tap)
+    tap.filters = ()
+    channel.forward_records(records, sender)
+    assert tap.ids() == [0x181, 0x181, 0x7F0, 0x181, 0x7F0, 0x181]
