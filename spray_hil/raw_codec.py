@@ -87,8 +87,8 @@ class RawDriveCodec:
         if entry is None or dlc != DLC_COMMAND:
             return None
         node, crc = entry
-        for i in range(6):
-            crc = table[crc ^ data[i]]
+        # unrolled: a loop's iterator and index cost as much as the table look-ups here
+        crc = table[table[table[table[table[table[crc ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]]
         if data[6] != crc ^ 0xFF:
             return None
         word = data[2] | data[3] << 8
@@ -120,8 +120,7 @@ class RawDriveCodec:
         ident, crc = entry
         word = (current_raw & 0xFFF) | (int(state) | (0x4 if cmd_fresh else 0) | (0x8 if current_clipped else 0)) << 12
         body = _FEEDBACK_BODY.pack(counts_raw, word, cycle_echo)
-        table = _CRC8H2F
-        for byte in body:
-            crc = table[crc ^ byte]
+        t = _CRC8H2F
+        crc = t[t[t[t[t[t[t[crc ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]] ^ body[4]] ^ body[5]] ^ body[6]]
         return ident, body + bytes((crc ^ 0xFF,))
 

@@ -74,12 +74,25 @@ class FineEpollSelector(selectors.EpollSelector):
     cycle's five frames took longer than its period.  A short wait is done by ``select()`` on the
     epoll descriptor itself (readable when an event is ready; microsecond timeout), then the ready
     events are collected without waiting.
+
+    A wait of a millisecond or more first waits its whole milliseconds less half of one in
+    ``epoll_wait`` itself (rounded up, never past the deadline): most waits end with an event
+    before it (the next control cycle's write), which then costs one system call instead of two;
+    only a wait that reaches that point waits the rest to the microsecond as above.
     """
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         if timeout is not None and 0 < timeout < _FINE_TIMEOUT_S:
-            with contextlib.suppress(InterruptedError):  # a signal ends the wait early: the loop looks again
-                select.select([self._selector.fileno()], [], [], timeout)  # type: ignore[attr-defined]
+            whole_ms = int(timeout * 1000)
+            if whole_ms >= 1:
+                deadline = time.monotonic() + timeout
+                ready = super().select((whole_ms - 0.5) / 1000)  # epoll rounds it up to whole_ms: not later than asked
+                if ready:
+                    return ready
+                timeout = deadline - time.monotonic()
+            if timeout > 0:
+                with contextlib.suppress(InterruptedError):  # a signal ends the wait early: the loop looks again
+                    select.select([self._selector.fileno()], [], [], timeout)  # type: ignore[attr-defined]
             timeout = 0
         return super().select(timeout)
 
