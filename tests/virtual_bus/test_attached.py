@@ -149,10 +149,12 @@ def test_a_flood_on_another_id_never_reaches_the_filtered_controller(hub_factory
     _attached_drives(hub)
     flooder = SprayHubBus(channel="can0", host=hub.host, port=hub.port)
     stop = threading.Event()
+    sent = [0]
 
     def flood() -> None:
         while not stop.is_set():
             flooder.send_raw([(0x7F0, b"\xff" * 8)] * 32)
+            sent[0] += 32
             time.sleep(0.0005)
 
     thread = threading.Thread(target=flood, daemon=True)
@@ -163,6 +165,11 @@ def test_a_flood_on_another_id_never_reaches_the_filtered_controller(hub_factory
             pair.enable()
             for k in range(1, 60):
                 pair.cycle(WheelCommand(3.0, 3.0), k, 2_000_000_000)
+            # a flood of a known size while the controller listens (how much of it the flooding thread
+            # gets out during the 59 cycles is the GIL's say: the hub, the pair and the flooder share it)
+            deadline = time.monotonic() + 20.0
+            while sent[0] < 4000 and time.monotonic() < deadline:
+                time.sleep(0.01)
             health = pair.health()
         stats = hub.stats()
     finally:
