@@ -84,6 +84,19 @@ def listen_filters(protocol: ProtocolConfig) -> list[dict[str, Any]]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
+def drive_acceptance_filters(protocol: ProtocolConfig) -> list[dict[str, Any]]:
+    """python-can filters of a drive's CAN controller: NMT, SYNC and the drives' command ids.
+
+    The low 11 bits of the id only, whatever the frame's kind: a 29-bit, remote or malformed frame
+    aimed at a drive's id still reaches its firmware, which rejects and counts it (the safety
+    diagnostics); traffic on every other id — another device, a flood — never costs it anything,
+    as on a drive whose controller filters in hardware. The virtual drives' bus takes them
+    (``drive-sim``: the hub's filters, the attached port's).
+    """
+    ids = [protocol.nmt_id, protocol.sync_id, *(protocol.command_id(n) for n in protocol.node_ids)]
+    return [{"can_id": i, "can_mask": 0x7FF} for i in ids]
+
+
 class CanDrivePair(DrivePair):
     """Left and right drive on one CAN bus, spoken to with :mod:`spray_hil.protocol`.
 

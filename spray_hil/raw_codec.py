@@ -38,14 +38,14 @@ from spray_hil.protocol import (
     ProtocolConfig,
     Sync,
     VoltageCommand,
+    _CMD_ENABLE,
+    _CMD_RESERVED,
     _CRC8H2F,
     encode_feedback,
 )
 
 __all__ = ["RawDriveCodec"]
 
-_CMD_ENABLE: Final = 0x1000
-_CMD_RESERVED: Final = 0xE000
 _FEEDBACK_BODY: Final = struct.Struct("<IHB")
 _SYNCS: Final = tuple(Sync(k) for k in range(SYNC_MODULUS))  # frozen: one object per counter value will do
 

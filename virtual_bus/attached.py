@@ -63,10 +63,11 @@ class LocalPort(can.BusABC):
     """
 
     binary = True  # the channel hands it 24-byte records
-    filters: tuple[tuple[int, int], ...] = ()  # every frame: the drives sort out what is theirs
 
     def __init__(self, channel_name: str, *, tick_s: float = 0.005,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 filters: Iterable[tuple[int, int]] = ()) -> None:
+        self._acceptance: tuple[tuple[int, int], ...] = tuple((int(w), int(m)) for w, m in filters)
         self.channel_info = f"in-process port on {channel_name}"
         self.channel_name = channel_name
         self._tick_s = tick_s
@@ -80,6 +81,12 @@ class LocalPort(can.BusABC):
         self._closed = False
         self.errors = 0  # node exceptions caught on the loop (logged): the bus must survive a node bug
         super().__init__(channel=channel_name)
+
+    @property  # type: ignore[override]  # python-can's is its own software filters; the channel reads this one
+    def filters(self) -> tuple[tuple[int, int], ...]:
+        """(id word, mask) acceptance filters, as the channel applies them to any receiver; none:
+        every frame routed on the channel (the drives sort out what is theirs)."""
+        return self._acceptance
 
     # ---------------------------------------------------------------- lifecycle (loop thread)
     def attach(self, channel: Channel, node: AttachedNode) -> None:

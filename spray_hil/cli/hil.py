@@ -101,6 +101,7 @@ def _quiet_socketcand_logger() -> None:
 
 
 def cmd_drive_sim(args: argparse.Namespace) -> int:
+    from spray_hil.drivers.can_drive import drive_acceptance_filters
     from spray_hil.drivers.transport import open_bus
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
@@ -126,7 +127,7 @@ def cmd_drive_sim(args: argparse.Namespace) -> int:
     if args.emulate_bitrate or args.tcp_only:
         raise ConfigError("drive-sim: --emulate-bitrate and --tcp-only are settings of the bus: give them with "
                           "--host-bus or to the hub")
-    bus = open_bus(hil.transport)
+    bus = open_bus(hil.transport, drive_acceptance_filters(hil.protocol))
     drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: drives.stop())
@@ -149,6 +150,7 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     """
     import threading
 
+    from spray_hil.drivers.can_drive import drive_acceptance_filters
     from spray_hil.virtual_bus.attached import LocalPort
     from spray_hil.virtual_bus.client import READY_PREFIX
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
@@ -159,7 +161,7 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     if t.interface not in ("sprayhub", "socketcand"):
         raise ConfigError(f"drive-sim --host-bus serves the hub's protocols: --interface must be sprayhub or "
                           f"socketcand, got {t.interface!r}")
-    port = LocalPort(t.channel)
+    port = LocalPort(t.channel, filters=[(f["can_id"], f["can_mask"]) for f in drive_acceptance_filters(hil.protocol)])
     drives = VirtualDrives(port, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     # before the hub's thread starts: it inherits this thread's scheduling policy and priority
     realtime = _apply_realtime(hil, "drive-sim")

@@ -224,7 +224,10 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
                 attacker.send(message)
                 fb = pair.cycle(WheelCommand(1.0, 1.0), next(k), second)  # fresh and valid: resets the bad run
                 assert fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
-                expected[reason] += 1
+                # the drive process's acceptance filter (drive_acceptance_filters: NMT, SYNC and the
+                # command ids, any frame kind) keeps a frame on an id of no drive off its firmware
+                if reason != "unknown_id":
+                    expected[reason] += 1
             # a remote frame end to end: a raw socketcand client sends it, the hub carries it, and
             # the drive process (on the binary link, which carries RTR frames) rejects it by name.
             # python-can's stock socketcand client would drop it (docs/protocol.md).
@@ -249,4 +252,5 @@ def test_malformed_frames_through_the_hub_to_the_drive_process(tmp_path: Path) -
             child.kill()
     left = last_json(out)["nodes"][0]
     assert left["rejected"] == dict(expected), (left["rejected"], dict(expected))
+    assert "unknown_id" not in left["rejected"]  # filtered before the firmware, as in a drive's CAN controller
     assert left["state"] == "FAULT" and left["faults"] == "BAD_FRAMES" and left["output_voltage_v"] == 0.0

@@ -216,3 +216,34 @@ def test_frames_already_here_are_taken_before_the_timers_run() -> None:
 
     asyncio.run(scenario())
     assert calls[0] == "frames:1" and "timers" in calls
+
+
+def test_the_drives_acceptance_filter_keeps_other_ids_out_and_lets_malformed_frames_on_their_ids_in(
+        hub_factory: HubFactory, bus_factory: BusFactory) -> None:
+    from spray_hil.drivers.can_drive import drive_acceptance_filters
+
+    hub = hub_factory()
+    port = LocalPort("can0", filters=[(f["can_id"], f["can_mask"]) for f in drive_acceptance_filters(PROTO)])
+    _PORTS.append(port)
+    drives = VirtualDrives(port, CFG, "straight", PROTO, CFG.hil.drive_logic, "lockstep")
+    hub.attach(port, drives)
+    other = bus_factory(hub)
+    hub.wait_for_clients(2)
+    time.sleep(0.3)  # the hub holds a stock client's first frames for its handshake grace
+    for _ in range(200):  # another device's traffic: never reaches the drives' firmware
+        other.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+    # a 29-bit frame carrying node 1's command id: the firmware's to reject and count
+    other.send(can.Message(arbitration_id=PROTO.command_id(1), data=bytes(7), is_extended_id=True))
+
+    def left_rejected() -> dict[str, int]:
+        return {str(reason): n for reason, n in drives.nodes[0].rejected.items()}
+
+    wait_until(lambda: left_rejected().get("extended_id", 0) == 1, 5.0, "the 29-bit frame on the command id")
+    with _pair(hub) as pair:  # and the drives still take their own traffic
+        pair.clear_fault()
+        pair.enable()
+        fb = pair.cycle(WheelCommand(3.0, 3.0), 1, 2_000_000_000)
+        fb = pair.cycle(WheelCommand(3.0, 3.0), 2, 2_000_000_000)
+        assert fb.drive_state == (DriveState.ENABLED, DriveState.ENABLED)
+    assert hub.stats()["channels"]["can0"]["frames_routed"] >= 201  # the bus carried the other traffic
+    assert "unknown_id" not in left_rejected() and drives.stats.rejected.get("undecodable", 0) == 0
