@@ -75,7 +75,7 @@ from spray_hil.runtime.recorder_proc import (  # noqa: F401 - re-exported: the f
     serve,
     transform_json,
 )
-from spray_hil.state import LoopState, StateRow, dumps_compact
+from spray_hil.state import LoopState, StateRow, dumps_compact, row_of
 
 KINDS: Final = wire.KINDS
 _FRAME, _STATE, _FAULT, _EVENT = range(4)
@@ -162,8 +162,7 @@ class FlightRecorder:
         self._clock_ns = clock_ns
         self._wait_when_full = on_full == "wait"
         self._batch: list[bytes] = []
-        packer = wire.StatePacker()
-        self._pack_state, self._pack_state_row = packer.pack, packer.pack_row
+        self._pack_state_row = wire.StatePacker().pack_row
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
         if not 0 <= send_interval_s <= 1.0:
@@ -252,18 +251,14 @@ class FlightRecorder:
 
     def log_state(self, state: LoopState) -> None:
         """Record the cycle's state and hand the cycle's batch to the recorder process."""
-        if self._stopped:
-            return
         try:
-            self._batch.append(self._pack_state(self._stamp(), state))
-            self._batch_counts[_STATE] += 1
-        except Exception:  # noqa: BLE001 - counted; the loop goes on
-            self._encode_errors += 1
-            self._counts_sent = False
-        self._end_of_cycle()
+            row = row_of(state)
+        except AttributeError:  # not a LoopState: counted as the packer would count it
+            row = None
+        self.log_state_row(row)  # type: ignore[arg-type]
 
     def log_state_row(self, row: StateRow) -> None:
-        """:meth:`log_state` of the LoopState whose row (spray_hil.state.ROW_FIELDS) this is."""
+        """:meth:`log_state` of the LoopState whose row (spray_hil.state.ROW_FIELDS) this is (the loop's path)."""
         if self._stopped:
             return
         try:
@@ -272,9 +267,6 @@ class FlightRecorder:
         except Exception:  # noqa: BLE001 - counted; the loop goes on
             self._encode_errors += 1
             self._counts_sent = False
-        self._end_of_cycle()
-
-    def _end_of_cycle(self) -> None:
         if self._send_interval_ns:
             now = time.monotonic_ns()
             if now < self._next_send_ns:
