@@ -11,6 +11,7 @@ and the per-cycle ratios, not the absolute sum; the unprofiled figure is ``spray
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import io
 import json
@@ -42,11 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         prof = cProfile.Profile(time.thread_time)
         buf = io.StringIO()
         prof.enable()
-        with redirect_stdout(buf):
-            try:
-                cli_main(run_argv)
-            except SystemExit:
-                pass
+        with redirect_stdout(buf), contextlib.suppress(SystemExit):  # the CLI exits with the run's code
+            cli_main(run_argv)
         prof.disable()
     summary = rig.last_json(buf.getvalue())
     timing = summary.get("timing", {})
