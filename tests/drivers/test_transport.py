@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from spray_hil.drivers.transport import (
+    ALLOWED_INTERFACES,
     TransportConfig,
     frame_to_message,
     link_dead_reason,
@@ -35,12 +36,19 @@ def test_virtual_buses_exchange_frames() -> None:
     assert link_dead_reason(b) == "bus was shut down"
 
 
-def test_udp_multicast_cannot_be_configured() -> None:
-    with pytest.raises(ValidationError, match="interface"):
-        TransportConfig(interface="udp_multicast")  # type: ignore[arg-type]
-    forged = TransportConfig.model_construct(interface="udp_multicast", channel="x")
-    with pytest.raises(ConfigError, match="udp_multicast"):
-        open_bus(forged)
+def test_no_other_python_can_backend_can_be_configured() -> None:
+    # every backend python-can registers beyond the allowed ones is refused — the UDP multicast one,
+    # whose traffic leaves the machine, among them — by the model and again at open_bus
+    import can.interfaces
+
+    others = sorted(set(can.interfaces.BACKENDS) - set(ALLOWED_INTERFACES))
+    assert len(others) > 10  # the registry was read, not an empty set
+    for name in others:
+        with pytest.raises(ValidationError, match="interface"):
+            TransportConfig(interface=name)  # type: ignore[arg-type]
+        forged = TransportConfig.model_construct(interface=name, channel="x")
+        with pytest.raises(ConfigError, match=name):
+            open_bus(forged)
 
 
 def test_unknown_fields_and_remote_hosts_are_rejected() -> None:
