@@ -241,10 +241,19 @@ def frame_crc(arbitration_id: int, body: bytes) -> int:
         return crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
     # crc8_autosar over the id's two bytes and the body, without building the joined bytes
     table = _CRC8H2F
-    crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ (arbitration_id >> 8)]
+    crc = crc_after_id(arbitration_id)
     for byte in body:
         crc = table[crc ^ byte]
     return crc ^ 0xFF
+
+
+def crc_after_id(arbitration_id: int) -> int:
+    """The CRC-8/AUTOSAR register after a frame's two id bytes (init 0xFF, before the payload, no xorout).
+
+    A codec that sends one id often keeps it: :func:`frame_crc` goes on from it over the payload.
+    """
+    table = _CRC8H2F
+    return table[table[0xFF ^ (arbitration_id & 0xFF)] ^ (arbitration_id >> 8)]
 
 
 def _seal(arbitration_id: int, body: bytes, timestamp_ns: int) -> CanFrame:
@@ -287,7 +296,7 @@ def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int =
     _check_uint("session", msg.session, SESSION_MODULUS)
     volts = _finite("voltage_v", msg.voltage_v)
     raw = round(volts / VOLTAGE_SCALE_V)
-    if abs(raw) > _derived(cfg).voltage_raw_limit:
+    if abs(raw) > voltage_raw_limit(cfg):
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
     word = msg.alive | (_CMD_ENABLE if msg.enable else 0)
     return _seal(cfg.command_base_id + msg.node_id, _COMMAND_BODY.pack(raw, word, msg.session), timestamp_ns)
@@ -300,6 +309,17 @@ def current_to_raw(current_a: float) -> tuple[int, bool]:
     return clipped, clipped != raw
 
 
+def feedback_word(current_raw: int, state: DriveState, cmd_fresh: bool, current_clipped: bool) -> int:
+    """Feedback bytes 4-5: the 12-bit current (two's complement) and the status nibble above it."""
+    status = (int(state) | (0x4 if cmd_fresh else 0) | (0x8 if current_clipped else 0)) << 12
+    return (current_raw & 0xFFF) | status
+
+
+def voltage_raw_limit(cfg: ProtocolConfig) -> int:
+    """|raw| bound of a command's voltage field under ``cfg`` (kept per config object)."""
+    return _derived(cfg).voltage_raw_limit
+
+
 def encode_feedback(msg: Feedback, cfg: ProtocolConfig, timestamp_ns: int = 0) -> CanFrame:
     _check_node(msg.node_id, cfg)
     _check_uint("cycle_echo", msg.cycle_echo, SYNC_MODULUS)
@@ -310,8 +330,7 @@ def encode_feedback(msg: Feedback, cfg: ProtocolConfig, timestamp_ns: int = 0) -
             RejectReason.OUT_OF_RANGE,
             f"current {msg.current_a} A outside {CURRENT_MIN_A}..{CURRENT_MAX_A} A (saturate with current_to_raw)",
         )
-    status = (int(DriveState(msg.state)) | (0x4 if msg.cmd_fresh else 0) | (0x8 if msg.current_clipped else 0)) << 12
-    word = (raw & 0xFFF) | status
+    word = feedback_word(raw, DriveState(msg.state), msg.cmd_fresh, msg.current_clipped)
     body = msg.counts_raw.to_bytes(4, "little") + word.to_bytes(2, "little") + bytes((msg.cycle_echo,))
     return _seal(cfg.feedback_id(msg.node_id), body, timestamp_ns)
 
@@ -434,7 +453,7 @@ def _decode_command(frame: CanFrame, node: int, cfg: ProtocolConfig) -> VoltageC
     if word & _CMD_RESERVED:
         raise FrameRejected(RejectReason.RESERVED_BITS, f"bytes 2-3 = 0x{word:04X} have reserved bits 13..15 set", frame)
     raw = int.from_bytes(data[0:2], "little", signed=True)
-    if abs(raw) > _derived(cfg).voltage_raw_limit:
+    if abs(raw) > voltage_raw_limit(cfg):
         raise FrameRejected(
             RejectReason.OUT_OF_RANGE, f"voltage {raw * VOLTAGE_SCALE_V:.3f} V beyond ±{cfg.voltage_limit_v} V", frame
         )

@@ -41,7 +41,10 @@ from spray_hil.protocol import (
     _CMD_ENABLE,
     _CMD_RESERVED,
     _CRC8H2F,
+    crc_after_id,
     encode_feedback,
+    feedback_word,
+    voltage_raw_limit,
 )
 
 __all__ = ["RawDriveCodec"]
@@ -50,24 +53,18 @@ _FEEDBACK_BODY: Final = struct.Struct("<IHB")
 _SYNCS: Final = tuple(Sync(k) for k in range(SYNC_MODULUS))  # frozen: one object per counter value will do
 
 
-def _crc_after_id(arbitration_id: int) -> int:
-    """The CRC-8/AUTOSAR register after the id's two bytes (init 0xFF, before the payload)."""
-    table = _CRC8H2F
-    return table[table[0xFF ^ (arbitration_id & 0xFF)] ^ (arbitration_id >> 8)]
-
-
 class RawDriveCodec:
     """The per-cycle frames of the drives of one :class:`ProtocolConfig` (see the module docstring)."""
 
     def __init__(self, cfg: ProtocolConfig) -> None:
         self._cfg = cfg
-        self._limit_raw = round(cfg.voltage_limit_v / VOLTAGE_SCALE_V)
+        self._limit_raw = voltage_raw_limit(cfg)
         self.sync_id = cfg.sync_id
-        self._sync_crc0 = _crc_after_id(cfg.sync_id)
+        self._sync_crc0 = crc_after_id(cfg.sync_id)
         #: command id -> (node id, CRC register after the id bytes)
-        self._commands = {cfg.command_id(n): (n, _crc_after_id(cfg.command_id(n))) for n in cfg.node_ids}
+        self._commands = {cfg.command_id(n): (n, crc_after_id(cfg.command_id(n))) for n in cfg.node_ids}
         #: node id -> (feedback id, CRC register after the id bytes)
-        self._feedback = {n: (cfg.feedback_id(n), _crc_after_id(cfg.feedback_id(n))) for n in cfg.node_ids}
+        self._feedback = {n: (cfg.feedback_id(n), crc_after_id(cfg.feedback_id(n))) for n in cfg.node_ids}
         self._counts_modulus = 1 << cfg.counts_width_bits
 
     def decode(self, id_word: int, dlc: int, data: bytes) -> VoltageCommand | Sync | None:
@@ -118,7 +115,7 @@ class RawDriveCodec:
             frame = encode_feedback(fb, self._cfg)  # the reference's checks and errors
             return frame.arbitration_id, frame.data
         ident, crc = entry
-        word = (current_raw & 0xFFF) | (int(state) | (0x4 if cmd_fresh else 0) | (0x8 if current_clipped else 0)) << 12
+        word = feedback_word(current_raw, state, cmd_fresh, current_clipped)
         body = _FEEDBACK_BODY.pack(counts_raw, word, cycle_echo)
         t = _CRC8H2F
         crc = t[t[t[t[t[t[t[crc ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]] ^ body[4]] ^ body[5]] ^ body[6]]

@@ -15,14 +15,12 @@ import argparse
 import asyncio
 import json
 import logging
-import os
 import signal
 import sys
 from pathlib import Path
 
 from spray_hil.errors import BusError, ConfigError
 from spray_hil.hil_config import SOCKETCAND_DEFAULT_PORT
-from spray_hil.virtual_bus.client import READY_PREFIX
 from spray_hil.virtual_bus.faults import load_fault_script
 from spray_hil.virtual_bus.hub import SocketcandHub, run
 
@@ -86,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             report = apply_realtime(RealtimeConfig(priority=args.realtime_priority, lock_memory=False))
             if report.refused:
                 print(f"socketcand-hub: real-time settings not applied: {report.summary()}", file=sys.stderr)
-        local = "" if h.local_address is None else " local=" + h.local_address.replace("\0", "@")
-        print(f"{READY_PREFIX} host={h.host} port={h.port} pid={os.getpid()}{local}", flush=True)
+        print(h.ready_line(), flush=True)
 
     try:
         run(hub.serve(ready=ready))

@@ -35,8 +35,8 @@ _ID_MASK = 0x1FFF_FFFF
 _RECV_BYTES = 64 * RECORD_SIZE
 
 
-def filter_command(can_filters: can.typechecking.CanFilters) -> bytes:
-    """python-can's filters as the hub's ``< sprayhub-filter WORD:MASK ... >`` (SocketCAN semantics).
+def filter_words(can_filters: can.typechecking.CanFilters) -> list[tuple[int, int]]:
+    """python-can's filters as SocketCAN's ``(id word, mask)`` pairs, the form the hub's channels apply.
 
     A filter with an ``extended`` key matches only frames of that id kind; without it, both.
     """
@@ -46,8 +46,14 @@ def filter_command(can_filters: can.typechecking.CanFilters) -> bytes:
         if "extended" in f:
             mask |= EFF_FLAG
             word |= EFF_FLAG if f["extended"] else 0  # type: ignore[typeddict-item]
-        words.append(f"{word:X}:{mask:X}")
-    return f"< sprayhub-filter {' '.join(words)} >".encode("ascii")
+        words.append((word, mask))
+    return words
+
+
+def filter_command(can_filters: can.typechecking.CanFilters) -> bytes:
+    """python-can's filters as the hub's ``< sprayhub-filter WORD:MASK ... >`` (:func:`filter_words`)."""
+    words = " ".join(f"{word:X}:{mask:X}" for word, mask in filter_words(can_filters))
+    return f"< sprayhub-filter {words} >".encode("ascii")
 
 
 class SprayHubBus(can.BusABC):

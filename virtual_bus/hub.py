@@ -46,6 +46,7 @@ from typing import Any, Self, TypeVar
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
 from spray_hil.virtual_bus.attached import AttachedNode, LocalPort
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits
+from spray_hil.virtual_bus.client import READY_PREFIX
 from spray_hil.virtual_bus.codec import CHANNEL_RE, NS_PER_S
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.local_link import LOOPBACK_HOSTS, local_address
@@ -271,6 +272,11 @@ class SocketcandHub:
             await asyncio.sleep(0)
             self._final = self._snapshot()
             self._write_stats_file(self._final)
+
+    def ready_line(self) -> str:
+        """The line a hub process prints once it listens (the rig and tools parse ``port=``)."""
+        local = "" if self.local_address is None else " local=" + self.local_address.replace("\0", "@")
+        return f"{READY_PREFIX} host={self.host} port={self.port} pid={os.getpid()}{local}"
 
     async def _stats_ticker(self) -> None:
         assert self.stats_interval_s is not None

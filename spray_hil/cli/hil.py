@@ -152,8 +152,8 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
 
     from spray_hil.drivers.can_drive import drive_acceptance_filters
     from spray_hil.virtual_bus.attached import LocalPort
-    from spray_hil.virtual_bus.client import READY_PREFIX
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
+    from spray_hil.virtual_bus.fastlink_bus import filter_words
     from spray_hil.virtual_bus.hub import SocketcandHub
 
     hil = cfg.hil
@@ -161,7 +161,7 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     if t.interface not in ("sprayhub", "socketcand"):
         raise ConfigError(f"drive-sim --host-bus serves the hub's protocols: --interface must be sprayhub or "
                           f"socketcand, got {t.interface!r}")
-    port = LocalPort(t.channel, filters=[(f["can_id"], f["can_mask"]) for f in drive_acceptance_filters(hil.protocol)])
+    port = LocalPort(t.channel, filters=filter_words(drive_acceptance_filters(hil.protocol)))
     drives = VirtualDrives(port, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
     # before the hub's thread starts: it inherits this thread's scheduling policy and priority
     realtime = _apply_realtime(hil, "drive-sim")
@@ -176,8 +176,7 @@ def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int
     try:
         hub.start()
         hub.attach(port, drives)
-        local = "" if hub.local_address is None else " local=" + hub.local_address.replace("\0", "@")
-        print(f"{READY_PREFIX} host={hub.host} port={hub.port} pid={os.getpid()}{local}", flush=True)
+        print(hub.ready_line(), flush=True)
         print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids} "
               f"bus=attached", flush=True)
         stop.wait(args.duration)

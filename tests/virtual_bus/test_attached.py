@@ -221,9 +221,10 @@ def test_frames_already_here_are_taken_before_the_timers_run() -> None:
 def test_the_drives_acceptance_filter_keeps_other_ids_out_and_lets_malformed_frames_on_their_ids_in(
         hub_factory: HubFactory, bus_factory: BusFactory) -> None:
     from spray_hil.drivers.can_drive import drive_acceptance_filters
+    from spray_hil.virtual_bus.fastlink_bus import filter_words
 
     hub = hub_factory()
-    port = LocalPort("can0", filters=[(f["can_id"], f["can_mask"]) for f in drive_acceptance_filters(PROTO)])
+    port = LocalPort("can0", filters=filter_words(drive_acceptance_filters(PROTO)))
     _PORTS.append(port)
     drives = VirtualDrives(port, CFG, "straight", PROTO, CFG.hil.drive_logic, "lockstep")
     hub.attach(port, drives)
