@@ -151,6 +151,7 @@ class ControlLoop:
         self._stop_reason = ""
         self._stop = threading.Event()
         self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
+        self._robot_name, self._controller_kind = cfg.robot.name, cfg.controller.kind  # every cycle's row
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
         self._health_every = max(1, round(10_000_000 / self.period_ns))
         if start_cycle < 0:
@@ -535,7 +536,7 @@ class ControlLoop:
         g = self._wheel_per_motor
         current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
         return (
-            SCHEMA_VERSION, self.cfg.robot.name, t_ns, k, self.cfg.controller.kind, self.scenario,
+            SCHEMA_VERSION, self._robot_name, t_ns, k, self._controller_kind, self.scenario,
             ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
             out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m),
             # left, then right: WHEEL_FIELDS
