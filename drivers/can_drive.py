@@ -40,6 +40,7 @@ from spray_hil.drivers.transport import (
 )
 from spray_hil.errors import BusError, FrameError, TimeoutError_
 from spray_hil.frames import CanFrame
+from spray_hil.raw_codec import RawMasterCodec
 from spray_hil.protocol import (
     ALIVE_MODULUS,
     HEARTBEAT_COUNTER_MODULUS,
@@ -53,12 +54,7 @@ from spray_hil.protocol import (
     NmtCommandCode,
     ProtocolConfig,
     RejectReason,
-    Sync,
-    VoltageCommand,
-    decode,
-    encode_command,
     encode_nmt,
-    encode_sync,
 )
 
 #: ``on_frame(direction, frame)`` with direction "tx" or "rx"; called synchronously.
@@ -137,6 +133,7 @@ class CanDrivePair(DrivePair):
                 raise ValueError(f"CanDrivePair: {name} must be a positive int of nanoseconds, got {value!r}")
         self._bus = bus
         self._protocol = protocol
+        self._codec = RawMasterCodec(protocol)  # the reference codec's frames and errors, cheaper per cycle
         self._tap = on_frame
         self._clock = clock_ns
         self._hb_timeout_ns = heartbeat_timeout_ns
@@ -260,15 +257,14 @@ class CanDrivePair(DrivePair):
                 self._await_sessions(self._nodes, max(deadline_ns, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns),
                                      f"cycle {cycle_index}: no command sent")
             alive = self._alive.copy()
-            protocol, now = self._protocol, self._clock()
+            codec, now = self._codec, self._clock()
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
                 alive[node] = (alive[node] + 1) % ALIVE_MODULUS
-                frames.append(encode_command(VoltageCommand(node, volts, command.enable, alive[node], sessions[node]),
-                                             protocol, now))
+                frames.append(codec.command(node, volts, command.enable, alive[node], sessions[node], now))
             self._alive = alive  # only after both encoded: a rejected voltage sends nothing
         echo = cycle_index % SYNC_MODULUS
         sync_sent_ns = self._clock()
-        frames.append(encode_sync(Sync(echo), self._protocol, sync_sent_ns))
+        frames.append(self._codec.sync(echo, sync_sent_ns))
         self._send_all(frames)  # commands, then SYNC: one write where the bus allows it
 
         got: dict[int, Feedback] = {}
@@ -367,7 +363,7 @@ class CanDrivePair(DrivePair):
     def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback]) -> bool:
         """Book one received frame; True if it is a new feedback for this cycle."""
         try:
-            msg = decode(frame, self._protocol)
+            msg = self._codec.decode(frame)
         except FrameRejected as exc:
             with self._lock:
                 self._rejected[str(exc.reason)] += 1

@@ -1,4 +1,4 @@
-"""The drive side's codec for raw frames: id words and bytes to messages and back, without ``CanFrame`` (pure).
+"""The per-cycle frames without the reference codec's generality: the drives' side and the master's (pure).
 
 Why: a virtual drive woken once a millisecond pays several microseconds per frame for the
 reference codec's generality (a validated :class:`~spray_hil.frames.CanFrame` per frame, the
@@ -15,7 +15,15 @@ bytes). This module does the same for the two frames of every control cycle and 
   :meth:`~spray_hil.drive_logic.DriveNode.feedback` builds from them; values outside what that
   method can produce go through the reference encoder (so its errors are the reference's).
 
-Both are checked against the reference codec with hypothesis (tests/spray_hil/test_raw_codec.py).
+On the master's side, :class:`RawMasterCodec` does the same for its three frames out (two
+commands, SYNC) and the two in (the drives' feedback) of every cycle, through ``CanFrame`` (the
+driver's taps and batches take frames): :meth:`~RawMasterCodec.command` and
+:meth:`~RawMasterCodec.sync` give the frames :func:`spray_hil.protocol.encode_command` and
+:func:`~spray_hil.protocol.encode_sync` give, :meth:`~RawMasterCodec.decode` the message (or the
+``FrameRejected``) of :func:`spray_hil.protocol.decode`; anything but a plain valid value takes the
+reference function itself.
+
+All are checked against the reference codec with hypothesis (tests/spray_hil/test_raw_codec.py).
 The CRC starts from the register value after the frame's two id bytes, computed once per id.
 """
 
@@ -23,6 +31,8 @@ from __future__ import annotations
 
 import struct
 from typing import Final
+
+from spray_hil.frames import CanFrame
 
 from spray_hil.protocol import (
     ALIVE_MODULUS,
@@ -33,23 +43,31 @@ from spray_hil.protocol import (
     DLC_SYNC,
     SYNC_MODULUS,
     VOLTAGE_SCALE_V,
+    SESSION_MODULUS,
     DriveState,
     Feedback,
+    Message,
     ProtocolConfig,
     Sync,
     VoltageCommand,
     _CMD_ENABLE,
     _CMD_RESERVED,
     _CRC8H2F,
+    _DRIVE_STATES,
     crc_after_id,
+    decode,
+    encode_command,
     encode_feedback,
+    encode_sync,
     feedback_word,
     voltage_raw_limit,
 )
 
-__all__ = ["RawDriveCodec"]
+__all__ = ["RawDriveCodec", "RawMasterCodec"]
 
 _FEEDBACK_BODY: Final = struct.Struct("<IHB")
+_COMMAND_BODY: Final = struct.Struct("<hHH")
+_FEEDBACK_FIELDS: Final = struct.Struct("<IHBB")
 _SYNCS: Final = tuple(Sync(k) for k in range(SYNC_MODULUS))  # frozen: one object per counter value will do
 
 
@@ -121,3 +139,62 @@ class RawDriveCodec:
         crc = t[t[t[t[t[t[t[crc ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]] ^ body[4]] ^ body[5]] ^ body[6]]
         return ident, body + bytes((crc ^ 0xFF,))
 
+
+
+class RawMasterCodec:
+    """The master's per-cycle frames for one :class:`ProtocolConfig` (see the module docstring)."""
+
+    def __init__(self, cfg: ProtocolConfig) -> None:
+        self._cfg = cfg
+        self._limit_raw = voltage_raw_limit(cfg)
+        #: node id -> (command id, CRC register after the id bytes)
+        self._commands = {n: (cfg.command_id(n), crc_after_id(cfg.command_id(n))) for n in cfg.node_ids}
+        self._sync_id = cfg.sync_id
+        crc0, table = crc_after_id(cfg.sync_id), _CRC8H2F
+        #: the SYNC payload of each counter value
+        self._syncs = tuple(bytes((k, table[crc0 ^ k] ^ 0xFF)) for k in range(SYNC_MODULUS))
+        #: feedback id -> (node id, CRC register after the id bytes)
+        self._feedback = {cfg.feedback_id(n): (n, crc_after_id(cfg.feedback_id(n))) for n in cfg.node_ids}
+        self._counts_width = cfg.counts_width_bits
+
+    def command(self, node_id: int, voltage_v: float, enable: bool, alive: int, session: int,
+                timestamp_ns: int = 0) -> CanFrame:
+        """The frame ``encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), cfg, timestamp_ns)``."""
+        entry = self._commands.get(node_id)
+        raw = self._limit_raw + 1
+        if (entry is not None and type(voltage_v) is float and type(alive) is int and type(session) is int
+                and 0 <= alive < ALIVE_MODULUS and 0 <= session < SESSION_MODULUS and -1e6 < voltage_v < 1e6):
+            raw = round(voltage_v / VOLTAGE_SCALE_V)  # NaN fails the bound above, as does ±inf
+        if raw > self._limit_raw or raw < -self._limit_raw or type(enable) is not bool:
+            # the reference's checks and errors (a voltage out of range, a bad node, counter, type)
+            return encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), self._cfg, timestamp_ns)
+        ident, crc = entry  # type: ignore[misc]
+        body = _COMMAND_BODY.pack(raw, alive | _CMD_ENABLE if enable else alive, session)
+        t = _CRC8H2F
+        crc = t[t[t[t[t[t[crc ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]] ^ body[4]] ^ body[5]]
+        return CanFrame(ident, body + bytes((crc ^ 0xFF,)), timestamp_ns=timestamp_ns)
+
+    def sync(self, counter: int, timestamp_ns: int = 0) -> CanFrame:
+        """The frame ``encode_sync(Sync(counter), cfg, timestamp_ns)``."""
+        if type(counter) is not int or not 0 <= counter < SYNC_MODULUS:
+            return encode_sync(Sync(counter), self._cfg, timestamp_ns)
+        return CanFrame(self._sync_id, self._syncs[counter], timestamp_ns=timestamp_ns)
+
+    def decode(self, frame: CanFrame) -> Message:
+        """``decode(frame, cfg)``: the same message, or the same ``FrameRejected``."""
+        entry = self._feedback.get(frame.arbitration_id)
+        data = frame.data
+        if entry is None or len(data) != 8 or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
+            return decode(frame, self._cfg)
+        node, crc = entry
+        t = _CRC8H2F
+        crc = t[t[t[t[t[t[t[crc ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]] ^ data[6]]
+        counts, word, echo, check = _FEEDBACK_FIELDS.unpack(data)
+        state = (word >> 12) & 0x3
+        if check != crc ^ 0xFF or counts >> self._counts_width or state > DriveState.FAULT:
+            return decode(frame, self._cfg)  # its reason, its message
+        raw = word & 0xFFF
+        if raw & 0x800:
+            raw -= 0x1000
+        return Feedback(node, echo, counts, raw * CURRENT_SCALE_A, _DRIVE_STATES[state], bool(word & 0x4000),
+                        bool(word & 0x8000))

@@ -29,7 +29,7 @@ from spray_hil.protocol import (
     encode_sync,
     frame_crc,
 )
-from spray_hil.raw_codec import RawDriveCodec
+from spray_hil.raw_codec import RawDriveCodec, RawMasterCodec
 
 CONFIGS = [ProtocolConfig(),
            ProtocolConfig(sync_id=0x7F0, command_base_id=0x300, left_node_id=5, right_node_id=77, voltage_limit_v=12.0,
@@ -158,3 +158,79 @@ def test_a_non_finite_current_is_refused_as_before() -> None:
     for value in (math.nan, math.inf):
         with pytest.raises(FrameRejected):
             node.feedback_fields(0, 0, value)
+
+
+# ------------------------------------------------------------------ the master's side
+
+
+def _outcome(fn: object, *args: object) -> object:
+    """What a codec call gives: its value, or its error's type, reason and message."""
+    try:
+        return fn(*args)  # type: ignore[operator]
+    except FrameRejected as exc:
+        return ("FrameRejected", exc.reason, str(exc))
+    except (ValueError, TypeError) as exc:
+        return (type(exc).__name__, str(exc))
+
+
+@st.composite
+def near_valid_feedback(draw: st.DrawFn, cfg: ProtocolConfig) -> CanFrame:
+    """Feedback frames around the valid ones (counts, state codes, CRCs, lengths, flags), and other kinds."""
+    node = draw(st.sampled_from(cfg.node_ids))
+    ident = draw(st.sampled_from([cfg.feedback_id(node), cfg.feedback_id(node), cfg.heartbeat_id(node),
+                                  cfg.command_id(node), cfg.sync_id, draw(st.integers(0, 0x7FF))]))
+    counts = draw(st.one_of(st.integers(0, (1 << cfg.counts_width_bits) - 1), st.integers(0, 2**32 - 1)))
+    word = draw(st.integers(0, 0xFFFF))
+    body = counts.to_bytes(4, "little") + word.to_bytes(2, "little") + bytes((draw(st.integers(0, 255)),))
+    data = body + bytes(((frame_crc(ident, body) ^ draw(st.sampled_from([0, 0, 0, 1, 0x80]))),))
+    data = data[:draw(st.integers(0, 8))] if draw(st.integers(0, 9)) == 0 else data
+    flags = draw(st.sampled_from([(False, False, False)] * 6 + [(True, False, False), (False, True, False),
+                                                                (False, False, True)]))
+    if flags[1]:
+        data = b""
+    return CanFrame(ident, data, *flags, timestamp_ns=draw(st.integers(0, 2**62)))
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(data=st.data())
+@settings(max_examples=500)
+def test_master_decode_is_the_reference_decode(cfg: ProtocolConfig, data: st.DataObject) -> None:
+    frame = data.draw(near_valid_feedback(cfg))
+    got, ref = _outcome(RawMasterCodec(cfg).decode, frame), _outcome(decode, frame, cfg)
+    assert got == ref
+    assert type(got) is type(ref)
+
+
+_VOLTS = st.one_of(
+    st.floats(-20.0, 20.0), st.floats(allow_nan=True, allow_infinity=True), st.integers(-30, 30),
+    st.sampled_from([24.0, -24.0, 24.0005, -24.0005, 23.9995, 12.0, 12.0005, -12.0004999, 1e300, -0.0]),
+)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(node=st.one_of(st.sampled_from([1, 2, 5, 77]), st.integers(-1, 130)), volts=_VOLTS,
+       enable=st.one_of(st.booleans(), st.sampled_from([0, 1])),
+       alive=st.one_of(st.integers(0, 4095), st.integers(-2, 5000)),
+       session=st.one_of(st.integers(0, 0xFFFF), st.integers(-2, 0x10002)), ts=st.integers(0, 2**62))
+@settings(max_examples=500)
+def test_master_commands_are_the_reference_encoders(cfg: ProtocolConfig, node: int, volts: float, enable: bool,
+                                                    alive: int, session: int, ts: int) -> None:
+    got = _outcome(RawMasterCodec(cfg).command, node, volts, enable, alive, session, ts)
+    ref = _outcome(lambda: encode_command(VoltageCommand(node, volts, enable, alive, session), cfg, ts))
+    assert got == ref
+
+
+def test_a_numpy_voltage_encodes_as_the_reference() -> None:
+    import numpy as np
+
+    cfg = ProtocolConfig()
+    for v in (np.float64(3.2), np.float32(-1.5), np.float64("nan")):
+        got = _outcome(RawMasterCodec(cfg).command, 1, v, True, 3, 4, 5)
+        assert got == _outcome(lambda: encode_command(VoltageCommand(1, v, True, 3, 4), cfg, 5))  # noqa: B023
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+def test_master_sync_is_the_reference_encoder(cfg: ProtocolConfig) -> None:
+    codec = RawMasterCodec(cfg)
+    for counter in (*range(256), -1, 256, True):
+        assert _outcome(codec.sync, counter, 7) == _outcome(lambda: encode_sync(Sync(counter), cfg, 7))  # noqa: B023
