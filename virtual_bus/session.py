@@ -82,6 +82,7 @@ class SessionHost(Protocol):
 
 
 _RECV_BYTES = 256 * 1024  # asyncio's own read size: a flood is read in the same chunks as before
+_TEXT_FRAME_BYTES = 48  # a socketcand "< send 123 8 … >" line of eight data bytes, and some
 
 
 class ClientSession(asyncio.BufferedProtocol):
@@ -136,6 +137,14 @@ class ClientSession(asyncio.BufferedProtocol):
             self.host.forget(self)
 
     def get_buffer(self, sizehint: int) -> memoryview:
+        channel = self.channel
+        if channel is not None and channel.limits.emulate_bitrate:
+            # A CAN controller's transmit queue holds a few dozen frames; the rest waits in the
+            # sender's socket. One read of a flood's backlog (256 KiB: 16 384 records) would put all
+            # of it in the queue in one callback — tens of milliseconds in which no other client's
+            # frame is read and no wire timer runs — before the pause below could take effect.
+            per_frame = fastlink.RECORD_SIZE if self.binary else _TEXT_FRAME_BYTES
+            return self.rxview[:channel.limits.tx_queue_frames * per_frame]
         return self.rxview
 
     def buffer_updated(self, nbytes: int) -> None:

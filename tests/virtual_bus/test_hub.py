@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import os
 import signal
@@ -566,3 +568,39 @@ def test_acceptance_filters_keep_a_flood_from_the_clients_that_do_not_want_it(hu
     finally:
         sender.shutdown()
         everything.shutdown()
+
+
+def test_a_flood_written_at_once_enters_the_emulated_wire_no_faster_than_its_transmit_queue(hub_factory,
+                                                                                           wait_until) -> None:
+    """A CAN controller queues a few dozen frames; a sender's backlog stays in its socket, not in the hub.
+
+    Read whole (256 KiB at a time), a flood's backlog would enter the wire's queue in one
+    callback of the hub's loop, holding every other client's frames and the wire's timers.
+    """
+    from spray_hil.virtual_bus.fastlink import RECORD
+    from spray_hil.virtual_bus.fastlink_bus import SprayHubBus
+    hub = hub_factory(emulate_bitrate=True, tx_queue_frames=64)
+    opts = {"channel": "can0", "host": hub.host, "port": hub.port}
+    flooder, ctl = SprayHubBus(**opts), SprayHubBus(**opts)
+    flood = RECORD.pack(0x7F0, 8, 0, b"\xee" * 8) * 12_000  # ≈ 1.6 s of a 1 Mbit/s wire, in one write
+
+    def write_all() -> None:
+        with contextlib.suppress(can.CanError):  # cut short by the shutdown below
+            flooder._write(flood)
+
+    writer = threading.Thread(target=write_all, daemon=True)
+    try:
+        hub.wait_for_clients(2)
+        writer.start()
+        wait_until(lambda: hub.stats()["channels"]["can0"]["wire_backlog"] >= 32, "the flood to queue")
+        backlogs = []
+        for cycle in range(20):
+            backlogs.append(hub.stats()["channels"]["can0"]["wire_backlog"])
+            ctl.send_raw([(0x080, bytes([cycle]))])
+            time.sleep(0.01)
+        assert writer.is_alive()  # still flooding: most of it waits in the socket
+        assert max(backlogs) <= 2 * 64, backlogs  # the queue and at most one read beyond it
+    finally:
+        for bus in (flooder, ctl):
+            bus.shutdown()
+        writer.join(5.0)
