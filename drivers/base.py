@@ -194,19 +194,18 @@ class DrivePair(ABC):
         Raises ``TimeoutError_`` if a feedback is missing after ``timeout_ns`` and
         ``BusError`` if the link is gone.
         """
-        self._check_open("cycle")
-        if command is not None:
-            if not isinstance(command, WheelCommand):
-                raise TypeError(f"command must be a WheelCommand or None, got {type(command).__name__}")
-            for name, volts in (("left_v", command.left_v), ("right_v", command.right_v)):
-                if not math.isfinite(volts):
-                    raise ValueError(f"WheelCommand.{name} is {volts}; refusing to send a non-finite voltage")
-        if isinstance(cycle_index, bool) or not isinstance(cycle_index, int) or cycle_index < 0:
-            raise ValueError(f"cycle_index must be a non-negative int, got {cycle_index!r}")
-        if isinstance(timeout_ns, bool) or not isinstance(timeout_ns, int) or timeout_ns <= 0:
-            raise ValueError(f"timeout_ns must be a positive int, got {timeout_ns!r}")
+        if self._closed:
+            self._check_open("cycle")
+        # every cycle: the plain case in one test each, the detailed checks (and messages) otherwise
+        if command is not None and not (type(command) is WheelCommand and math.isfinite(command.left_v)
+                                        and math.isfinite(command.right_v)):
+            self._check_command(command)
+        if type(cycle_index) is not int or cycle_index < 0 or type(timeout_ns) is not int or timeout_ns <= 0:
+            self._check_cycle_args(cycle_index, timeout_ns)
         raw = self._exchange(command, cycle_index, timeout_ns)
-        counts = (self._unwrap[0].update(raw.raw_counts[0]), self._unwrap[1].update(raw.raw_counts[1]))
+        unwrap_l, unwrap_r = self._unwrap
+        raw_l, raw_r = raw.raw_counts
+        counts = (unwrap_l.update(raw_l), unwrap_r.update(raw_r))
         return WheelFeedback(
             cycle=raw.cycle,
             counts=counts,
@@ -218,6 +217,21 @@ class DrivePair(ABC):
             received_ns=raw.received_ns,
             cmd_fresh=raw.cmd_fresh,
         )
+
+    @staticmethod
+    def _check_command(command: object) -> None:
+        if not isinstance(command, WheelCommand):
+            raise TypeError(f"command must be a WheelCommand or None, got {type(command).__name__}")
+        for name, volts in (("left_v", command.left_v), ("right_v", command.right_v)):
+            if not math.isfinite(volts):
+                raise ValueError(f"WheelCommand.{name} is {volts}; refusing to send a non-finite voltage")
+
+    @staticmethod
+    def _check_cycle_args(cycle_index: object, timeout_ns: object) -> None:
+        if isinstance(cycle_index, bool) or not isinstance(cycle_index, int) or cycle_index < 0:
+            raise ValueError(f"cycle_index must be a non-negative int, got {cycle_index!r}")
+        if isinstance(timeout_ns, bool) or not isinstance(timeout_ns, int) or timeout_ns <= 0:
+            raise ValueError(f"timeout_ns must be a positive int, got {timeout_ns!r}")
 
     def health(self) -> DriveHealth:
         """A consistent snapshot; callable from any thread, also after close."""

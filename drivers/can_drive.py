@@ -287,15 +287,16 @@ class CanDrivePair(DrivePair):
         # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
         # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
         # reported with the FAULT say why
-        while self._clock() < deadline_ns and any(
-            fb.state is DriveState.FAULT and not self._fault_announced(node) for node, fb in got.items()
-        ):
-            frame = self._recv(deadline_ns - self._clock())
-            if frame is not None:
-                self._absorb(frame, echo, got)
+        if DriveState.FAULT in [fb.state for fb in got.values()]:
+            while self._clock() < deadline_ns and any(
+                fb.state is DriveState.FAULT and not self._fault_announced(node) for node, fb in got.items()
+            ):
+                frame = self._recv(deadline_ns - self._clock())
+                if frame is not None:
+                    self._absorb(frame, echo, got)
 
-        missing = [node for node in self._nodes if node not in got]
-        if missing:
+        if len(got) < len(self._nodes):
+            missing = [node for node in self._nodes if node not in got]
             with self._lock:
                 self._timeouts += 1
             self._check_link()
@@ -303,10 +304,13 @@ class CanDrivePair(DrivePair):
             raise TimeoutError_(
                 f"cycle {cycle_index}: no feedback from {names} within {timeout_ns / 1e6:.3f} ms of SYNC {echo}"
             )
-        left, right = (got[node] for node in self._nodes)
+        node_l, node_r = self._nodes
+        left, right = got[node_l], got[node_r]
+        heartbeats = self._heartbeats  # written (under the lock) only by the thread that runs the cycles: this one
+        hb_l, hb_r = heartbeats.get(node_l), heartbeats.get(node_r)
+        flags = (0 if hb_l is None else int(hb_l[0].faults), 0 if hb_r is None else int(hb_r[0].faults))
         with self._lock:
             self._cycles += 1
-            flags = tuple(int(self._heartbeats[n][0].faults) if n in self._heartbeats else 0 for n in self._nodes)
         return RawWheelFeedback(
             cycle=cycle_index,
             raw_counts=(left.counts_raw, right.counts_raw),
@@ -368,6 +372,15 @@ class CanDrivePair(DrivePair):
             with self._lock:
                 self._rejected[str(exc.reason)] += 1
             return False
+        if isinstance(msg, Feedback):
+            if msg.cycle_echo == echo and msg.node_id not in got:
+                got[msg.node_id] = msg
+                with self._lock:
+                    self._feedback_rx_ns[msg.node_id] = frame.timestamp_ns
+                return True
+            with self._lock:
+                self._rejected["stale_feedback" if msg.cycle_echo != echo else "duplicate_feedback"] += 1
+            return False
         if isinstance(msg, Heartbeat):
             with self._lock:
                 last = self._heartbeats.get(msg.node_id)
@@ -380,18 +393,6 @@ class CanDrivePair(DrivePair):
                 else:
                     self._heartbeats[msg.node_id] = (msg, frame.timestamp_ns)
                     self._sessions[msg.node_id] = msg.session
-        elif isinstance(msg, Feedback):
-            if msg.cycle_echo != echo:
-                reason = "stale_feedback"
-            elif msg.node_id in got:
-                reason = "duplicate_feedback"
-            else:
-                got[msg.node_id] = msg
-                with self._lock:
-                    self._feedback_rx_ns[msg.node_id] = frame.timestamp_ns
-                return True
-            with self._lock:
-                self._rejected[reason] += 1
         return False  # our own commands/SYNC/NMT (echo or another master) need nothing
 
     def _send_all(self, frames: list[CanFrame]) -> None:
