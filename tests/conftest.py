@@ -23,6 +23,7 @@ _TESTS = Path(__file__).resolve().parent
 _PROCESS_MODULES = {
     "runtime/test_hil.py",
     "runtime/test_rig.py",
+    "bench/test_flood.py",
     "safety/test_safety_watchdog.py",
     "safety/test_safety_wrap.py",
 }
@@ -78,6 +79,7 @@ _REALTIME_MODULES = {
 }
 _REALTIME_TESTS = {
     "runtime/test_cia402_rig.py": {"test_a_silent_drive_in_real_time_is_a_safe_stop_that_names_it"},
+    "bench/test_flood.py": {"test_bench_hil_with_a_flood_reports_the_flood_beside_the_loop"},
 }
 
 

@@ -8,6 +8,8 @@ missed feedback, overruns, SYNC→feedback latency, the safety stop (null or its
 
     python tools/flood_rig.py [--rate 500] [--duration 10] [--pace-ms 0] [--no-emulate] [--layout attached]
 
+(``spray-hil bench hil --flood`` runs the same flood beside the full benchmark, floor included.)
+
 On a real bus a flood on a high id only delays the control frames by one frame per direction (they
 win arbitration); here the flood also costs the machine's CPU (the flooding client, the hub's
 emulated wire), which is what this tool shows on a given machine (docs/performance.md).
@@ -19,30 +21,12 @@ import argparse
 import json
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-import can
-
+from spray_hil.bench.flood import Flooder
 from spray_hil.errors import SprayHilError
 from spray_hil.runtime import rig
-
-
-def _flood(port: int, can_id: int, batch: int, pace_s: float, stop: threading.Event, sent: list[int],
-           errors: list[str]) -> None:
-    bus = can.Bus(interface="sprayhub", channel=rig.CHANNEL, host=rig.LOOPBACK, port=port)
-    frames = [(can_id, b"\xff" * 8)] * batch
-    try:
-        while not stop.is_set():
-            bus.send_raw(frames)  # type: ignore[attr-defined]
-            sent[0] += batch
-            if pace_s:
-                time.sleep(pace_s)
-    except (can.CanError, OSError) as exc:  # the hub went away: the run's result says the rest
-        errors.append(f"{type(exc).__name__}: {exc}")
-    finally:
-        bus.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,19 +50,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("; ".join(problems))
     common = ["--config", args.config, "--rate", str(args.rate)]
     hub_args = [] if args.no_emulate else ["--emulate-bitrate"]
-    stop, sent, errors = threading.Event(), [0], []
     log = Path(tempfile.mkdtemp(prefix="spray-hil-flood-")) / "flood.mcap"
     try:
-        with rig.hub_and_drives("realtime", common, hub_args, attached=args.layout == "attached") as (_h, _d, port):
-            flooder = threading.Thread(target=_flood, args=(port, args.flood_id, args.batch, args.pace_ms / 1e3,
-                                                            stop, sent, errors), daemon=True)
-            flooder.start()
+        with (rig.hub_and_drives("realtime", common, hub_args, attached=args.layout == "attached") as (_h, _d, port),
+              Flooder(port, args.flood_id, args.batch, args.pace_ms / 1e3) as flooder):
             time.sleep(1.0)  # the flood is on before the loop starts
             with rig.start_controller(port, "realtime", "--duration", str(args.duration), "--log", str(log),
                                       *common) as ctrl:
                 run = ctrl.wait(args.duration * 10 + 60)
-            stop.set()
-            flooder.join(5)
     except SprayHilError as exc:
         print(f"flood_rig: error: {exc}", file=sys.stderr)
         return 1
@@ -86,8 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     timing = summary.get("timing", {})
     print(json.dumps({
         "layout": args.layout, "emulate_bitrate": not args.no_emulate, "rate_hz": args.rate,
-        "flood": {"id": f"0x{args.flood_id:X}", "frames_sent": sent[0], "batch": args.batch, "pace_ms": args.pace_ms,
-                  "ended_by": errors[0] if errors else None},
+        "flood": flooder.summary(),
         "cycles": timing.get("cycles"), "missed_feedback": timing.get("missed_feedback"),
         "overruns": timing.get("overruns"), "latency_us": timing.get("latency_us"),
         "controller_cpu_us_per_cycle": timing.get("cpu_us_per_cycle"),

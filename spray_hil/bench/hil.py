@@ -6,7 +6,9 @@ the same deadlines under the same ``hil.realtime`` settings), then the rig — h
 own bus in one process (``drive-sim --host-bus``: its CPU is reported as ``drives``, ``hub`` is
 null), with ``--layout separate`` as three processes; with the shipped safety limits (``--relaxed``:
 the rig's relaxed ones, :data:`spray_hil.runtime.rig.RELAXED_HIL`), telemetry and the flight
-recorder on, exactly as ``spray-hil run`` runs on the robot.
+recorder on, exactly as ``spray-hil run`` runs on the robot. ``--flood``: another client floods a
+high id at full speed through the hub meanwhile (:mod:`spray_hil.bench.flood`; with
+``--emulate-bitrate`` it keeps the emulated wire full).
 
 CPU per cycle is read from the OS for each process (``utime + stime`` of ``/proc/PID/stat``,
 the controller's children — the recorder — apart) over the steady part of the run, not from
@@ -16,6 +18,7 @@ rate (a list when several rates are given).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import tempfile
@@ -28,6 +31,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from spray_hil.bench.flood import Flooder
 from spray_hil.bench.procfs import cpu_s, descendants
 from spray_hil.config import resolve_config
 from spray_hil.errors import SprayHilError
@@ -97,8 +101,14 @@ def _floor(config: str, rate: float, duration_s: float) -> dict[str, Any]:
 
 
 def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: bool = False,
-               faults: str | None = None, out_dir: Path | None = None, attached: bool = True) -> dict[str, Any]:
-    """Floor, then the rig at ``rate`` for ``duration_s``: one result object (see the module doc)."""
+               faults: str | None = None, out_dir: Path | None = None, attached: bool = True,
+               flood: bool = False) -> dict[str, Any]:
+    """Floor, then the rig at ``rate`` for ``duration_s``: one result object (see the module doc).
+
+    ``flood``: another client floods :data:`~spray_hil.bench.flood.FLOOD_ID` at full speed through
+    the hub from a second before the controller starts to its end (its frames, and why it ended
+    if early, under ``"flood"``).
+    """
     cfg = resolve_config(config)
     floor = _floor(config, rate, min(duration_s, 20.0))
     out = out_dir or Path(tempfile.mkdtemp(prefix="spray-hil-bench-"))
@@ -106,7 +116,10 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
     fault_args = ["--faults", faults] if faults else []
     hub_args = [*rig.hub_realtime_args(cfg, "realtime"), *fault_args, *(["--emulate-bitrate"] if emulate_bitrate else [])]
     common = ["--config", config, "--rate", str(rate)]
-    with rig.hub_and_drives("realtime", [*common, *fault_args], hub_args, attached=attached) as (hub, drives, port):
+    with (rig.hub_and_drives("realtime", [*common, *fault_args], hub_args, attached=attached) as (hub, drives, port),
+          Flooder(port) if flood else contextlib.nullcontext() as flooder):
+        if flooder is not None:
+            time.sleep(1.0)  # the flood is on, and the wire full, before the loop starts
         telemetry_port = rig.free_port()
         with rig.start_controller(port, "realtime", "--duration", str(duration_s), "--log", str(log),
                                   "--telemetry-port", str(telemetry_port), *common) as ctrl:
@@ -150,12 +163,13 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "interface": cfg.hil.transport.interface, "layout": "attached" if attached else "separate",
         "telemetry": {k: (summary.get("telemetry") or {}).get(k) for k in ("offered", "published", "dropped")},
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
+        "flood": flooder.summary() if flooder is not None else None,
     }
 
 
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool, *,
               relaxed: bool = False, emulate_bitrate: bool = False, faults: str | None = None,
-              layout: str | None = None) -> int:
+              layout: str | None = None, flood: bool = False) -> int:
     """Run the benchmark at each of ``rates``; a table, or JSON (one object, or a list for several rates)."""
     source = rig.config_with_hil(config, rig.RELAXED_HIL if relaxed else {})
     cfg = resolve_config(str(source))
@@ -167,7 +181,7 @@ def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json
         if not as_json:
             console.print(f"bench hil: floor, then the rig at {rate:g} Hz for {duration_s:g} s …")
         rows.append(bench_once(str(source), rate, duration_s, emulate_bitrate=emulate_bitrate, faults=faults,
-                               attached=layout == "attached"))
+                               attached=layout == "attached", flood=flood))
     if as_json:
         print(json.dumps(rows[0] if len(rows) == 1 else rows))
         return 0
@@ -199,5 +213,9 @@ def _table(rows: list[dict[str, Any]], relaxed: bool) -> None:
         )
     Console().print(table)
     for r in rows:
+        if r["flood"] is not None:
+            fl = r["flood"]
+            Console().print(f"{r['rate_hz']:g} Hz: beside a client flooding {fl['id']}: {fl['frames_sent']} frames "
+                            f"written{'' if fl['ended_by'] is None else ', ended early: ' + fl['ended_by']}")
         if r["safety_stop"]:
             Console().print(f"{r['rate_hz']:g} Hz: safety stop: {r['safety_stop']}")

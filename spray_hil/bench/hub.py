@@ -24,13 +24,14 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
+from spray_hil.bench.flood import FLOOD_ID, Flooder
 from spray_hil.bench.procfs import cpu_s
 from spray_hil.frames import RawFrame
 from spray_hil.runtime import rig
 from spray_hil.runtime.loop import sleep_until
 from spray_hil.virtual_bus.fastlink import RECORD, RECORD_SIZE
 
-SYNC_ID, COMMAND_IDS, FEEDBACK_IDS, FLOOD_ID = 0x080, (0x201, 0x202), (0x181, 0x182), 0x7F0
+SYNC_ID, COMMAND_IDS, FEEDBACK_IDS = 0x080, (0x201, 0x202), (0x181, 0x182)
 _WARM_S = 1.0
 
 
@@ -124,17 +125,6 @@ def exchange(ctl: Link, drv: Link, rate_hz: float, duration_s: float,
             "rtt_us": {"p50": pct(50), "p99": pct(99), "max": float(ok.max()) if ok.size else None}}
 
 
-def _flood(opts: dict[str, Any], stop: threading.Event) -> None:
-    """A third client sending a high id as fast as the hub takes it (held back by its full tx queue)."""
-    burst = RECORD.pack(FLOOD_ID, 8, 0, b"\xee" * 8) * 256
-    with can.Bus(**opts) as bus:
-        while not stop.is_set():
-            try:
-                bus._write(burst)  # type: ignore[attr-defined]
-            except can.CanError:
-                return
-
-
 def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = None,
               flood: bool = False) -> dict[str, Any]:
     """The hub (its CPU per cycle, the round trip through it) and the direct floor, in one run.
@@ -150,8 +140,7 @@ def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = No
     hub, port = rig.start_hub(*(hub_args or []))
     with hub:
         opts = {"interface": "sprayhub", "channel": rig.CHANNEL, "host": rig.LOOPBACK, "port": port}
-        stop = threading.Event()
-        flooder = threading.Thread(target=_flood, args=(opts, stop), name="bench-flood", daemon=True)
+        flooder = Flooder(port, FLOOD_ID, batch=256)
         with can.Bus(**opts) as ctl, can.Bus(**opts) as drv:
             if flood:
                 flooder.start()
@@ -161,9 +150,7 @@ def bench_hub(rate_hz: float, duration_s: float, hub_args: list[str] | None = No
                 via = exchange(ctl, drv, rate_hz, duration_s, on_steady=mark)  # type: ignore[arg-type]
                 mark()
             finally:
-                stop.set()
-        if flood:
-            flooder.join(5.0)
+                flooder.close()
     (t0, c0), (t1, c1) = marks
     cpu = None if c0 is None or c1 is None else (c1 - c0) / ((t1 - t0) * rate_hz) * 1e6
     added = {q: (via["rtt_us"][q] - floor["rtt_us"][q]

@@ -20,7 +20,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         return bench_hil(args.config, args.rate or [500.0, 1000.0], args.duration or 60.0, args.json,
                          relaxed=args.relaxed, emulate_bitrate=args.emulate_bitrate, faults=args.faults,
-                         layout=args.layout)
+                         layout=args.layout, flood=args.flood)
     if args.what == "hub":
         from spray_hil.bench.hub import main as bench_hub
 
@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help=bounded_help("hil: seconds per rate (default 60); hub: seconds per link (default 10)", DURATION_S))
     p.add_argument("--emulate-bitrate", action="store_true", help="hil, hub: the hub holds each frame for its time on the wire")
     p.add_argument("--faults", metavar="FILE|NAME", help="hil: run under a fault script (realistic, harsh or a file)")
-    p.add_argument("--flood", action="store_true", help="hub: a third client floods a high id at full speed")
+    p.add_argument("--flood", action="store_true", help="hil, hub: another client floods a high id at full speed meanwhile")
     p.add_argument("--relaxed", action="store_true",
                    help="hil: the rig's relaxed safety limits (stalls counted, not stopping the run)")
     p.add_argument("--layout", choices=("attached", "separate"),
