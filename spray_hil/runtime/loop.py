@@ -1,4 +1,4 @@
-"""The real-time controller loop: the same TrackingController as offline, talking to drives.
+"""The real-time controller loop: the same controller as offline (its cycle compiled where numba covers it), talking to drives.
 
 One cycle k (deadline t0 + k·T on the monotonic clock in real time; as fast as
 the drives answer in lockstep) is a sequence of named steps::
@@ -49,7 +49,8 @@ from typing import Any
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
-from spray_hil.controller import ControlOutput, DriveOutput, TrackingController, WheelInternals
+from spray_hil.controller import ControlOutput, DriveOutput, WheelInternals
+from spray_hil.controller_kernel import make_controller
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.protocol import DriveState, describe_faults
@@ -145,7 +146,9 @@ class ControlLoop:
         self._signals = install_signal_handlers
         self._on_cycle = on_cycle
         self.trajectory = make_trajectory(scenario, cfg.scenario)
-        self.controller = TrackingController(cfg, self.trajectory, self.trajectory.initial_pose)
+        # one compiled call per cycle where numba covers the law and trajectory (compiled or loaded
+        # from numba's cache here, not in a period), else the Python TrackingController: same bits
+        self.controller = make_controller(cfg, self.trajectory, self.trajectory.initial_pose)
         self.period_ns = cfg.controller.period_ns
         self.lockstep = hil.loop.time_mode == "lockstep"
         self._stop_reason = ""
@@ -289,7 +292,7 @@ class ControlLoop:
                 continue
             # the same cycle every time: a controller step here would advance its state, so the
             # warm-up exercises the bus and the drives, and one throw-away step warms the law below
-        probe = TrackingController(self.cfg, self.trajectory, self.trajectory.initial_pose)
+        probe = make_controller(self.cfg, self.trajectory, self.trajectory.initial_pose)
         probe.step(0, (0, 0))
         probe.step(self.period_ns, (0, 0))
 
