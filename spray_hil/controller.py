@@ -81,7 +81,11 @@ class DriveOutput(IntEnum):
     OFF = 2  # not enabled: 0 V
 
 
-@dataclass(frozen=True, slots=True)
+# WheelInternals and ControlOutput are built every control cycle: their __init__ sets the slots
+# directly, the generated frozen __init__ goes through object.__setattr__ per field at twice the cost
+
+
+@dataclass(frozen=True, slots=True, init=False)
 class WheelInternals:
     estimate: WheelEstimate  # at t_k
     desired_angle_rad: float  # at t_{k+1}
@@ -92,8 +96,22 @@ class WheelInternals:
     voltage_v: float  # sent, after saturation
     unsaturated_v: float
 
+    def __init__(
+        self, estimate: WheelEstimate, desired_angle_rad: float, error_rad: float, error_rate_rad_s: float,
+        error_accel_rad_s2: float, sliding_s: float, voltage_v: float, unsaturated_v: float,
+    ) -> None:
+        s0, s1, s2, s3, s4, s5, s6, s7 = _set_wheel
+        s0(self, estimate)
+        s1(self, desired_angle_rad)
+        s2(self, error_rad)
+        s3(self, error_rate_rad_s)
+        s4(self, error_accel_rad_s2)
+        s5(self, sliding_s)
+        s6(self, voltage_v)
+        s7(self, unsaturated_v)
 
-@dataclass(frozen=True, slots=True)
+
+@dataclass(frozen=True, slots=True, init=False)
 class ControlOutput:
     voltage_v: tuple[float, float]
     pose: Pose  # odometry estimate at t_k
@@ -103,6 +121,24 @@ class ControlOutput:
     right: WheelInternals
     saturated: bool
     fault: str = ""
+
+    def __init__(
+        self, voltage_v: tuple[float, float], pose: Pose, pose_error: tuple[float, float, float],
+        reference: ReferenceSample, left: WheelInternals, right: WheelInternals, saturated: bool, fault: str = "",
+    ) -> None:
+        s0, s1, s2, s3, s4, s5, s6, s7 = _set_output
+        s0(self, voltage_v)
+        s1(self, pose)
+        s2(self, pose_error)
+        s3(self, reference)
+        s4(self, left)
+        s5(self, right)
+        s6(self, saturated)
+        s7(self, fault)
+
+
+_set_wheel = tuple(WheelInternals.__dict__[name].__set__ for name in WheelInternals.__slots__)
+_set_output = tuple(ControlOutput.__dict__[name].__set__ for name in ControlOutput.__slots__)
 
 
 def saturate_pair(u_left: float, u_right: float, limit_v: float) -> tuple[float, float, bool]:

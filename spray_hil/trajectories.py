@@ -39,7 +39,7 @@ from spray_hil.kinematics import Pose
 Sample = tuple[float, float, float, float, float, float, float, float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class ReferenceSample:
     """Reference pose and twist with derivatives at one instant (SI units)."""
 
@@ -54,9 +54,31 @@ class ReferenceSample:
     ddv_m_s3: float
     ddomega_rad_s3: float
 
+    def __init__(
+        self, t_s: float, x_m: float, y_m: float, theta_rad: float, v_m_s: float, omega_rad_s: float, dv_m_s2: float,
+        domega_rad_s2: float, ddv_m_s3: float, ddomega_rad_s3: float,
+    ) -> None:
+        # two are built every control cycle (the controller's at t+T, the loop's at t): set the
+        # slots directly, the generated frozen __init__ goes through object.__setattr__ per field
+        # at twice the cost
+        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9 = _set_ref
+        s0(self, t_s)
+        s1(self, x_m)
+        s2(self, y_m)
+        s3(self, theta_rad)
+        s4(self, v_m_s)
+        s5(self, omega_rad_s)
+        s6(self, dv_m_s2)
+        s7(self, domega_rad_s2)
+        s8(self, ddv_m_s3)
+        s9(self, ddomega_rad_s3)
+
     @property
     def pose(self) -> Pose:
         return Pose(self.x_m, self.y_m, self.theta_rad)
+
+
+_set_ref = tuple(ReferenceSample.__dict__[name].__set__ for name in ReferenceSample.__slots__)
 
 
 class Trajectory(Protocol):
