@@ -110,8 +110,8 @@ def _applied_code(code: int, sent_v: float, previous_v: float) -> float:
 
 
 def controller_cycle(
-    t_ns: int, c_l: int, c_r: int, have_counts: bool, drive_l: int, drive_r: int, cs: Any, cp: Any, segments: Any,
-    table: Any, out: Any,
+    cs: Any, cp: Any, segments: Any, table: Any, out: Any, t_ns: int, c_l: int, c_r: int, have_counts: bool,
+    drive_l: int, drive_r: int,
 ) -> None:
     """:meth:`TrackingController.step` on arrays: counts (or none: ``have_counts`` False) → ``out``.
 
@@ -262,7 +262,7 @@ def compiled_controller_cycle() -> Callable[..., None] | None:
     kernel.__qualname__ = f"controller_cycle_{_fingerprint((controller_cycle, *HELPERS))}"
     vec = numba.float64[::1]
     i64 = numba.int64
-    signature = numba.void(i64, i64, i64, numba.boolean, i64, i64, vec, vec, vec, vec, vec)
+    signature = numba.void(vec, vec, vec, vec, vec, i64, i64, i64, numba.boolean, i64, i64)
     dispatcher = numba.njit(signature, cache=True, fastmath=False, error_model="python")(kernel)
     # the compiled entry point of that one signature: the call skips the dispatcher's type matching
     entry: Callable[..., None] = dispatcher.overloads[signature.args].entry_point
@@ -357,7 +357,9 @@ class CompiledController:
         self._segments = np.array(segments, np.float64)
         self._table = np.array(table, np.float64)
         self._out = np.zeros(N_OUT, np.float64)
-        self._kernel = kernel
+        # the arrays bound once: a cycle is one call with the cycle's own six arguments
+        self._cycle = functools.partial(kernel, self._cs, self._cp, self._segments, self._table, self._out)
+        self._floats = self._out.tolist
         self._started = False
         self.reset((0, 0))
 
@@ -386,18 +388,15 @@ class CompiledController:
     def step(self, t_ns: int, counts: tuple[int, int] | None,
              drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> ControlOutput:
         """One cycle, as :meth:`TrackingController.step` (``counts=None``: the feedback was lost)."""
-        if drive_output is None:
-            d_l = d_r = OUT_LATCHED
-        else:
-            d_l, d_r = drive_output
-        if counts is None:
-            if not self._started:
-                raise ValueError("the first cycle needs encoder counts")
-            self._kernel(t_ns, 0, 0, False, d_l, d_r, self._cs, self._cp, self._segments, self._table, self._out)
-        else:
-            self._kernel(t_ns, counts[0], counts[1], True, d_l, d_r, self._cs, self._cp, self._segments, self._table, self._out)
+        d_l, d_r = (OUT_LATCHED, OUT_LATCHED) if drive_output is None else drive_output
+        if counts is not None:
+            self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r)
             self._started = True
-        o = self._out.tolist()
+        elif self._started:
+            self._cycle(t_ns, 0, 0, False, d_l, d_r)
+        else:
+            raise ValueError("the first cycle needs encoder counts")
+        o = self._floats()
         left = WheelInternals(WheelEstimate(o[20], o[21], o[22], o[23]), o[24], o[25], o[26], o[27], o[28], o[29], o[30])
         right = WheelInternals(WheelEstimate(o[31], o[32], o[33], o[34]), o[35], o[36], o[37], o[38], o[39], o[40], o[41])
         return ControlOutput(
