@@ -68,6 +68,7 @@ _SLOW_TESTS = {
         "test_an_empty_config_file_fails_the_command",
     },
     "study/test_montecarlo.py": {"test_dask_cluster_gives_the_same_result_as_the_local_run"},
+    "spray_hil/test_controller_kernel.py": {"test_compiled_controller_equals_the_python_controller"},
 }
 # real-time rigs: run alone, after the parallel part
 _REALTIME_MODULES = {
@@ -79,6 +80,17 @@ _REALTIME_MODULES = {
 _REALTIME_TESTS = {
     "runtime/test_cia402_rig.py": {"test_a_silent_drive_in_real_time_is_a_safe_stop_that_names_it"},
 }
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Build (or load) the HIL loop's compiled controller cycle once, in the main process, before any
+    worker or child process starts: on a fresh clone numba's cache is empty, and every controller
+    process started before it is written would compile it again (seconds each, on a loaded machine)."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the main process has done it
+        return
+    from spray_hil.controller_kernel import compiled_controller_cycle
+
+    compiled_controller_cycle()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
