@@ -110,7 +110,7 @@ def _applied_code(code: int, sent_v: float, previous_v: float) -> float:
 
 
 def controller_cycle(
-    cs: Any, cp: Any, segments: Any, table: Any, out: Any, t_ns: int, c_l: int, c_r: int, have_counts: bool,
+    cs: Any, cp: Any, segments: Any, table: Any, out: Any, t_ns: float, c_l: float, c_r: float, have_counts: bool,
     drive_l: int, drive_r: int,
 ) -> None:
     """:meth:`TrackingController.step` on arrays: counts (or none: ``have_counts`` False) → ``out``.
@@ -260,9 +260,10 @@ def compiled_controller_cycle() -> Callable[..., None] | None:
 
     kernel = types.FunctionType(controller_cycle.__code__, controller_cycle.__globals__, controller_cycle.__name__)
     kernel.__qualname__ = f"controller_cycle_{_fingerprint((controller_cycle, *HELPERS))}"
-    vec = numba.float64[::1]
-    i64 = numba.int64
-    signature = numba.void(vec, vec, vec, vec, vec, i64, i64, i64, numba.boolean, i64, i64)
+    vec, f64, i64 = numba.float64[::1], numba.float64, numba.int64
+    # time and counts as floats: what Python's arithmetic makes of them (exact for integers below
+    # 2**53), so a fractional count is used as the Python controller would, not truncated
+    signature = numba.void(vec, vec, vec, vec, vec, f64, f64, f64, numba.boolean, i64, i64)
     dispatcher = numba.njit(signature, cache=True, fastmath=False, error_model="python")(kernel)
     # the compiled entry point of that one signature: the call skips the dispatcher's type matching
     entry: Callable[..., None] = dispatcher.overloads[signature.args].entry_point

@@ -165,3 +165,18 @@ def test_make_controller_compiles_what_the_kernel_covers_and_leaves_the_rest_to_
     assert type(make_controller(cst, make_trajectory("straight", cst.scenario), traj.initial_pose)) is TrackingController
     with pytest.raises(ValueError, match="no compiled cycle for 'ssmc-literal'"):
         make_controller(literal, traj, traj.initial_pose, compiled=True)
+
+
+@needs_numba
+def test_counts_and_time_are_taken_as_python_takes_them_not_truncated() -> None:
+    """A fractional count (or time) is used as the Python controller uses it, not cut to an integer."""
+    cfg = load_builtin_config("asr")
+    traj = make_trajectory("circle", cfg.scenario)
+    py, jit = TrackingController(cfg, traj, traj.initial_pose), CompiledController(cfg, traj, traj.initial_pose)
+    whole = CompiledController(cfg, traj, traj.initial_pose)
+    for t_ns, counts in ((0, (5, 7)), (1_000_000.5, (5.75, 7)), (2_000_000, (40, 2**40))):
+        out = jit.step(t_ns, counts)  # type: ignore[arg-type]
+        assert_same(py.step(t_ns, counts), out, f"t {t_ns}, counts {counts}")  # type: ignore[arg-type]
+        cut = whole.step(int(t_ns), (int(counts[0]), int(counts[1])))
+        if t_ns == 1_000_000.5:
+            assert cut.left.estimate != out.left.estimate  # the fraction was not dropped
