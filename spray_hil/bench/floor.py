@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from spray_hil.bench.procfs import machine_percent, machine_ticks
 from spray_hil.config import resolve_config
 from spray_hil.errors import SprayHilError
 from spray_hil.runtime.loop import sleep_until
@@ -144,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"floor: error: {exc}", file=sys.stderr)
         return 2
     report = apply_realtime(cfg.hil.realtime)
+    ticks = machine_ticks()
     result = bare_loop(args.rate, args.duration, cfg.hil.loop.spin_us * 1000)
+    result["machine"] = machine_percent(ticks, machine_ticks())  # over the bare loop
     # the link the rig's sprayhub clients use on this machine, and TCP loopback beside it
     result["round_trip_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime, "unix")
     result["round_trip_tcp_us"] = round_trip(args.rate, min(args.duration, 10.0), cfg.hil.realtime, "tcp")

@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from spray_hil.bench.flood import Flooder
-from spray_hil.bench.procfs import cpu_s, descendants
+from spray_hil.bench.procfs import cpu_s, descendants, machine_percent, machine_ticks
 from spray_hil.config import resolve_config
 from spray_hil.errors import SprayHilError
 from spray_hil.runtime import rig
@@ -59,6 +59,9 @@ class CpuSampler:
             if value is not None:
                 self._children[kid] = value  # a child that exits keeps its last reading
         cpu["controller_children"] = sum(self._children.values())
+        ticks = machine_ticks()
+        if ticks is not None:
+            cpu["machine_steal"], cpu["machine_total"] = float(ticks[0]), float(ticks[1])
         self.samples.append((now, cpu))
 
     def start(self) -> CpuSampler:
@@ -87,6 +90,14 @@ class CpuSampler:
             else:
                 out[name] = None
         return out
+
+    def machine_percent(self, start_s: float, end_s: float) -> dict[str, float | None]:
+        """The share of the machine's CPU time the hypervisor stole between two monotonic times."""
+        window = [c for t, c in self.samples if start_s <= t <= end_s and "machine_total" in c]
+        if len(window) < 2:
+            return machine_percent(None, None)
+        ticks = [(int(c["machine_steal"]), int(c["machine_total"])) for c in (window[0], window[-1])]
+        return machine_percent(ticks[0], ticks[1])
 
 
 def _floor(config: str, rate: float, duration_s: float) -> dict[str, Any]:
@@ -152,11 +163,15 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "rate_hz": rate, "duration_s": duration_s, "cycles": timing.get("cycles"),
         "achieved_rate_hz": timing.get("achieved_rate_hz"), "overruns": timing.get("overruns"),
         "missed_feedback": timing.get("missed_feedback"), "safety_stop": summary.get("fault") or None,
+        # the overruns' share that woke ≥ half a period late but < one (coasted, not sent late;
+        # the floor's late_periods count only ≥ one period), and the SYNCs a drive held its last command at
+        "late_skips": timing.get("late_skips"), "stale_commands": timing.get("stale_commands"),
         "jitter_us": timing.get("jitter_us"), "latency_us": timing.get("latency_us"),
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,
         "floor": {"lateness_us": floor["lateness_us"], "late_periods": floor["late_periods"],
                   "cycles": floor["cycles"], "cpu_us_per_cycle": floor["cpu_us_per_cycle"],
-                  "round_trip_us": floor.get("round_trip_us"), "round_trip_tcp_us": floor.get("round_trip_tcp_us")},
+                  "round_trip_us": floor.get("round_trip_us"), "round_trip_tcp_us": floor.get("round_trip_tcp_us"),
+                  "machine": floor.get("machine")},
         "realtime": {"controller": summary.get("realtime"), "floor": floor.get("realtime")},
         "bus_load": ch.get("bus_load"), "bus_bitrate_bps": stats.get("bitrate_bps"),
         "frames_routed": ch.get("frames_routed"), "emulate_bitrate": emulate_bitrate, "faults": faults,
@@ -164,6 +179,7 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "telemetry": {k: (summary.get("telemetry") or {}).get(k) for k in ("offered", "published", "dropped")},
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
         "flood": flooder.summary() if flooder is not None else None,
+        "machine": sampler.machine_percent(started + warm, loop_end),
     }
 
 
@@ -213,6 +229,9 @@ def _table(rows: list[dict[str, Any]], relaxed: bool) -> None:
         )
     Console().print(table)
     for r in rows:
+        steal = (r.get("machine") or {}).get("steal_percent")
+        if steal is not None:
+            Console().print(f"{r['rate_hz']:g} Hz: meanwhile the hypervisor stole {steal:.1f} % of the machine's CPU time")
         if r["flood"] is not None:
             fl = r["flood"]
             Console().print(f"{r['rate_hz']:g} Hz: beside a client flooding {fl['id']}: {fl['frames_sent']} frames "

@@ -23,6 +23,33 @@ def cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) * _TICK_S
 
 
+def machine_ticks() -> tuple[int, int] | None:
+    """The whole machine's (steal, total) clock ticks since boot, from /proc/stat's ``cpu`` line.
+
+    Steal is the time a virtual machine's CPUs were ready to run but the hypervisor ran someone
+    else (the paravirtual steal clock): on a shared VM it is the noise no process here can see in
+    its own figures. (The busy ticks are not offered: they are sampled at the tick, and a loop
+    woken on its own timers every millisecond is mostly asleep when the tick looks — here they
+    read about half of what the processes' own CPU times sum to.)
+    """
+    try:
+        line = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return None
+    if len(line) < 9 or line[0] != "cpu":
+        return None
+    # user nice system idle iowait irq softirq steal (guest time is already inside user)
+    ticks = [int(v) for v in line[1:9]]
+    return ticks[7], sum(ticks)
+
+
+def machine_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> dict[str, float | None]:
+    """The share of the machine's CPU time stolen by the hypervisor between two :func:`machine_ticks` readings."""
+    if before is None or after is None or after[1] <= before[1]:
+        return {"steal_percent": None}
+    return {"steal_percent": 100.0 * (after[0] - before[0]) / (after[1] - before[1])}
+
+
 def rss_kib(pid: int) -> int | None:
     """VmRSS in KiB."""
     try:

@@ -1,0 +1,88 @@
+"""What the controller's model should assume while the loop coasts: an offline experiment.
+
+When the real-time loop coasts a period (a stall of its process, or a wake-up half a period late:
+``ControlLoop._coast``), no SYNC goes out, so the drives latch nothing and hold the output they
+latched last. The loop's controller steps its model meanwhile. Two ways to drive that model:
+
+- ``commanded`` (what the loop does): as if each coasted command had been applied;
+- ``held``: with what the drives really hold (``DriveOutput.HELD``), the exact plant input.
+
+This runs the real-time semantics offline, deterministically — the plant holds its latched voltage
+through each coasted period, the controller steps on no counts — with coasts at random periods (a
+seed), singly or in bursts, and prints the second-half RMS position error (as the demo's metric)
+and the control total variation for both. Not part of ``make test``; docs/performance.md has the
+figures.
+
+    python tools/coast_model.py [--scenario straight|circle] [--duration 12] [--seeds 3 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+
+from spray_hil.config import load_builtin_config
+from spray_hil.controller import DriveOutput, TrackingController
+from spray_hil.plant import RobotPlant
+from spray_hil.trajectories import make_trajectory
+
+_LATCHED = (DriveOutput.LATCHED, DriveOutput.LATCHED)
+_HELD = (DriveOutput.HELD, DriveOutput.HELD)
+
+
+def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, seed: int) -> tuple[float, float]:
+    """(second-half RMS position error [m], control total variation [V/s]) of one run."""
+    cfg = load_builtin_config("asr")
+    traj = make_trajectory(scenario, cfg.scenario)  # type: ignore[arg-type]
+    period_ns = cfg.controller.period_ns
+    plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9)  # type: ignore[arg-type]
+    ctrl = TrackingController(cfg, traj, traj.initial_pose)
+    ctrl.reset(plant.encoder_counts())
+    n = int(duration_s * cfg.controller.rate_hz)
+    rng = random.Random(seed)
+    coasted: set[int] = set()
+    for start in rng.sample(range(20, n - burst), coasts):
+        coasted.update(range(start, start + burst))
+    during_coast = _HELD if model == "held" else None
+    applied, command, last = (0.0, 0.0), None, None
+    sq, tv = 0.0, 0.0
+    for k in range(n):
+        if k in coasted:  # no SYNC: the drives keep what they latched
+            out = ctrl.step(k * period_ns, None, during_coast)
+        else:  # SYNC k latches the command computed in the cycle before
+            if command is not None:
+                applied = command
+            out = ctrl.step(k * period_ns, plant.encoder_counts(), _LATCHED)
+        command = out.voltage_v
+        if k >= n // 2:
+            p, r = plant.pose, traj.sample(k * period_ns * 1e-9)
+            sq += (p.x_m - r.x_m) ** 2 + (p.y_m - r.y_m) ** 2
+        if last is not None:
+            tv += abs(command[0] - last[0]) + abs(command[1] - last[1])
+        last = command
+        plant.step(*applied)
+    return math.sqrt(sq / (n - n // 2)), tv / duration_s
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="straight", choices=("straight", "circle"))
+    ap.add_argument("--duration", type=float, default=12.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4])
+    args = ap.parse_args(argv)
+    if not 1.0 <= args.duration <= 600.0:
+        ap.error("--duration must be in [1, 600] s")
+    print(f"{args.scenario}, {args.duration:g} s, SSMC at the asr config's rate; coasted periods × burst length")
+    for coasts, burst in ((0, 1), (100, 1), (600, 1), (300, 4), (150, 10)):
+        for seed in args.seeds:
+            cells = []
+            for model in ("commanded", "held"):
+                rms, tv = run(model, args.scenario, args.duration, coasts, burst, seed)
+                cells.append(f"{model}: {rms * 1e3:6.3f} mm, {tv:6.1f} V/s")
+            print(f"{coasts:4d} × {burst:2d}, seed {seed}:  " + "  |  ".join(cells))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
