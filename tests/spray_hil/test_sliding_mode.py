@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-import scipy.signal
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -92,7 +92,14 @@ def test_eigenvalues_contain_the_designed_modes() -> None:
     t = cfg.controller.period_ns * 1e-9
     eig = closed_loop_eigenvalues(cfg, "ssmc", 1.0 / t).eigenvalues
     model = nominal_wheel_model(cfg)
-    zeros, _, _ = scipy.signal.ss2zpk(model.phi, model.gamma.reshape(3, 1), np.array([[25.0, 6.5, 1.0]]), np.zeros((1, 1)))
+    # the zeros of S·(zI − Φ)⁻¹·Γ as the finite generalized eigenvalues of its Rosenbrock matrix
+    # (ss2zpk goes through the transfer polynomial, whose leading numerator terms vanish: a warning)
+    n = model.phi.shape[0]
+    system = np.block([[model.phi, model.gamma.reshape(n, 1)], [np.array([[25.0, 6.5, 1.0]]), np.zeros((1, 1))]])
+    pencil = np.block([[np.eye(n), np.zeros((n, 1))], [np.zeros((1, n + 1))]])
+    values = scipy.linalg.eigvals(system, pencil)
+    zeros = values[np.isfinite(values)]
+    assert len(zeros) == 2
     assert np.allclose(np.sort_complex(zeros), np.sort_complex(np.exp(t * np.roots([1.0, 6.5, 25.0]))), atol=1e-4)
     for z in list(zeros) + [math.exp(-cfg.controller.ssmc.reaching_rate_per_s * t)]:
         assert np.min(np.abs(eig - z)) < 1e-6
