@@ -81,6 +81,12 @@ class LoopConfig(Frozen):
     lockstep_feedback_timeout_s: float = Field(0.5, gt=0, le=60, description="lockstep: how long a SYNC may take")
     max_missed_feedback: int = Field(10, ge=1, le=1000, description="consecutive missing feedbacks → safe stop")
     max_stall_s: float = Field(0.025, gt=0, le=10, description="a loop stalled longer → safe stop (drive watchdog: 50 ms)")
+    # the observer's estimate is the controller's only picture of the wheels: one beyond any speed
+    # the motor can reach has diverged (a loop starved of its periods can do that: it then steers
+    # the robot full-scale both ways) and must stop the run, not steer it
+    max_speed_estimate_ratio: float = Field(
+        2.0, gt=1, le=100,
+        description="an estimated motor speed beyond this × its no-load speed at the drive's supply → safe stop")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)
     # real time only: the whole path (sockets, the hub, the drives' compiled plant, our own code)
     # is exercised with the drives disabled before they are enabled, so that a first-cycle

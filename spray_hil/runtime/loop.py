@@ -15,7 +15,8 @@ preceded once by ``_start`` (clear faults, first SYNC, reset, enable).
 
 Safety (docs/design.md §5; safety section of the README): feedback missing for ``max_missed_feedback``
 cycles or (real time) for more than 1.5 drive heartbeat periods, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
-non-finite control output, or SIGINT/SIGTERM end the loop in the safe state —
+non-finite control output, an estimated motor speed beyond any the motor can reach (a diverged
+observer), or SIGINT/SIGTERM end the loop in the safe state —
 zero voltage commanded, drives disabled, the reason recorded. Each detection
 raises :class:`~spray_hil.errors.SafetyStop` (a
 :class:`~spray_hil.errors.DriveFaultError`: exit status 3), caught in one place,
@@ -157,6 +158,8 @@ class ControlLoop:
         self._robot_name, self._controller_kind = cfg.robot.name, cfg.controller.kind  # every cycle's row
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
         self._health_every = max(1, round(10_000_000 / self.period_ns))
+        self.speed_limit_rad_s = (hil.loop.max_speed_estimate_ratio * cfg.drive.supply_voltage_v
+                                  * cfg.motor.no_load_speed_rad_s_per_v)
         if start_cycle < 0:
             raise ValueError(f"start_cycle must be >= 0, got {start_cycle}")
         self._k0, self._start_pose = start_cycle, start_pose
@@ -439,6 +442,13 @@ class ControlLoop:
         out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
         if out.fault:
             raise SafetyStop("controller", out.fault, start_ns)
+        speed_l, speed_r, limit = out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s, self.speed_limit_rad_s
+        if not (-limit < speed_l < limit and -limit < speed_r < limit):
+            side, speed = ("left", speed_l) if not -limit < speed_l < limit else ("right", speed_r)
+            raise SafetyStop("controller", (
+                f"{side} wheel's estimated motor speed {speed:.0f} rad/s is beyond any the motor can reach "
+                f"({self.hil.loop.max_speed_estimate_ratio:g} × its no-load speed at "
+                f"{self.cfg.drive.supply_voltage_v:g} V = {limit:.0f} rad/s): the observer has diverged"), start_ns)
         run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
         return out
 

@@ -8,6 +8,7 @@ DISABLE on the bus after it.
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 import threading
 import uuid
 from collections.abc import Iterator, Mapping
@@ -212,6 +213,38 @@ def test_a_drive_fault_mid_run_stops_at_the_next_feedback(
     assert [s.cycle for s in sink.states] == list(range(21))  # the faulted cycle is not controlled
     assert loop.last_result is not None and loop.last_result.cycles == 21
     assert loop.fault_detail["drive_states_at_stop"] == ["FAULT", "FAULT"]
+    _assert_safe_stop_after(_decoded(sniffer, hil))
+
+
+def test_a_diverged_observer_is_a_safety_stop_before_its_command_is_sent(
+    setup: tuple[Config, HilConfig], channel: str, drives: VirtualDrives, sniffer: can.BusABC,
+) -> None:
+    """An estimated motor speed no motor of this kind can reach means the observer diverged (a loop
+    starved of its periods did that in a soak on a loaded host: full-scale commands both ways for
+    seconds); the loop stops in the safe state instead of steering the robot by it."""
+    cfg, hil = setup
+    sink = ListSink()
+    with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+        loop = ControlLoop(cfg, hil, "straight", pair, duration_s=DURATION_S, telemetry=sink,
+                           install_signal_handlers=False)
+        assert 1.5 * cfg.drive.supply_voltage_v * cfg.motor.no_load_speed_rad_s_per_v < loop.speed_limit_rad_s
+        real_step = loop.controller.step
+
+        def diverging(t_ns: int, counts: Any, drive_output: Any = None) -> Any:
+            out = real_step(t_ns, counts, drive_output)
+            if t_ns == 20 * loop.period_ns:
+                estimate = replace(out.right.estimate, speed_rad_s=-1.01 * loop.speed_limit_rad_s)
+                out = replace(out, right=replace(out.right, estimate=estimate))
+            return out
+
+        loop.controller.step = diverging  # type: ignore[method-assign]
+        with pytest.raises(DriveFaultError) as caught:
+            loop.run()
+    stop = caught.value
+    assert isinstance(stop, SafetyStop) and stop.code == "controller"
+    assert stop.reason.startswith("right wheel's estimated motor speed -") and "observer has diverged" in stop.reason
+    assert [c for _, _, c, _ in sink.faults] == ["controller"]
+    assert [s.cycle for s in sink.states] == list(range(20))  # the diverged cycle is neither recorded nor sent
     _assert_safe_stop_after(_decoded(sniffer, hil))
 
 
