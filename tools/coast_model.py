@@ -10,10 +10,13 @@ latched last. The loop's controller steps its model meanwhile. Two ways to drive
 This runs the real-time semantics offline, deterministically — the plant holds its latched voltage
 through each coasted period, the controller steps on no counts — with coasts at random periods (a
 seed), singly or in bursts, and prints the second-half RMS position error (as the demo's metric)
-and the control total variation for both. Not part of ``make test``; docs/performance.md has the
+and the control total variation for both. ``--share`` instead coasts that share of the periods
+(after the first second) in bursts of 1–6 and reports the largest estimated motor speed, or when
+the estimate diverged (past 10^5 rad/s). Not part of ``make test``; docs/performance.md has the
 figures.
 
     python tools/coast_model.py [--scenario straight|circle] [--duration 12] [--seeds 3 4]
+    python tools/coast_model.py --scenario circle --duration 20 --seeds 1 2 --share 0.2 0.4 0.6
 """
 
 from __future__ import annotations
@@ -65,14 +68,66 @@ def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, s
     return math.sqrt(sq / (n - n // 2)), tv / duration_s
 
 
+def _bursts(n: int, share: float, rng: random.Random, longest: int = 6) -> set[int]:
+    """Coasted periods in bursts of 1..``longest``, about ``share`` of them, after the first 500."""
+    coasted: set[int] = set()
+    k = 500
+    while k < n:
+        if rng.random() < share / longest * 2:
+            burst = rng.randint(1, longest)
+            coasted.update(range(k, k + burst))
+            k += burst + 1
+        else:
+            k += 1
+    return coasted
+
+
+def diverges(model: str, scenario: str, duration_s: float, share: float, seed: int) -> str:
+    """The largest estimated motor speed of a run with ``share`` of its periods coasted, or when it diverged."""
+    cfg = load_builtin_config("asr")
+    traj = make_trajectory(scenario, cfg.scenario)  # type: ignore[arg-type]
+    period_ns = cfg.controller.period_ns
+    plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9)  # type: ignore[arg-type]
+    ctrl = TrackingController(cfg, traj, traj.initial_pose)
+    ctrl.reset(plant.encoder_counts())
+    n = int(duration_s * cfg.controller.rate_hz)
+    coasted = _bursts(n, share, random.Random(seed))
+    during_coast = _HELD if model == "held" else None
+    applied, command, worst = (0.0, 0.0), None, 0.0
+    for k in range(n):
+        if k in coasted:
+            out = ctrl.step(k * period_ns, None, during_coast)
+        else:
+            if command is not None:
+                applied = command
+            out = ctrl.step(k * period_ns, plant.encoder_counts(), _LATCHED)
+        command = out.voltage_v
+        worst = max(worst, abs(out.left.estimate.speed_rad_s), abs(out.right.estimate.speed_rad_s))
+        if not worst < 1e5:
+            return f"diverged at {k * period_ns * 1e-9:.2f} s ({len(coasted) / n:.0%} coasted)"
+        plant.step(*applied)
+    return f"peak estimate {worst:.0f} rad/s ({len(coasted) / n:.0%} coasted)"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="straight", choices=("straight", "circle"))
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4])
+    ap.add_argument("--share", type=float, nargs="+", default=None,
+                    help="coast this share of the periods in bursts of 1-6 and report divergence")
     args = ap.parse_args(argv)
-    if not 1.0 <= args.duration <= 600.0:
-        ap.error("--duration must be in [1, 600] s")
+    if not 2.0 <= args.duration <= 600.0:
+        ap.error("--duration must be in [2, 600] s")
+    if args.share is not None:
+        if not all(0.0 < v < 1.0 for v in args.share):
+            ap.error("--share values must be in (0, 1)")
+        for share in args.share:
+            for seed in args.seeds:
+                cells = [f"{model}: {diverges(model, args.scenario, args.duration, share, seed)}"
+                         for model in ("commanded", "held")]
+                print(f"share {share:.2f}, seed {seed}:  " + "  |  ".join(cells))
+        return 0
     print(f"{args.scenario}, {args.duration:g} s, SSMC at the asr config's rate; coasted periods × burst length")
     for coasts, burst in ((0, 1), (100, 1), (600, 1), (300, 4), (150, 10)):
         for seed in args.seeds:
