@@ -85,8 +85,9 @@ class LoopConfig(Frozen):
     # the motor can reach has diverged (a loop starved of its periods can do that: it then steers
     # the robot full-scale both ways) and must stop the run, not steer it
     max_speed_estimate_ratio: float = Field(
-        2.0, gt=1, le=100,
-        description="an estimated motor speed beyond this × its no-load speed at the drive's supply → safe stop")
+        5.0, gt=1, le=100,
+        description="an estimated motor speed beyond this × its no-load speed at the drive's supply ...")
+    max_speed_estimate_cycles: int = Field(5, ge=1, le=1000, description="... for this many cycles in a row → safe stop")
     startup_timeout_s: float = Field(5.0, gt=0, le=120)
     # real time only: the whole path (sockets, the hub, the drives' compiled plant, our own code)
     # is exercised with the drives disabled before they are enabled, so that a first-cycle

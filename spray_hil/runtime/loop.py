@@ -123,6 +123,7 @@ class _Run:
     miss_start_ns: int = 0  # from when the drives' current silence is counted
     stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
     late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
+    implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
 
 
 class ControlLoop:
@@ -444,11 +445,18 @@ class ControlLoop:
             raise SafetyStop("controller", out.fault, start_ns)
         speed_l, speed_r, limit = out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s, self.speed_limit_rad_s
         if not (-limit < speed_l < limit and -limit < speed_r < limit):
-            side, speed = ("left", speed_l) if not -limit < speed_l < limit else ("right", speed_r)
-            raise SafetyStop("controller", (
-                f"{side} wheel's estimated motor speed {speed:.0f} rad/s is beyond any the motor can reach "
-                f"({self.hil.loop.max_speed_estimate_ratio:g} × its no-load speed at "
-                f"{self.cfg.drive.supply_voltage_v:g} V = {limit:.0f} rad/s): the observer has diverged"), start_ns)
+            # a sample taken far off its time makes a spike of a cycle or three on a loaded machine; a
+            # diverging observer stays beyond (its swings grow by a few per cent a cycle)
+            run.implausible += 1
+            if run.implausible >= self.hil.loop.max_speed_estimate_cycles:
+                side, speed = ("left", speed_l) if not -limit < speed_l < limit else ("right", speed_r)
+                raise SafetyStop("controller", (
+                    f"{side} wheel's estimated motor speed {speed:.0f} rad/s is beyond any the motor can reach "
+                    f"({self.hil.loop.max_speed_estimate_ratio:g} × its no-load speed at "
+                    f"{self.cfg.drive.supply_voltage_v:g} V = {limit:.0f} rad/s) for {run.implausible} cycles: "
+                    "the observer has diverged"), start_ns)
+        elif run.implausible:
+            run.implausible = 0
         run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
         return out
 

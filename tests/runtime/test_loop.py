@@ -216,36 +216,56 @@ def test_a_drive_fault_mid_run_stops_at_the_next_feedback(
     _assert_safe_stop_after(_decoded(sniffer, hil))
 
 
+def _diverging_from(loop: ControlLoop, first: int, last: int) -> None:
+    """From cycle ``first`` to ``last`` the controller reports an estimated speed just beyond the plausible."""
+    real_step = loop.controller.step
+
+    def diverging(t_ns: int, counts: Any, drive_output: Any = None) -> Any:
+        out = real_step(t_ns, counts, drive_output)
+        if first * loop.period_ns <= t_ns <= last * loop.period_ns:
+            estimate = replace(out.right.estimate, speed_rad_s=-1.01 * loop.speed_limit_rad_s)
+            out = replace(out, right=replace(out.right, estimate=estimate))
+        return out
+
+    loop.controller.step = diverging  # type: ignore[method-assign]
+
+
 def test_a_diverged_observer_is_a_safety_stop_before_its_command_is_sent(
     setup: tuple[Config, HilConfig], channel: str, drives: VirtualDrives, sniffer: can.BusABC,
 ) -> None:
-    """An estimated motor speed no motor of this kind can reach means the observer diverged (a loop
-    starved of its periods did that in a soak on a loaded host: full-scale commands both ways for
-    seconds); the loop stops in the safe state instead of steering the robot by it."""
+    """An estimated motor speed no motor of this kind can reach, cycle after cycle, means the observer
+    diverged (a loop starved of its periods did that in a soak on a loaded host: full-scale commands
+    both ways for seconds); the loop stops in the safe state instead of steering the robot by it."""
     cfg, hil = setup
     sink = ListSink()
+    cycles = hil.loop.max_speed_estimate_cycles
     with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
         loop = ControlLoop(cfg, hil, "straight", pair, duration_s=DURATION_S, telemetry=sink,
                            install_signal_handlers=False)
-        assert 1.5 * cfg.drive.supply_voltage_v * cfg.motor.no_load_speed_rad_s_per_v < loop.speed_limit_rad_s
-        real_step = loop.controller.step
-
-        def diverging(t_ns: int, counts: Any, drive_output: Any = None) -> Any:
-            out = real_step(t_ns, counts, drive_output)
-            if t_ns == 20 * loop.period_ns:
-                estimate = replace(out.right.estimate, speed_rad_s=-1.01 * loop.speed_limit_rad_s)
-                out = replace(out, right=replace(out.right, estimate=estimate))
-            return out
-
-        loop.controller.step = diverging  # type: ignore[method-assign]
+        assert 4.0 * cfg.drive.supply_voltage_v * cfg.motor.no_load_speed_rad_s_per_v < loop.speed_limit_rad_s
+        _diverging_from(loop, 20, 10**9)
         with pytest.raises(DriveFaultError) as caught:
             loop.run()
     stop = caught.value
     assert isinstance(stop, SafetyStop) and stop.code == "controller"
     assert stop.reason.startswith("right wheel's estimated motor speed -") and "observer has diverged" in stop.reason
+    assert f"for {cycles} cycles" in stop.reason
     assert [c for _, _, c, _ in sink.faults] == ["controller"]
-    assert [s.cycle for s in sink.states] == list(range(20))  # the diverged cycle is neither recorded nor sent
+    last = 20 + cycles - 1  # the cycle that stopped: neither recorded nor its command sent
+    assert [s.cycle for s in sink.states] == list(range(last))
     _assert_safe_stop_after(_decoded(sniffer, hil))
+
+
+def test_a_spike_of_the_speed_estimate_shorter_than_the_limit_does_not_stop_the_run(
+    setup: tuple[Config, HilConfig], channel: str, drives: VirtualDrives,
+) -> None:
+    cfg, hil = setup
+    with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+        loop = ControlLoop(cfg, hil, "straight", pair, duration_s=DURATION_S, install_signal_handlers=False)
+        _diverging_from(loop, 20, 20 + hil.loop.max_speed_estimate_cycles - 2)  # one cycle short, twice
+        _diverging_from(loop, 40, 40 + hil.loop.max_speed_estimate_cycles - 2)
+        result = loop.run()
+    assert result.fault == "" and result.cycles == round(DURATION_S * cfg.controller.rate_hz)
 
 
 class _HealthOnly:
