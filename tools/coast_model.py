@@ -24,18 +24,24 @@ from __future__ import annotations
 import argparse
 import math
 import random
+from collections.abc import Callable, Iterator
 
 from spray_hil.config import load_builtin_config
-from spray_hil.controller import DriveOutput, TrackingController
+from spray_hil.controller import ControlOutput, DriveOutput, TrackingController
 from spray_hil.plant import RobotPlant
-from spray_hil.trajectories import make_trajectory
+from spray_hil.trajectories import Trajectory, make_trajectory
 
 _LATCHED = (DriveOutput.LATCHED, DriveOutput.LATCHED)
 _HELD = (DriveOutput.HELD, DriveOutput.HELD)
 
 
-def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, seed: int) -> tuple[float, float]:
-    """(second-half RMS position error [m], control total variation [V/s]) of one run."""
+def _periods(model: str, scenario: str, duration_s: float,
+             coasted_of: Callable[[int], set[int]]) -> Iterator[tuple[int, int, float, ControlOutput, RobotPlant, Trajectory]]:
+    """The real-time semantics, one period at a time: ``(k, n, t_s, out, plant, trajectory)`` before the plant steps.
+
+    ``coasted_of(n)`` picks the coasted periods of a run of ``n``; ``model`` is what the controller
+    steps its model on through them (``commanded`` or ``held``).
+    """
     cfg = load_builtin_config("asr")
     traj = make_trajectory(scenario, cfg.scenario)  # type: ignore[arg-type]
     period_ns = cfg.controller.period_ns
@@ -43,13 +49,10 @@ def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, s
     ctrl = TrackingController(cfg, traj, traj.initial_pose)
     ctrl.reset(plant.encoder_counts())
     n = int(duration_s * cfg.controller.rate_hz)
-    rng = random.Random(seed)
-    coasted: set[int] = set()
-    for start in rng.sample(range(20, n - burst), coasts):
-        coasted.update(range(start, start + burst))
+    coasted = coasted_of(n)
     during_coast = _HELD if model == "held" else None
-    applied, command, last = (0.0, 0.0), None, None
-    sq, tv = 0.0, 0.0
+    applied: tuple[float, float] = (0.0, 0.0)
+    command: tuple[float, float] | None = None
     for k in range(n):
         if k in coasted:  # no SYNC: the drives keep what they latched
             out = ctrl.step(k * period_ns, None, during_coast)
@@ -58,14 +61,28 @@ def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, s
                 applied = command
             out = ctrl.step(k * period_ns, plant.encoder_counts(), _LATCHED)
         command = out.voltage_v
-        if k >= n // 2:
-            p, r = plant.pose, traj.sample(k * period_ns * 1e-9)
-            sq += (p.x_m - r.x_m) ** 2 + (p.y_m - r.y_m) ** 2
-        if last is not None:
-            tv += abs(command[0] - last[0]) + abs(command[1] - last[1])
-        last = command
+        yield k, n, k * period_ns * 1e-9, out, plant, traj
         plant.step(*applied)
-    return math.sqrt(sq / (n - n // 2)), tv / duration_s
+
+
+def run(model: str, scenario: str, duration_s: float, coasts: int, burst: int, seed: int) -> tuple[float, float]:
+    """(second-half RMS position error [m], control total variation [V/s]) of one run."""
+    def coasted_of(n: int) -> set[int]:
+        coasted: set[int] = set()
+        for start in random.Random(seed).sample(range(20, n - burst), coasts):
+            coasted.update(range(start, start + burst))
+        return coasted
+
+    sq, tv, last, half = 0.0, 0.0, None, 0
+    for k, n, t_s, out, plant, traj in _periods(model, scenario, duration_s, coasted_of):
+        if k >= n // 2:
+            p, r = plant.pose, traj.sample(t_s)
+            sq += (p.x_m - r.x_m) ** 2 + (p.y_m - r.y_m) ** 2
+            half += 1
+        if last is not None:
+            tv += abs(out.voltage_v[0] - last[0]) + abs(out.voltage_v[1] - last[1])
+        last = out.voltage_v
+    return math.sqrt(sq / max(half, 1)), tv / duration_s
 
 
 def _bursts(n: int, share: float, rng: random.Random, longest: int = 6) -> set[int]:
@@ -84,29 +101,18 @@ def _bursts(n: int, share: float, rng: random.Random, longest: int = 6) -> set[i
 
 def diverges(model: str, scenario: str, duration_s: float, share: float, seed: int) -> str:
     """The largest estimated motor speed of a run with ``share`` of its periods coasted, or when it diverged."""
-    cfg = load_builtin_config("asr")
-    traj = make_trajectory(scenario, cfg.scenario)  # type: ignore[arg-type]
-    period_ns = cfg.controller.period_ns
-    plant = RobotPlant(cfg, cfg.disturbance_for(scenario), traj.initial_pose, period_ns * 1e-9)  # type: ignore[arg-type]
-    ctrl = TrackingController(cfg, traj, traj.initial_pose)
-    ctrl.reset(plant.encoder_counts())
-    n = int(duration_s * cfg.controller.rate_hz)
-    coasted = _bursts(n, share, random.Random(seed))
-    during_coast = _HELD if model == "held" else None
-    applied, command, worst = (0.0, 0.0), None, 0.0
-    for k in range(n):
-        if k in coasted:
-            out = ctrl.step(k * period_ns, None, during_coast)
-        else:
-            if command is not None:
-                applied = command
-            out = ctrl.step(k * period_ns, plant.encoder_counts(), _LATCHED)
-        command = out.voltage_v
+    picked: list[set[int]] = []
+
+    def coasted_of(n: int) -> set[int]:
+        picked.append(_bursts(n, share, random.Random(seed)))
+        return picked[0]
+
+    worst, n = 0.0, 1
+    for _k, n, t_s, out, _plant, _traj in _periods(model, scenario, duration_s, coasted_of):
         worst = max(worst, abs(out.left.estimate.speed_rad_s), abs(out.right.estimate.speed_rad_s))
         if not worst < 1e5:
-            return f"diverged at {k * period_ns * 1e-9:.2f} s ({len(coasted) / n:.0%} coasted)"
-        plant.step(*applied)
-    return f"peak estimate {worst:.0f} rad/s ({len(coasted) / n:.0%} coasted)"
+            return f"diverged at {t_s:.2f} s ({len(picked[0]) / n:.0%} coasted)"
+    return f"peak estimate {worst:.0f} rad/s ({len(picked[0]) / n:.0%} coasted)"
 
 
 def main(argv: list[str] | None = None) -> int:
