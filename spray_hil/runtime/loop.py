@@ -13,7 +13,7 @@ the drives answer in lockstep) is a sequence of named steps::
 
 preceded once by ``_start`` (clear faults, first SYNC, reset, enable).
 
-Safety (docs/design.md §5; safety section of the README): feedback missing for ``max_missed_feedback``
+Safety (the README's "Faults and safety"): feedback missing for ``max_missed_feedback``
 cycles or (real time) for more than 1.5 drive heartbeat periods, a lost bus link, a drive in FAULT or a silent drive heartbeat, a
 non-finite control output, an estimated motor speed beyond any the motor can reach (a diverged
 observer), or SIGINT/SIGTERM end the loop in the safe state —
