@@ -443,6 +443,17 @@ class ControlLoop:
         out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
         if out.fault:
             raise SafetyStop("controller", out.fault, start_ns)
+        if got_feedback:
+            self._check_estimate(run, out, start_ns)
+        run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
+        return out
+
+    def _check_estimate(self, run: _Run, out: ControlOutput, start_ns: int) -> None:
+        """A diverged observer: an estimated motor speed beyond any the motor can reach, cycle after cycle.
+
+        Judged on cycles with a measurement only: while the loop coasts, the estimate is the model's
+        open-loop prediction, and the missing-feedback limits are what stop a long coast.
+        """
         speed_l, speed_r, limit = out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s, self.speed_limit_rad_s
         if not (-limit < speed_l < limit and -limit < speed_r < limit):
             # a sample taken far off its time makes a spike of a cycle or three on a loaded machine; a
@@ -453,12 +464,10 @@ class ControlLoop:
                 raise SafetyStop("controller", (
                     f"{side} wheel's estimated motor speed {speed:.0f} rad/s is beyond any the motor can reach "
                     f"({self.hil.loop.max_speed_estimate_ratio:g} × its no-load speed at "
-                    f"{self.cfg.drive.supply_voltage_v:g} V = {limit:.0f} rad/s) for {run.implausible} cycles: "
+                    f"{self.cfg.drive.supply_voltage_v:g} V = {limit:.0f} rad/s) in {run.implausible} measured cycles in a row: "
                     "the observer has diverged"), start_ns)
         elif run.implausible:
             run.implausible = 0
-        run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
-        return out
 
     def _record(self, run: _Run, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
         """Timing accounts, the metrics and trace-window row, the history, the state to the sinks, ``on_cycle``."""

@@ -249,7 +249,7 @@ def test_a_diverged_observer_is_a_safety_stop_before_its_command_is_sent(
     stop = caught.value
     assert isinstance(stop, SafetyStop) and stop.code == "controller"
     assert stop.reason.startswith("right wheel's estimated motor speed -") and "observer has diverged" in stop.reason
-    assert f"for {cycles} cycles" in stop.reason
+    assert f"in {cycles} measured cycles in a row" in stop.reason
     assert [c for _, _, c, _ in sink.faults] == ["controller"]
     last = 20 + cycles - 1  # the cycle that stopped: neither recorded nor its command sent
     assert [s.cycle for s in sink.states] == list(range(last))
