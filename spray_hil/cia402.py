@@ -230,8 +230,8 @@ def current_loop_voltage_v(
 
 def per_mille(value: float, rated: float, limit: int = 32767) -> int:
     """``value`` as a CiA 402 per-mille INTEGER16 of ``rated`` (rounded, clamped to ±limit)."""
-    raw = round(1000.0 * value / rated) if math.isfinite(value) else 0
-    return max(-limit, min(limit, raw))
+    scaled = 1000.0 * value / rated if math.isfinite(value) else 0.0
+    return round(max(-limit, min(limit, scaled)))  # clamped first: a huge finite value scales to ±inf
 
 
 # ------------------------------------------------------------- the CST drive

@@ -295,8 +295,8 @@ def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int =
     _check_uint("alive", msg.alive, ALIVE_MODULUS)
     _check_uint("session", msg.session, SESSION_MODULUS)
     volts = _finite("voltage_v", msg.voltage_v)
-    raw = round(volts / VOLTAGE_SCALE_V)
-    if abs(raw) > voltage_raw_limit(cfg):
+    scaled = volts / VOLTAGE_SCALE_V  # a finite voltage near the float maximum scales to ±inf
+    if not abs(scaled) <= 2 * voltage_raw_limit(cfg) or abs(raw := round(scaled)) > voltage_raw_limit(cfg):
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
     word = msg.alive | (_CMD_ENABLE if msg.enable else 0)
     return _seal(cfg.command_base_id + msg.node_id, _COMMAND_BODY.pack(raw, word, msg.session), timestamp_ns)
@@ -304,7 +304,9 @@ def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int =
 
 def current_to_raw(current_a: float) -> tuple[int, bool]:
     """Saturating conversion a drive uses for its measurement: ``(raw, clipped)``."""
-    raw = round(_finite("current_a", current_a) / CURRENT_SCALE_A)
+    scaled = _finite("current_a", current_a) / CURRENT_SCALE_A
+    # clamped before rounding: a finite current near the float maximum scales to ±inf
+    raw = round(min(max(scaled, CURRENT_RAW_MIN - 1.0), CURRENT_RAW_MAX + 1.0))
     clipped = min(max(raw, CURRENT_RAW_MIN), CURRENT_RAW_MAX)
     return clipped, clipped != raw
 

@@ -71,6 +71,8 @@ def test_current_loop_reaches_its_target_as_a_first_order_lag() -> None:
 
 def test_scaling_modes_and_fault_words() -> None:
     assert per_mille(0.037, 0.074) == 500 and per_mille(1e9, 1.0, 1897) == 1897 and per_mille(math.nan, 1.0) == 0
+    # finite, but beyond the float range once scaled: clamped, not an OverflowError
+    assert per_mille(1.7e307, 0.074) == 32767 and per_mille(-1e308, 1.0, 1897) == -1897
     assert mode_supported(0x200, MODE_CST) and not mode_supported(0x200, MODE_CSV)
     assert fault_word(0x2310) == int(FaultFlags.OVERCURRENT) | 0x2310 << 8
     assert fault_word(0x8130) & 0xFF == FaultFlags.WATCHDOG and fault_word(0) == 0

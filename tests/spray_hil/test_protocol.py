@@ -303,6 +303,9 @@ def test_decode_out_of_range_fields() -> None:
         (VoltageCommand(1, math.nan, True, 0), RejectReason.NON_FINITE),
         (VoltageCommand(1, math.inf, True, 0), RejectReason.NON_FINITE),
         (VoltageCommand(1, 24.0006, True, 0), RejectReason.OUT_OF_RANGE),
+        # finite, but scaled to raw units beyond the float range: a clear rejection, not an OverflowError
+        (VoltageCommand(1, 1.797693134862316e305, True, 0), RejectReason.OUT_OF_RANGE),
+        (VoltageCommand(1, -1e308, True, 0), RejectReason.OUT_OF_RANGE),
         (VoltageCommand(3, 1.0, True, 0), RejectReason.OUT_OF_RANGE),
         (VoltageCommand(1, 1.0, True, 4096), RejectReason.OUT_OF_RANGE),
         (VoltageCommand(1, 1.0, True, 0, 0x10000), RejectReason.OUT_OF_RANGE),
@@ -310,6 +313,7 @@ def test_decode_out_of_range_fields() -> None:
         (Heartbeat(1, DriveState.ENABLED, FaultFlags.NONE, session=0x10000), RejectReason.OUT_OF_RANGE),
         (Feedback(1, 0, 0, math.nan, DriveState.DISABLED), RejectReason.NON_FINITE),
         (Feedback(1, 0, 0, 20.48, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
+        (Feedback(1, 0, 0, 1.7e307, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
         (Feedback(1, 0, 2**32, 0.0, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
         (Feedback(1, 256, 0, 0.0, DriveState.DISABLED), RejectReason.OUT_OF_RANGE),
         (Sync(-1), RejectReason.OUT_OF_RANGE),
