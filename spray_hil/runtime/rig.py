@@ -48,7 +48,9 @@ STOP_TIMEOUT_S = 20.0
 # the way the robot's own limits (25 ms stall, 10 missed feedbacks, 50 ms watchdog) end it.
 RELAXED_HIL: Mapping[str, Mapping[str, Any]] = {
     "drive_logic": {"watchdog_timeout_ns": 300_000_000},
-    "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25},
+    # the diverged-observer stop too: a relaxed rig measures a loaded machine, it does not stop on it
+    "loop": {"feedback_timeout_fraction": 2.0, "max_missed_feedback": 50, "max_stall_s": 0.25,
+             "max_speed_estimate_ratio": 100.0, "max_speed_estimate_cycles": 1000},
 }
 
 
