@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Literal
 from pydantic import Field, field_validator
 
 from spray_hil.config_base import Frozen
-from spray_hil.protocol import FaultFlags
+from spray_hil.protocol import FaultFlags, round_clamped
 
 if TYPE_CHECKING:
     from spray_hil.config import Config, MotorConfig
@@ -230,8 +230,7 @@ def current_loop_voltage_v(
 
 def per_mille(value: float, rated: float, limit: int = 32767) -> int:
     """``value`` as a CiA 402 per-mille INTEGER16 of ``rated`` (rounded, clamped to ±limit)."""
-    scaled = 1000.0 * value / rated if math.isfinite(value) else 0.0
-    return round(max(-limit, min(limit, scaled)))  # clamped first: a huge finite value scales to ±inf
+    return round_clamped(1000.0 * value / rated, -limit, limit) if math.isfinite(value) else 0
 
 
 # ------------------------------------------------------------- the CST drive

@@ -280,6 +280,13 @@ def _check_uint(name: str, value: int, limit: int) -> None:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"{name}={value!r} outside 0..{limit - 1}")
 
 
+def round_clamped(scaled: float, low: int, high: int) -> int:
+    """``round(scaled)`` within [low, high]: clamped first, since a finite value near the float
+    maximum scales to ±inf, which ``round`` cannot take (just outside the raw range is enough
+    to tell the caller it was out of range)."""
+    return round(min(max(scaled, low), high))
+
+
 def _finite(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value):
@@ -295,8 +302,9 @@ def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int =
     _check_uint("alive", msg.alive, ALIVE_MODULUS)
     _check_uint("session", msg.session, SESSION_MODULUS)
     volts = _finite("voltage_v", msg.voltage_v)
-    scaled = volts / VOLTAGE_SCALE_V  # a finite voltage near the float maximum scales to ±inf
-    if not abs(scaled) <= 2 * voltage_raw_limit(cfg) or abs(raw := round(scaled)) > voltage_raw_limit(cfg):
+    limit = voltage_raw_limit(cfg)
+    raw = round_clamped(volts / VOLTAGE_SCALE_V, -limit - 1, limit + 1)
+    if abs(raw) > limit:
         raise FrameRejected(RejectReason.OUT_OF_RANGE, f"voltage {volts} V beyond ±{cfg.voltage_limit_v} V")
     word = msg.alive | (_CMD_ENABLE if msg.enable else 0)
     return _seal(cfg.command_base_id + msg.node_id, _COMMAND_BODY.pack(raw, word, msg.session), timestamp_ns)
@@ -304,9 +312,7 @@ def encode_command(msg: VoltageCommand, cfg: ProtocolConfig, timestamp_ns: int =
 
 def current_to_raw(current_a: float) -> tuple[int, bool]:
     """Saturating conversion a drive uses for its measurement: ``(raw, clipped)``."""
-    scaled = _finite("current_a", current_a) / CURRENT_SCALE_A
-    # clamped before rounding: a finite current near the float maximum scales to ±inf
-    raw = round(min(max(scaled, CURRENT_RAW_MIN - 1.0), CURRENT_RAW_MAX + 1.0))
+    raw = round_clamped(_finite("current_a", current_a) / CURRENT_SCALE_A, CURRENT_RAW_MIN - 1, CURRENT_RAW_MAX + 1)
     clipped = min(max(raw, CURRENT_RAW_MIN), CURRENT_RAW_MAX)
     return clipped, clipped != raw
 

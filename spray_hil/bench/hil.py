@@ -46,6 +46,8 @@ class CpuSampler:
     samples: list[tuple[float, dict[str, float]]] = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
     _children: dict[int, float] = field(default_factory=dict)
+    #: (monotonic time, the machine's (steal, total) ticks) beside each sample
+    machine: list[tuple[float, tuple[int, int]]] = field(default_factory=list)
 
     def _sample(self) -> None:
         now = time.monotonic()
@@ -59,10 +61,10 @@ class CpuSampler:
             if value is not None:
                 self._children[kid] = value  # a child that exits keeps its last reading
         cpu["controller_children"] = sum(self._children.values())
+        self.samples.append((now, cpu))
         ticks = machine_ticks()
         if ticks is not None:
-            cpu["machine_steal"], cpu["machine_total"] = float(ticks[0]), float(ticks[1])
-        self.samples.append((now, cpu))
+            self.machine.append((now, ticks))
 
     def start(self) -> CpuSampler:
         def run() -> None:
@@ -93,11 +95,8 @@ class CpuSampler:
 
     def machine_percent(self, start_s: float, end_s: float) -> dict[str, float | None]:
         """The share of the machine's CPU time the hypervisor stole between two monotonic times."""
-        window = [c for t, c in self.samples if start_s <= t <= end_s and "machine_total" in c]
-        if len(window) < 2:
-            return machine_percent(None, None)
-        ticks = [(int(c["machine_steal"]), int(c["machine_total"])) for c in (window[0], window[-1])]
-        return machine_percent(ticks[0], ticks[1])
+        window = [ticks for t, ticks in self.machine if start_s <= t <= end_s]
+        return machine_percent(window[0], window[-1]) if window else machine_percent(None, None)
 
 
 def _floor(config: str, rate: float, duration_s: float) -> dict[str, Any]:
