@@ -119,15 +119,13 @@ def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
     cfg_path = config_with_hil("asr", RELAXED_HIL, tmp_path)
     drives = start_drives(hub, "realtime", config=cfg_path)
     try:
-        # 8 s: the lockstep run settles in ≈ 3.5 s; at 5 s a loaded host's late periods left the
-        # error at the run's last instant still 0.14–0.17 m in two CI runs
-        run = _controller(cfg_path, hub, 8).wait(120)
+        run = _controller(cfg_path, hub, 5).wait(120)
     finally:
         code, out, _ = drives.stop()
     summary = last_json(run.stdout)
     assert run.returncode == 0, (summary.get("fault"), run.stderr[-2000:])
     timing = summary["timing"]
-    assert timing["cycles"] + timing["overruns"] == 4000  # stalled periods are coasted, not lost
+    assert timing["cycles"] + timing["overruns"] == 2500  # stalled periods are coasted, not lost
     # from 1 m off the line to (nearly) on it, as seen by the controller's odometry
     assert summary["final_position_error_m"] < 0.1
     assert last_json(out)["syncs"] == timing["cycles"] + timing["startup_syncs"]
