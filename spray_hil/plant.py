@@ -97,6 +97,19 @@ class PlantSnapshot:
 
 
 @dataclass(frozen=True, slots=True)
+class PlantState:
+    """A copy of the plant's evolving state (:meth:`RobotPlant.save`), for :meth:`RobotPlant.restore`."""
+
+    x: Any
+    aux: Any
+    white: Any
+    white_next: Any
+    par: list[float]
+    par_k: Any
+    discretized_next: Any
+
+
+@dataclass(frozen=True, slots=True)
 class DriveConstants:
     """Per-drive constants of the power stage and the shaft loads (left, right where they differ)."""
 
@@ -437,6 +450,22 @@ class RobotPlant:
                 break
             self.refresh()
         self.x = x if self.jit else np.array(x)
+        self._pose = None
+
+    def save(self) -> PlantState:
+        """The state now, to go back to with :meth:`restore` (a real-time drive undoing a free-run period).
+
+        The inner loop advances ``x`` and ``aux`` in place; everything else is replaced, never
+        mutated, so it is kept by reference.
+        """
+        return PlantState(self.x.copy(), self._aux.copy(), self._white, self._white_next, self._par, self._par_k,
+                          self._discretized_next)
+
+    def restore(self, state: PlantState) -> None:
+        """Back to ``state`` (from :meth:`save`): the steps since are undone, bit for bit."""
+        self.x, self._aux = state.x.copy(), state.aux.copy()
+        self._white, self._white_next, self._par = state.white, state.white_next, state.par
+        self._par_k, self._discretized_next = state.par_k, state.discretized_next
         self._pose = None
 
     def refresh(self) -> None:

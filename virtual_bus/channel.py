@@ -63,6 +63,13 @@ class ChannelLimits(Frozen):
     tx_queue_frames: int = Field(64, ge=2)
 
 
+def send_stamp(stamp_ns: int, wall_now_ns: int) -> int | None:
+    """A client's send stamp (CLOCK_REALTIME ns) if this hub can take it as the frame's time, else None."""
+    if wall_now_ns - MAX_SEND_STAMP_AGE_NS <= stamp_ns <= wall_now_ns:
+        return stamp_ns
+    return None
+
+
 class Clock(Protocol):
     """Time for a channel: nanoseconds since the hub started, timers, and the wall clock."""
 
@@ -116,6 +123,9 @@ def id_word(frame: CanFrame) -> int:
         fastlink.RTR_FLAG if frame.is_remote_frame else 0)
 
 
+#: how far before the hub's own reading a client's send stamp may lie and still be taken as the
+#: frame's time (same machine, same CLOCK_REALTIME): anything else is a stamp from another clock
+MAX_SEND_STAMP_AGE_NS = 1_000_000_000
 _VERDICTS_KEPT = 4096  # id words whose filter verdict a receiver's cache keeps
 
 
@@ -144,6 +154,8 @@ class _Tx:
     dlc: int
     sender: Receiver | None
     arrival_ns: int = 0
+    #: wire emulation: when the frame's last bit left the emulated wire (hub clock); its stamp then
+    wire_end_ns: int | None = None
     bits: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -201,7 +213,12 @@ class Channel:
         if not self.limits.emulate_bitrate:
             self._on_bus(tx)
             return
-        tx.arrival_ns = self.clock.now_ns()
+        now_ns = self.clock.now_ns()
+        # a client's send stamp (frame.timestamp_ns) is when it reached its CAN controller: a late
+        # turn of the hub's loop must not start the frame on the wire later than that
+        wall_ns = self.clock.wall_ns()
+        sent_ns = send_stamp(frame.timestamp_ns, wall_ns)
+        tx.arrival_ns = now_ns if sent_ns is None else now_ns - (wall_ns - sent_ns)
         queue = self.pending.setdefault(sender, deque())  # type: ignore[arg-type]
         queue.append(tx)
         self.backlog += 1
@@ -241,6 +258,7 @@ class Channel:
         now = self.clock.now_ns()
         while (tx := self.on_wire) is not None and not self.closed and self.bus_free_ns <= now:
             self.on_wire = None
+            tx.wire_end_ns = self.bus_free_ns
             sender = tx.sender
             if sender in self.paused and len(self.pending.get(sender, ())) <= self.limits.tx_queue_frames // 2:
                 self.paused.discard(sender)
@@ -269,6 +287,8 @@ class Channel:
         self.faults["duplicated"] += fate.duplicated
         for delay_ns in fate.delays_ns:
             self.faults["delayed"] += delay_ns > 0
+            if delay_ns > 0:
+                tx.wire_end_ns = None  # a delayed frame is stamped when it is finally delivered
             due_ns = max(t_ns + delay_ns, self.last_due_ns)  # delivery stays FIFO
             if due_ns <= t_ns and not self.delayed:
                 self._fanout(tx)
@@ -309,7 +329,7 @@ class Channel:
             self._emit(tx)
 
     def _forward_filtered(self, receiver: Receiver, records: list[tuple[int, int, int, bytes]],
-                          out: list[bytes], lens: list[int], t_ns: int) -> None:
+                          out: list[bytes], lens: list[int], stamps: list[int]) -> None:
         filters = receiver.filters
         cached = self._accepted.get(receiver)
         if cached is None or cached[0] is not filters:  # new filters (or a new receiver): judge afresh
@@ -331,7 +351,7 @@ class Channel:
             return
         for i in keep:
             raw_id, dlc, _ts, data = records[i]
-            if receiver.enqueue(format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc), lens[i]):
+            if receiver.enqueue(format_frame(fastlink.frame_of(raw_id, dlc, 0, data), stamps[i], dlc), lens[i]):
                 self.c["frames_out"] += 1
 
     # -- batches: the frames of one read or one timer callback, one write per binary receiver
@@ -376,6 +396,8 @@ class Channel:
     def _emit(self, tx: _Tx) -> None:
         self.c["frames_routed"] += 1
         frame, n, t_ns = tx.frame, len(tx.frame.data), self.clock.wall_ns()
+        if tx.wire_end_ns is not None:  # the emulated wire's time, not this (possibly late) callback's
+            t_ns -= max(0, self.clock.now_ns() - tx.wire_end_ns)
         line = record = None
         batch = self.batch
         word: int | None = None
@@ -421,10 +443,16 @@ class Channel:
         pack = fastlink.RECORD.pack
         out: list[bytes] = []
         lens: list[int] = []
+        stamps: list[int] = []
         bits = 0
-        for raw_id, dlc, _ts, data in records:
+        oldest = t_ns - MAX_SEND_STAMP_AGE_NS
+        for raw_id, dlc, ts, data in records:
             n = 0 if raw_id & fastlink.RTR_FLAG else dlc
-            out.append(pack(raw_id, dlc, t_ns, data[:n]))
+            # the sender's stamp where it gave one: on a direct bus the frame is on the wire when it
+            # is sent, and a late turn of the hub's loop would otherwise shift a SYNC's sample time
+            stamp = ts if oldest <= ts <= t_ns else t_ns
+            out.append(pack(raw_id, dlc, stamp, data[:n]))
+            stamps.append(stamp)
             lens.append(n)
             bits += _BITS[raw_id >> 31][n]
         c = self.c
@@ -436,14 +464,14 @@ class Channel:
             if receiver is sender:
                 continue
             if receiver.filters:
-                self._forward_filtered(receiver, records, out, lens, t_ns)
+                self._forward_filtered(receiver, records, out, lens, stamps)
                 continue
             if receiver.binary:
                 c["frames_out"] += receiver.enqueue_records(out, lens)
                 continue
             if lines is None:
-                lines = [format_frame(fastlink.frame_of(raw_id, dlc, 0, data), t_ns, dlc)
-                         for raw_id, dlc, _ts, data in records]
+                lines = [format_frame(fastlink.frame_of(raw_id, dlc, 0, data), stamp, dlc)
+                         for (raw_id, dlc, _ts, data), stamp in zip(records, stamps)]
             for line, n in zip(lines, lens):
                 if receiver.enqueue(line, n):
                     c["frames_out"] += 1

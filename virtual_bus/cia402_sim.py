@@ -47,7 +47,7 @@ from spray_hil.errors import BusError
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
-from spray_hil.virtual_bus.serving import SyncClock, serve_bus
+from spray_hil.virtual_bus.serving import SyncClock, bus_time_ns, serve_bus
 
 _SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
 _COMM_REGISTER_BIT, _GENERIC_REGISTER_BIT, _CURRENT_REGISTER_BIT = 0x10, 0x01, 0x02
@@ -110,7 +110,8 @@ class VirtualCia402Drives:
         self.syncs = self.physics_steps = self.frames_rx = 0
         self._first_sync = True
         # the current loop keeps regulating while free-running (a quick stop keeps braking)
-        self._sync_clock = SyncClock(self.period_ns, self._physics_step, self._latch_all)
+        self._sync_clock = SyncClock(self.period_ns, self._physics_step, self._latch_all,
+                                     save=self.plant.save, restore=self.plant.restore)
         for node_id in self.cia.node_ids:
             local = LocalNode(node_id, load_object_dictionary(node_id, self.cia.eds))
             modes = local.object_dictionary[SUPPORTED_DRIVE_MODES].default if supported_modes is None else supported_modes
@@ -228,7 +229,9 @@ class VirtualCia402Drives:
             if not self._first_sync:
                 self._physics_step()
         else:
-            self._sync_clock.on_sync(now)
+            # the positions latch at the SYNC's time on the wire (``timestamp``, the bus's stamp),
+            # not at our handling of it: see VirtualDrives._on_sync
+            self._sync_clock.on_sync(bus_time_ns(round(timestamp * 1e9), now, self._clock))
         self._first_sync = False
         for i, node in enumerate(self.nodes):
             if node.local.nmt.state != "OPERATIONAL":

@@ -17,7 +17,11 @@ realtime  physics follows the wall clock in steps of one control period, timed
           plant by the whole periods since the previous SYNC (at least one;
           two after a lost SYNC) and samples it; a controller that falls silent
           no longer times anything, so from 1.5 periods after the last SYNC the
-          plant free-runs on the wall clock with the voltages it has.
+          plant free-runs on the wall clock with the voltages it has. A SYNC's
+          time is its time on the bus (the frame's stamp: the sender's, where
+          it gave one), not when this process got round to it: a real drive
+          latches at the SYNC on its wire, and the hub's and this process's
+          scheduling delays are not physics (docs/protocol.md, "Time stamps").
 
 The firmware's watchdog and heartbeats always use the wall clock (a dead
 controller stops sending SYNCs too, and the drives must still fall to 0 V). In
@@ -70,7 +74,7 @@ from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.fastlink import frame_of
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
-from spray_hil.virtual_bus.serving import SyncClock, serve_bus
+from spray_hil.virtual_bus.serving import SyncClock, bus_time_ns, serve_bus
 
 _RECONNECT_INTERVAL_S = 0.1
 _EVENTS_KEPT = 1000
@@ -85,6 +89,7 @@ class DriveSimStats:
     rejected: dict[str, int] = field(default_factory=dict)
     faults: list[str] = field(default_factory=list)
     tx_offline: int = 0  # frames the firmware produced while the bus was gone
+    late_syncs: int = 0  # real time: SYNCs handled half a period or more after they were on the bus
     disconnects: int = 0
     reconnects: int = 0
 
@@ -127,7 +132,8 @@ class VirtualDrives:
         )
         self.stats = DriveSimStats()
         self._first_sync = True
-        self._sync_clock = SyncClock(self.period_ns, self._physics_step)  # real time only
+        self._sync_clock = SyncClock(self.period_ns, self._physics_step,  # real time only
+                                     save=self.plant.save, restore=self.plant.restore)
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         self._last_state = [n.state for n in self.nodes]
@@ -222,13 +228,20 @@ class VirtualDrives:
             self._last_fault[i] = node.faults
             self.stats.faults.append(f"node {node.node_id}: {node.state.name} {node.faults!r}")
 
-    def _on_sync(self, msg: Sync, now_ns: int) -> None:
+    def _on_sync(self, msg: Sync, now_ns: int, bus_ns: int | None = None) -> None:
+        """``bus_ns``: when the SYNC was on the bus (:func:`~spray_hil.virtual_bus.serving.bus_time_ns`)."""
         self.stats.syncs += 1
         if self._time_mode == "lockstep":
             if not self._first_sync:
                 self._physics_step()
         else:
-            self._sync_clock.on_sync(now_ns)
+            # the encoders latch at the SYNC's time on the wire: taken at our handling time, a SYNC
+            # we got to half a period late sampled the plant a period ahead of the controller's
+            # clock (its speed estimate then spikes, and the next sample's dips)
+            at_ns = now_ns if bus_ns is None else bus_ns
+            if now_ns - at_ns >= self.period_ns // 2:
+                self.stats.late_syncs += 1
+            self._sync_clock.on_sync(at_ns)
         self._first_sync = False
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
@@ -251,9 +264,9 @@ class VirtualDrives:
                                                                      currents[i]))
             self._send_payload(ident, data, now_ns)
 
-    def step_frame(self, frame: CanFrame, now_ns: int) -> None:
-        """Feed one received frame to both drives (SYNC: physics, feedback)."""
-        self._step_frame(frame, now_ns)
+    def step_frame(self, frame: CanFrame, now_ns: int, bus_ns: int | None = None) -> None:
+        """Feed one received frame to both drives (SYNC: physics, feedback); ``bus_ns`` as for :meth:`_on_sync`."""
+        self._step_frame(frame, now_ns, bus_ns)
         self._flush()
 
     def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
@@ -266,11 +279,11 @@ class VirtualDrives:
         decoder, which also says why it refuses one.
         """
         fast = self._codec.decode
-        for id_word, dlc, _ts, data in frames:
+        for id_word, dlc, ts, data in frames:
             if id_word <= STD_ID_MAX and dlc <= 8:  # a standard data frame: no flag to interpret
                 msg = fast(id_word, dlc, data)
                 if msg is not None:
-                    self._step_decoded(None, msg, now_ns)
+                    self._step_decoded(None, msg, now_ns, bus_time_ns(ts, now_ns, self._clock) if type(msg) is Sync else None)
                     continue
                 frame = CanFrame(id_word, data[:dlc], timestamp_ns=now_ns)
             else:
@@ -279,7 +292,7 @@ class VirtualDrives:
                 except FrameError:
                     self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
                     continue
-            self._step_frame(frame, now_ns)
+            self._step_frame(frame, now_ns, bus_time_ns(ts, now_ns, self._clock))
         self._flush()
 
     def _concerned(self, decoded: Message | FrameRejected) -> tuple[bool, ...]:
@@ -293,15 +306,20 @@ class VirtualDrives:
             return tuple(decoded.targets(n.node_id) for n in self.nodes)  # type: ignore[union-attr]
         return self._none  # feedback and heartbeats of drives: nothing for a drive to do
 
-    def _step_frame(self, frame: CanFrame, now_ns: int) -> None:
+    def _step_frame(self, frame: CanFrame, now_ns: int, bus_ns: int | None = None) -> None:
         try:
             decoded: Message | FrameRejected = decode(frame, self._protocol)
         except FrameRejected as exc:
             decoded = exc
-        self._step_decoded(frame, decoded, now_ns)
+        self._step_decoded(frame, decoded, now_ns, bus_ns)
 
-    def _step_decoded(self, frame: CanFrame | None, decoded: Message | FrameRejected, now_ns: int) -> None:
-        """One received frame, decoded; ``frame`` may be None only where ``decoded`` is a message (not refused)."""
+    def _step_decoded(self, frame: CanFrame | None, decoded: Message | FrameRejected, now_ns: int,
+                      bus_ns: int | None = None) -> None:
+        """One received frame, decoded; ``frame`` may be None only where ``decoded`` is a message (not refused).
+
+        ``bus_ns``: when the frame was on the bus, where known (a SYNC's sample time); the
+        firmware's timers run on ``now_ns``, the handling time.
+        """
         if self._start_ns is None:
             self._start_ns = now_ns
         self.stats.frames_rx += 1
@@ -320,7 +338,7 @@ class VirtualDrives:
             elif not self._silent(i, now_ns):
                 self._heartbeat_if_due(i, now_ns)  # e.g. the new session after an NMT frame, at once
         if sync is not None:
-            self._on_sync(sync, now_ns)
+            self._on_sync(sync, now_ns, bus_ns)
 
     def _heartbeat_if_due(self, i: int, now_ns: int) -> None:
         node = self.nodes[i]
@@ -375,7 +393,7 @@ class VirtualDrives:
         except FrameError:
             self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
             return False
-        self.step_frame(frame, now_ns)
+        self.step_frame(frame, now_ns, bus_time_ns(round(msg.timestamp * 1e9), now_ns, self._clock))
         return True
 
     def serve_reconnecting(
@@ -457,6 +475,8 @@ class VirtualDrives:
             "frames_tx": self.stats.frames_tx,
             "syncs": self.stats.syncs,
             "physics_steps": self.stats.physics_steps,
+            "late_syncs": self.stats.late_syncs,
+            "free_run_undone": self._sync_clock.undone,
             "undecodable": self.stats.rejected.get("undecodable", 0),
             "states": [n.state.name for n in self.nodes],
             "faults": self.stats.faults,

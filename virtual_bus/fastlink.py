@@ -7,7 +7,8 @@ for ``< sprayhub-binary >``; after the hub's ``< ok >`` both directions carry on
     0      4     can_id, little-endian u32: 29-bit id | EFF 0x8000_0000 | RTR 0x4000_0000 | ERR 0x2000_0000
     4      1     dlc (0..8)
     5      3     reserved, zero
-    8      8     timestamp_ns, little-endian i64 (the hub's receive time; 0 from a client)
+    8      8     timestamp_ns, little-endian i64, CLOCK_REALTIME: from a client its send time
+                 (0: none), from the hub the frame's time on the bus (see below)
     16     8     data, zero-padded to 8 bytes
 
 The flag bits are SocketCAN's (``linux/can.h``), so a record maps one-to-one onto a
@@ -15,6 +16,11 @@ The flag bits are SocketCAN's (``linux/can.h``), so a record maps one-to-one ont
 tens of microseconds per frame in Python on each side of every hop, and the fixed size lets a
 reader split a batch with one ``struct.iter_unpack``. Several records written in one ``send``
 reach the hub as one wake-up, which is how a control cycle's SYNC and commands travel.
+
+The hub's stamp is the frame's time on the bus: a client's send stamp where it gave one (not
+older than a second), else the hub's time as it routed the frame, or with wire emulation the end
+of the frame on the emulated wire. A virtual drive latches its encoder at a SYNC's stamp, as a
+real one latches at the SYNC on its wire: the hub's own scheduling delays are not physics.
 """
 
 from __future__ import annotations

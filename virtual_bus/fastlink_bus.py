@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+import time
 from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -119,7 +120,7 @@ class SprayHubBus(can.BusABC):
         flags = (EFF_FLAG if msg.is_extended_id else 0) | (RTR_FLAG if msg.is_remote_frame else 0) | (
             ERR_FLAG if msg.is_error_frame else 0)
         data = b"" if msg.is_remote_frame else bytes(msg.data)
-        record = RECORD.pack(msg.arbitration_id | flags, msg.dlc if msg.is_remote_frame else len(data), 0, data)
+        record = RECORD.pack(msg.arbitration_id | flags, msg.dlc if msg.is_remote_frame else len(data), time.time_ns(), data)
         if self._batch is not None:
             self._batch.append(record)
             return
@@ -147,7 +148,8 @@ class SprayHubBus(can.BusABC):
         no ``can.Message`` is built. Inside :meth:`batch` they join the batch.
         """
         pack = RECORD.pack
-        records = [pack(can_id, len(data), 0, data) for can_id, data in frames]
+        sent_ns = time.time_ns()  # the frames' time on the bus (the hub keeps a sender's stamp)
+        records = [pack(can_id, len(data), sent_ns, data) for can_id, data in frames]
         if self._batch is not None:
             self._batch.extend(records)
         elif records:

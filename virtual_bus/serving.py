@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import math
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -18,6 +21,28 @@ from spray_hil.errors import BusError
 from spray_hil.frames import RawFrame
 
 RECV_SLICE_S = 0.005
+#: the most a frame's bus stamp may precede its handling and still be taken as its time (a larger
+#: gap is a clock that is not the bus's, e.g. a fake clock in a test: the handling time is used)
+MAX_BUS_LAG_NS = 1_000_000_000
+
+
+def bus_time_ns(stamp_wall_ns: int, now_ns: int, clock: Callable[[], int]) -> int:
+    """When a received frame was on the bus, on ``clock``'s time scale (``now_ns`` is its reading at the wake-up).
+
+    Every bus here stamps a frame on CLOCK_REALTIME when it carries it (the hub as it routes it,
+    the kernel for SocketCAN, python-can's ``virtual`` at send); a drive's process may handle it
+    much later (descheduled on a loaded machine, or the frame waiting behind others). A real drive
+    latches its encoder when the SYNC is on its wire, not when its firmware gets round to it.
+    Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
+    [0, :data:`MAX_BUS_LAG_NS`] before now.
+    """
+    if stamp_wall_ns <= 0:
+        return now_ns
+    local_ns = clock()
+    lag_ns = time.time_ns() - stamp_wall_ns - (local_ns - now_ns)  # how long before the wake-up
+    if 0 <= lag_ns <= MAX_BUS_LAG_NS:
+        return now_ns - lag_ns
+    return now_ns
 
 
 def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callable[[], int], end_ns: int | None,
@@ -95,23 +120,45 @@ class SyncClock:
     corrected with a burst of full-scale voltage.) The wall clock's phase is that of the
     earliest-arriving of the first ``PHASE_SYNCS`` SYNCs (the warm-up's), so ordinary delivery
     jitter never counts as "ahead"; it is then kept, as the two ends share one clock.
+
+    A SYNC's time is its time on the bus, which a drive may learn late (its process descheduled):
+    free-running meanwhile can have stepped past it. With ``save``/``restore`` (the plant's state
+    before each free-run period, the last :data:`MAX_UNDO` kept) those periods are undone and the
+    SYNC samples the plant at its own time: the periods are run again after it, with the voltage
+    it latches, as they would have been had it been handled at once.
     """
 
     PHASE_SYNCS = 64
+    MAX_UNDO = 8
 
-    def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None) -> None:
+    def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None,
+                 save: Callable[[], Any] | None = None, restore: Callable[[Any], None] | None = None) -> None:
         self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
+        self._save, self._restore = save, restore
         self.t0_ns: int | None = None  # when the last SYNC came
         self.free_steps = 0  # periods free-run since then
         self.steps = 0  # periods stepped since the first SYNC
+        self.undone = 0  # free-run periods undone because a SYNC came from before them
         self._phase_ns = 0  # the plant's period boundaries on the wall clock: phase + steps * period
         self._syncs = 0
+        self._saved: deque[Any] = deque(maxlen=self.MAX_UNDO)  # the state before each free-run period
 
     def on_sync(self, now_ns: int) -> None:
+        """A SYNC that was on the bus at ``now_ns``: step the plant to it (sample it after this)."""
         if self.t0_ns is None:  # the first SYNC is t_0
             self.t0_ns = self._phase_ns = now_ns
             return
         period = self.period_ns
+        if self._saved:
+            # free-run periods beyond the one this SYNC samples: undo them
+            ahead = self.steps - math.ceil((now_ns - self._phase_ns) / period - 0.5)
+            undo = min(ahead, self.free_steps, len(self._saved))
+            if undo > 0 and self._restore is not None:
+                self._restore(self._saved[-undo])
+                self.steps -= undo
+                self.free_steps -= undo
+                self.undone += undo
+            self._saved.clear()
         wanted = max(1, round((now_ns - self.t0_ns) / period)) - self.free_steps
         # whole periods since the phase, a half rounded down: never a period the wall clock has not reached
         to_present = math.ceil((now_ns - self._phase_ns) / period - 0.5) - self.steps
@@ -135,6 +182,8 @@ class SyncClock:
         if self.t0_ns is None:
             return
         while now_ns - self.t0_ns > (self.free_steps + 1.5) * self.period_ns:
+            if self._save is not None:
+                self._saved.append(self._save())
             self._step()
             self.free_steps += 1
             self.steps += 1

@@ -301,11 +301,11 @@ class ClientSession(asyncio.BufferedProtocol):
         self.c["data_bytes_in"] += channel.forward_records(run, self)
 
     def _transmit_records(self, channel: Channel, records: list[tuple[int, int, int, bytes]]) -> None:
-        for raw_id, dlc, _ts, data in records:
+        for raw_id, dlc, ts, data in records:
             if self.state == "closed":
                 break
-            try:
-                frame = fastlink.frame_of(raw_id, dlc, 0, data[:dlc])
+            try:  # the client's send stamp rides along: the emulated wire starts the frame then
+                frame = fastlink.frame_of(raw_id, dlc, max(ts, 0), data[:dlc])
             except FrameError as exc:
                 self.c["bad_lines"] += 1
                 log.debug("client %d (%s): ignored a record: %s", self.id, self.peer, exc)

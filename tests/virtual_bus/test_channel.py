@@ -241,3 +241,32 @@ def test_the_records_path_follows_a_receivers_new_filters() -> None:
     tap.filters = ()
     channel.forward_records(records, sender)
     assert tap.ids() == [0x181, 0x181, 0x7F0, 0x181, 0x7F0, 0x181]
+
+
+def _stamps(tap: Tap) -> list[int]:
+    return [f.timestamp_ns for _, f, _ in tap.got]
+
+
+def test_a_senders_stamp_is_the_frames_time_on_a_direct_bus() -> None:
+    """Routed late (the hub's loop was busy), a frame keeps the time its sender stamped; no stamp: the hub's."""
+    clock, channel, (sender, tap) = make(emulate=False, taps=2)
+    clock.t = 7_000_000
+    wall = clock.wall_ns()
+    records = [(0x080, 2, wall - 1_500_000, bytes(8)),  # sent 1.5 ms before the hub got to it
+               (0x201, 8, 0, bytes(8)),  # python-can's socketcand client cannot stamp
+               (0x202, 8, wall + 5_000_000, bytes(8)),  # from the future: not this machine's clock
+               (0x203, 8, wall - 2_000_000_000, bytes(8))]  # two seconds old: not this machine's clock
+    channel.forward_records(records, sender)
+    assert _stamps(tap) == [wall - 1_500_000, wall, wall, wall]
+
+
+def test_under_emulation_a_frame_is_stamped_at_its_end_on_the_wire_and_starts_at_its_send_stamp() -> None:
+    clock, channel, (a, _, _, rx) = make()
+    base = clock.wall_ns()  # wall time of hub time 0
+    clock.t = 50_000
+    # sent 30 µs before the hub read it: it starts on the (idle) wire then
+    channel.transmit(CanFrame(0x300, bytes(8), timestamp_ns=base + 20_000), 8, a)
+    channel.transmit(frame(0x301), 8, a)  # unstamped: queued behind it
+    clock.run_until(10 * FRAME8_NS, late=True)  # the hub's loop stalled: both delivered in one late callback
+    assert [t for t, _, _ in rx.got] == [10 * FRAME8_NS] * 2
+    assert _stamps(rx) == [base + 20_000 + FRAME8_NS, base + 20_000 + 2 * FRAME8_NS]

@@ -62,3 +62,63 @@ def test_free_running_between_syncs_is_counted_once() -> None:
     assert len(steps) == 3  # one per period beyond the first 1.5 without a SYNC
     clock.on_sync(t + 4 * T + 50_000)  # it comes back: the periods until now, minus those free-run
     assert len(steps) == 4
+
+
+class _Plant:
+    """A plant whose state is the list of voltages it integrated (one per period)."""
+
+    def __init__(self) -> None:
+        self.periods: list[float] = []
+        self.voltage = 1.0
+
+    def step(self) -> None:
+        self.periods.append(self.voltage)
+
+    def save(self) -> list[float]:
+        return list(self.periods)
+
+    def restore(self, state: list[float]) -> None:
+        self.periods = list(state)
+
+
+def _undoing() -> tuple[SyncClock, _Plant]:
+    plant = _Plant()
+    return SyncClock(T, plant.step, save=plant.save, restore=plant.restore), plant
+
+
+def test_a_sync_learnt_late_undoes_the_free_run_periods_past_its_time() -> None:
+    """The drive's process was descheduled 2.6 periods: it free-ran past a SYNC it had not yet read."""
+    clock, plant = _undoing()
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T)
+    assert len(plant.periods) == 9
+    clock.free_run(t + 9 * T + 26 * T // 10)  # 2.6 periods after SYNC 9: two periods free-run
+    assert len(plant.periods) == 11
+    clock.on_sync(t + 10 * T)  # SYNC 10, stamped on time: it samples period 10, not 11
+    assert len(plant.periods) == 10 and clock.undone == 1
+    plant.voltage = 2.0  # the command SYNC 10 latched drives the next period, as if read at once
+    clock.on_sync(t + 11 * T)
+    assert plant.periods == [1.0] * 10 + [2.0]
+
+
+def test_without_save_and_restore_the_free_run_periods_stay() -> None:
+    clock, steps = _clock()
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T)
+    clock.free_run(t + 9 * T + 26 * T // 10)
+    clock.on_sync(t + 10 * T)
+    assert len(steps) == 11 and clock.undone == 0
+
+
+def test_a_silent_controller_free_runs_and_nothing_is_undone_when_it_returns() -> None:
+    clock, plant = _undoing()
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T)
+    for j in range(1, 50):  # 49 periods without a SYNC: more than MAX_UNDO saved states
+        clock.free_run(t + 9 * T + j * T + T // 2 + 1)
+    assert len(plant.periods) == 9 + 49
+    clock.on_sync(t + 9 * T + 50 * T)  # it comes back on the clock: one more period, none undone
+    assert len(plant.periods) == 9 + 50 and clock.undone == 0

@@ -1,0 +1,103 @@
+"""Real-time drives latch their encoders at a SYNC's time on the bus, not at their handling of it.
+
+A python-can ``virtual`` bus carries the drives' answers; SYNCs are handed to the endpoint as the
+raw fast path gets them (records with the bus's CLOCK_REALTIME stamp), on an injected clock, so
+that "the drive's process handled this SYNC 0.7 periods late" is exact.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from spray_hil.config import Config, load_builtin_config
+from spray_hil.protocol import Sync, encode_sync
+from spray_hil.virtual_bus.drive_sim import VirtualDrives
+from spray_hil.virtual_bus.serving import MAX_BUS_LAG_NS, bus_time_ns
+
+T0 = 5_000_000_000
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = T0
+
+    def __call__(self) -> int:
+        return self.t
+
+
+@pytest.fixture
+def cfg() -> Config:
+    return load_builtin_config("asr")
+
+
+@pytest.fixture
+def drives(cfg: Config) -> Iterator[tuple[VirtualDrives, _Clock]]:
+    clock = _Clock()
+    bus = can.Bus(interface="virtual", channel="bus-time", receive_own_messages=False)
+    d = VirtualDrives(bus, cfg, "straight", cfg.hil.protocol, cfg.hil.drive_logic, "realtime", clock_ns=clock)
+    yield d, clock
+    d.close()
+
+
+def _sync(d: VirtualDrives, clock: _Clock, k: int, handled_ns: int, on_bus_ns: int | None) -> None:
+    """SYNC ``k`` handled at ``handled_ns`` on the drive's clock; it was on the bus at ``on_bus_ns`` (None: no stamp)."""
+    frame = encode_sync(Sync(k % 256), d._protocol)
+    clock.t = handled_ns
+    stamp = 0 if on_bus_ns is None else time.time_ns() - (handled_ns - on_bus_ns)
+    d.serve_raw_batch([(frame.arbitration_id, len(frame.data), stamp, frame.data.ljust(8, b"\0"))], handled_ns)
+
+
+def test_a_sync_handled_late_samples_the_period_it_was_sent_in(drives: tuple[VirtualDrives, _Clock]) -> None:
+    d, clock = drives
+    period = d.period_ns
+    for k in range(10):
+        _sync(d, clock, k, T0 + k * period, T0 + k * period)
+    assert d.stats.physics_steps == 9 and d.stats.late_syncs == 0
+    # SYNC 10 was on the bus on time; the drive's process got to it 0.7 periods later
+    _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, T0 + 10 * period)
+    assert d.stats.physics_steps == 10 and d.stats.late_syncs == 1
+    assert d.plant.t_s == pytest.approx(10 * period * 1e-9)
+
+
+def test_without_a_stamp_the_handling_time_is_the_sample_time(drives: tuple[VirtualDrives, _Clock]) -> None:
+    """What a drive did before stamps: the late SYNC samples a period ahead (here to show the test can tell)."""
+    d, clock = drives
+    period = d.period_ns
+    for k in range(10):
+        _sync(d, clock, k, T0 + k * period, None)
+    _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, None)
+    assert d.stats.physics_steps == 11
+
+
+def test_free_run_past_a_sync_not_yet_read_is_undone(drives: tuple[VirtualDrives, _Clock]) -> None:
+    d, clock = drives
+    period = d.period_ns
+    for k in range(10):
+        _sync(d, clock, k, T0 + k * period, T0 + k * period)
+    late = T0 + 9 * period + 26 * period // 10  # 2.6 periods after SYNC 9, SYNC 10 not yet read
+    clock.t = late
+    d.housekeeping_if_due(late)
+    assert d.stats.physics_steps == 11  # it free-ran two periods, as with a silent controller
+    _sync(d, clock, 10, late, T0 + 10 * period)
+    assert d.summary()["free_run_undone"] == 1
+    assert d.plant.t_s == pytest.approx(10 * period * 1e-9)  # the sample is SYNC 10's period's
+
+
+def test_bus_time_maps_a_wall_clock_stamp_onto_the_callers_clock() -> None:
+    now = 42_000_000_000
+    assert bus_time_ns(time.time_ns() - 1_500_000, now, lambda: now) == pytest.approx(now - 1_500_000, abs=200_000)
+    # read later than the wake-up: the lag counts from the wake-up, not from the reading
+    assert bus_time_ns(time.time_ns() - 1_500_000, now, lambda: now + 1_000_000) == pytest.approx(
+        now - 500_000, abs=200_000)
+
+
+@pytest.mark.parametrize("stamp_offset_ns", [None, 10_000_000, -(MAX_BUS_LAG_NS + 10**9)])
+def test_a_missing_or_implausible_stamp_falls_back_to_the_handling_time(stamp_offset_ns: int | None) -> None:
+    """None: unstamped (0); +10 ms: a stamp in the future; beyond a second old: another clock."""
+    now = 42_000_000_000
+    stamp = 0 if stamp_offset_ns is None else time.time_ns() + stamp_offset_ns
+    assert bus_time_ns(stamp, now, lambda: now) == now
