@@ -126,8 +126,10 @@ def test_realtime_hil_tracks_the_line(hub: int, tmp_path: Path) -> None:
     assert run.returncode == 0, (summary.get("fault"), run.stderr[-2000:])
     timing = summary["timing"]
     assert timing["cycles"] + timing["overruns"] == 2500  # stalled periods are coasted, not lost
-    # from 1 m off the line to (nearly) on it, as seen by the controller's odometry
-    assert summary["final_position_error_m"] < 0.1
+    # from 1 m off the line to on it, as seen by the controller's odometry: the offline simulator
+    # ends 2.9 mm off; drives that sampled at their handling of a late SYNC (not at its time on
+    # the bus) ended 0.07–0.68 m off on a loaded machine, their speed estimates spiking
+    assert summary["final_position_error_m"] < 0.02
     assert last_json(out)["syncs"] == timing["cycles"] + timing["startup_syncs"]
 
 
