@@ -163,8 +163,10 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "achieved_rate_hz": timing.get("achieved_rate_hz"), "overruns": timing.get("overruns"),
         "missed_feedback": timing.get("missed_feedback"), "safety_stop": summary.get("fault") or None,
         # the overruns' share that woke ≥ half a period late but < one (coasted, not sent late;
-        # the floor's late_periods count only ≥ one period), and the SYNCs a drive held its last command at
+        # the floor's late_periods count only ≥ one period), the SYNCs a drive held its last command at,
+        # and the cycles whose SYNC left ≥ half a period late (their sample coasted)
         "late_skips": timing.get("late_skips"), "stale_commands": timing.get("stale_commands"),
+        "late_samples": timing.get("late_samples"),
         "jitter_us": timing.get("jitter_us"), "latency_us": timing.get("latency_us"),
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,
         "floor": {"lateness_us": floor["lateness_us"], "late_periods": floor["late_periods"],

@@ -123,6 +123,7 @@ class _Run:
     miss_start_ns: int = 0  # from when the drives' current silence is counted
     stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
     late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
+    late_samples: int = 0  # cycles whose SYNC left half a period or more late: their sample coasted
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
 
 
@@ -326,9 +327,16 @@ class ControlLoop:
                     deadline_ns += self.period_ns
         start_ns = time.monotonic_ns()
         got_feedback = self._exchange(run, start_ns)
+        measured = got_feedback
         if run.k > run.k0 and got_feedback:
             self._check_drives(run.fb, start_ns)
-        out = self._control(run, got_feedback, start_ns)
+            if not self.lockstep and run.fb.sync_sent_ns - deadline_ns >= self.period_ns // 2:
+                # preempted after the lateness check, before the SYNC's write: the drives sampled half
+                # a period or more off the time the observer assumes. The sample coasts (the model
+                # alone this cycle); the next on-time sample is consistent with the model again
+                run.late_samples += 1
+                measured = False
+        out = self._control(run, measured, start_ns)
         self._record(run, deadline_ns, start_ns, got_feedback, out)
         run.k += 1
 
@@ -543,6 +551,7 @@ class ControlLoop:
             "missed_feedback": run.total_missed,
             "stale_commands": run.stale_commands,
             "late_skips": run.late_skips,
+            "late_samples": run.late_samples,
             "startup_syncs": self.startup_syncs,
             "jitter_us": run.jitter_ns.percentiles(),
             "latency_us": run.latency_ns.percentiles(),

@@ -354,3 +354,45 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
     sniffer.shutdown()
     for k in range(30, 30 + skipped):  # no SYNC (nor the command before it) for the periods slept through
         assert k % 256 not in syncs[1:], (k, syncs[25:40])
+
+
+def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -> None:
+    """Preempted after the loop's lateness check, before the SYNC's write: the drives sampled 0.7 periods
+    off the observer's time, so the controller is not handed that sample (it coasts one cycle)."""
+    import time
+
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
+        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
+                 "max_missed_feedback": 50, "max_stall_s": 0.25},
+        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
+    hil, channel = cfg.hil, f"late-send-{uuid.uuid4().hex}"
+    sim = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
+                        hil.drive_logic, "realtime")
+    thread = threading.Thread(target=sim.serve, daemon=True)
+    thread.start()
+    try:
+        with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+            loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
+            real_cycle, real_step = pair.cycle, loop.controller.step
+            preempted: list[int] = []
+            handed: dict[int, bool] = {}
+
+            def preempted_once(command: Any, k: int, timeout_ns: int) -> Any:
+                if k >= 30 and not preempted:  # (a loaded machine may have coasted cycle 30 itself)
+                    preempted.append(k)
+                    time.sleep(0.7 * loop.period_ns / 1e9)
+                return real_cycle(command, k, timeout_ns)
+
+            def step(t_ns: int, counts: Any, *args: Any) -> Any:
+                handed[t_ns // loop.period_ns] = counts is not None
+                return real_step(t_ns, counts, *args)
+
+            pair.cycle = preempted_once  # type: ignore[method-assign]
+            loop.controller.step = step  # type: ignore[method-assign]
+            result = loop.run()
+    finally:
+        sim.close()
+        thread.join(5)
+    assert preempted and result.timing["late_samples"] >= 1
+    assert handed[preempted[0]] is False  # that cycle's sample coasted
+    assert sum(handed.values()) >= 10  # the other cycles' samples were used
