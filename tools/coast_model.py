@@ -17,6 +17,12 @@ figures.
 
     python tools/coast_model.py [--scenario straight|circle] [--duration 12] [--seeds 3 4]
     python tools/coast_model.py --scenario circle --duration 20 --seeds 1 2 --share 0.2 0.4 0.6
+
+``--observer-band`` tries a model change in the observer (the shipped one has none): the drive's
+power stage keeps its applied voltage within Ke·ω ± Ra·I_max of the back EMF (its current limit,
+``plant.power_stage_v``; ±3.45 V around it for the asr motor), which the controller's model of
+eq. 17 does not know. ``u`` bounds the model's voltage input to that band around the estimated
+speed's EMF; ``u+d`` bounds the input plus the estimated input disturbance. Experiment only.
 """
 
 from __future__ import annotations
@@ -115,6 +121,25 @@ def diverges(model: str, scenario: str, duration_s: float, share: float, seed: i
     return f"peak estimate {worst:.0f} rad/s ({len(picked[0]) / n:.0%} coasted)"
 
 
+def band_observer(kind: str) -> None:
+    """Patch the observer's propagation (the Python controller's) with a power-stage band on its input."""
+    import spray_hil.observer as observer
+
+    cfg = load_builtin_config("asr")
+    ke, band = cfg.motor.back_emf_v_s_per_rad, cfg.motor.resistance_ohm * cfg.drive.current_limit_a
+    plain = observer.observer_propagate
+
+    def banded(fg: tuple[float, ...], z0: float, z1: float, z2: float, z3: float, u: float) -> tuple[float, float, float, float]:
+        emf = ke * z1
+        if kind == "u":
+            u = min(max(u, emf - band), emf + band)
+        else:  # the input plus the disturbance (which enters where the voltage does) within the band
+            u = min(max(u, emf - band - z3), emf + band - z3)
+        return plain(fg, z0, z1, z2, z3, u)
+
+    observer.observer_propagate = banded  # observer_update and WheelObserver look it up per call
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="straight", choices=("straight", "circle"))
@@ -122,7 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4])
     ap.add_argument("--share", type=float, nargs="+", default=None,
                     help="coast this share of the periods in bursts of 1-6 and report divergence")
+    ap.add_argument("--observer-band", choices=("none", "u", "u+d"), default="none",
+                    help="an experimental power-stage band on the observer's input (module docstring)")
     args = ap.parse_args(argv)
+    if args.observer_band != "none":
+        band_observer(args.observer_band)
     if not 2.0 <= args.duration <= 600.0:
         ap.error("--duration must be in [2, 600] s")
     if args.share is not None:
