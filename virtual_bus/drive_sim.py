@@ -62,6 +62,7 @@ from spray_hil.protocol import (
     DriveState,
     FaultFlags,
     FrameRejected,
+    SYNC_MODULUS,
     Message,
     NmtCommand,
     ProtocolConfig,
@@ -133,7 +134,7 @@ class VirtualDrives:
         self.stats = DriveSimStats()
         self._first_sync = True
         self._sync_clock = SyncClock(self.period_ns, self._physics_step,  # real time only
-                                     save=self.plant.save, restore=self.plant.restore)
+                                     save=self.plant.save, restore=self.plant.restore, counter_modulus=SYNC_MODULUS)
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         self._last_state = [n.state for n in self.nodes]
@@ -241,7 +242,7 @@ class VirtualDrives:
             at_ns = now_ns if bus_ns is None else bus_ns
             if now_ns - at_ns >= self.period_ns // 2:
                 self.stats.late_syncs += 1
-            self._sync_clock.on_sync(at_ns)
+            self._sync_clock.on_sync(at_ns, msg.counter)
         self._first_sync = False
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()

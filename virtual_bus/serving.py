@@ -126,15 +126,34 @@ class SyncClock:
     before each free-run period, the last :data:`MAX_UNDO` kept) those periods are undone and the
     SYNC samples the plant at its own time: the periods are run again after it, with the voltage
     it latches, as they would have been had it been handled at once.
+
+    How many periods a SYNC is after the previous one is, where the SYNC carries the controller's
+    cycle counter (``counter_modulus``), the counter's advance — the controller's own count, coasted
+    periods included — as long as it agrees with the stamps' distance (within
+    :data:`COUNTER_TOLERANCE` periods): a SYNC sent 0.7 periods late is still its cycle's, not the
+    next one's. The plant's period boundaries are
+    the simulation's, and the controller's model is on its own grid, which the wall-clock phase
+    (taken during the warm-up, whose grid is another) does not know; rounding the stamps' distance,
+    and bounding it by that phase, put the plant a period ahead of the controller after such a late
+    SYNC, or held it a period back. Without a counter (or when it disagrees: another controller, a
+    counter reset) the distance is rounded and bounded by the phase, as above.
     """
 
     PHASE_SYNCS = 64
     MAX_UNDO = 8
+    #: how far (periods) the counter's advance may be from the stamps' distance and still pace the
+    #: plant: a SYNC whose write was delayed after its deadline by a preemption of the controller
+    #: (a period or two on a loaded machine) is still its cycle's; a counter that jumps further is
+    #: another controller's, or a reset
+    COUNTER_TOLERANCE = 3.0
 
     def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None,
-                 save: Callable[[], Any] | None = None, restore: Callable[[Any], None] | None = None) -> None:
+                 save: Callable[[], Any] | None = None, restore: Callable[[Any], None] | None = None,
+                 counter_modulus: int | None = None) -> None:
         self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
         self._save, self._restore = save, restore
+        self._modulus = counter_modulus
+        self._counter: int | None = None  # the last SYNC's counter
         self.t0_ns: int | None = None  # when the last SYNC came
         self.free_steps = 0  # periods free-run since then
         self.steps = 0  # periods stepped since the first SYNC
@@ -143,26 +162,37 @@ class SyncClock:
         self._syncs = 0
         self._saved: deque[Any] = deque(maxlen=self.MAX_UNDO)  # the state before each free-run period
 
-    def on_sync(self, now_ns: int) -> None:
-        """A SYNC that was on the bus at ``now_ns``: step the plant to it (sample it after this)."""
+    def on_sync(self, now_ns: int, counter: int | None = None) -> None:
+        """A SYNC that was on the bus at ``now_ns``, carrying ``counter`` (None: none): step the plant to it."""
+        last_counter, self._counter = self._counter, counter
         if self.t0_ns is None:  # the first SYNC is t_0
             self.t0_ns = self._phase_ns = now_ns
             return
         period = self.period_ns
+        elapsed = (now_ns - self.t0_ns) / period
+        since = max(1, round(elapsed))  # periods since the last SYNC
+        paced = False  # by the controller's counter
+        if counter is not None and last_counter is not None and self._modulus:
+            advance = (counter - last_counter) % self._modulus
+            advance += self._modulus * round((elapsed - advance) / self._modulus)  # beyond one turn of it
+            if advance >= 1 and abs(advance - elapsed) < self.COUNTER_TOLERANCE:
+                since, paced = advance, True
         if self._saved:
             # free-run periods beyond the one this SYNC samples: undo them
-            ahead = self.steps - math.ceil((now_ns - self._phase_ns) / period - 0.5)
-            undo = min(ahead, self.free_steps, len(self._saved))
+            undo = min(self.free_steps - since, len(self._saved))
             if undo > 0 and self._restore is not None:
                 self._restore(self._saved[-undo])
                 self.steps -= undo
                 self.free_steps -= undo
                 self.undone += undo
             self._saved.clear()
-        wanted = max(1, round((now_ns - self.t0_ns) / period)) - self.free_steps
-        # whole periods since the phase, a half rounded down: never a period the wall clock has not reached
-        to_present = math.ceil((now_ns - self._phase_ns) / period - 0.5) - self.steps
-        for _ in range(min(wanted, max(to_present, 0))):
+        wanted = since - self.free_steps
+        if not paced:
+            # whole periods since the phase, a half rounded down: never a period the wall clock has not
+            # reached. (A paced SYNC needs no such bound: the controller's grid is never ahead of the wall
+            # clock, and the phase, which the warm-up's SYNCs set, is not on the controller's grid.)
+            wanted = min(wanted, max(math.ceil((now_ns - self._phase_ns) / period - 0.5) - self.steps, 0))
+        for _ in range(wanted):
             self._step()
             self.steps += 1
         self._syncs += 1

@@ -63,14 +63,16 @@ def test_a_sync_handled_late_samples_the_period_it_was_sent_in(drives: tuple[Vir
     assert d.plant.t_s == pytest.approx(10 * period * 1e-9)
 
 
-def test_without_a_stamp_the_handling_time_is_the_sample_time(drives: tuple[VirtualDrives, _Clock]) -> None:
-    """What a drive did before stamps: the late SYNC samples a period ahead (here to show the test can tell)."""
+def test_without_a_stamp_the_counter_keeps_a_sync_handled_late_in_its_period(
+        drives: tuple[VirtualDrives, _Clock]) -> None:
+    """Unstamped (python-can's socketcand client), the handling time is all there is; the SYNC's
+    counter still says it is the next cycle's, not the one after."""
     d, clock = drives
     period = d.period_ns
     for k in range(10):
         _sync(d, clock, k, T0 + k * period, None)
     _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, None)
-    assert d.stats.physics_steps == 11
+    assert d.stats.physics_steps == 10
 
 
 def test_free_run_past_a_sync_not_yet_read_is_undone(drives: tuple[VirtualDrives, _Clock]) -> None:

@@ -122,3 +122,93 @@ def test_a_silent_controller_free_runs_and_nothing_is_undone_when_it_returns() -
     assert len(plant.periods) == 9 + 49
     clock.on_sync(t + 9 * T + 50 * T)  # it comes back on the clock: one more period, none undone
     assert len(plant.periods) == 9 + 50 and clock.undone == 0
+
+
+def _counted() -> tuple[SyncClock, list[int]]:
+    steps: list[int] = []
+    return SyncClock(T, lambda: steps.append(1), counter_modulus=256), steps
+
+
+def test_a_sync_sent_late_is_its_own_cycles_by_its_counter() -> None:
+    """The controller sent SYNC 10 0.74 periods late and SYNC 11 on time: the plant samples cycles 10
+    and 11. Its grid is 0.8 periods after the warm-up's (which set the wall-clock phase); rounding
+    the stamps' distance put the plant a period ahead of it at SYNC 10."""
+    t = 1_000_000_000
+    warm = SyncClock.PHASE_SYNCS
+    for make, at_10, at_11 in ((_counted, 1, 2), (_clock, 2, 2)):
+        clock, steps = make()
+        for k in range(warm):  # the warm-up: one counter value, its own grid
+            clock.on_sync(t + k * T, 0)
+        run0 = t + warm * T + 8 * T // 10
+        for j in range(10):
+            clock.on_sync(run0 + j * T, j)
+        before = len(steps)
+        clock.free_run(run0 + 9 * T + 16 * T // 10)  # 1.6 periods without a SYNC: one period free-run
+        clock.on_sync(run0 + 10 * T + 74 * T // 100, 10)
+        assert len(steps) - before == at_10
+        clock.on_sync(run0 + 11 * T, 11)
+        assert len(steps) - before == at_11
+
+
+def test_coasted_cycles_are_counted_by_the_counter() -> None:
+    clock, steps = _counted()
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T, k)
+    clock.free_run(t + 9 * T + 36 * T // 10)  # the controller coasted cycles 10..12: three free-run
+    clock.on_sync(t + 13 * T + 4 * T // 10, 13)  # SYNC 13, 0.4 periods late
+    assert len(steps) == 13
+
+
+@given(st.integers(0, 255), st.integers(5, 250))
+def test_a_counter_that_disagrees_with_the_stamps_is_not_taken(start: int, jump: int) -> None:
+    """A new controller (or a counter reset) one period after the last SYNC: one period, whatever its counter."""
+    clock, steps = _counted()
+    t = 1_000_000_000
+    for k in range(5):
+        clock.on_sync(t + k * T, (start + k) % 256)
+    clock.on_sync(t + 5 * T, (start + 4 + jump) % 256)
+    assert len(steps) == 5
+
+
+def test_the_counter_wraps_and_long_silences_count_by_the_stamps() -> None:
+    clock, steps = _counted()
+    t = 1_000_000_000
+    for k in range(250, 260):  # across the wrap: 250..255, 0..3
+        clock.on_sync(t + k * T, k % 256)
+    assert len(steps) == 9
+    clock.on_sync(t + (259 + 300) * T, (259 + 300) % 256)  # 300 periods of silence (no free-run asked)
+    assert len(steps) == 9 + 300
+
+
+@given(st.integers(1, 99), st.lists(st.integers(0, 45), min_size=5, max_size=100))
+def test_a_paced_plant_takes_one_period_per_cycle_whatever_the_warm_ups_grid(offset_pct: int, late_pct: list[int]) -> None:
+    """The run's grid ``offset_pct`` % of a period after the warm-up's, each SYNC up to 45 % late:
+    exactly one period per SYNC, whatever the phase the warm-up set."""
+    clock, steps = _counted()
+    t = 1_000_000_000
+    warm = SyncClock.PHASE_SYNCS
+    for k in range(warm):
+        clock.on_sync(t + k * T, 0)
+    run0 = t + warm * T + offset_pct * T // 100
+    clock.on_sync(run0, 1)
+    for j, late in enumerate(late_pct, start=1):
+        before = len(steps)
+        clock.on_sync(run0 + j * T + late * T // 100, (1 + j) % 256)
+        assert len(steps) - before == 1
+
+
+def test_a_sync_whose_write_was_delayed_more_than_a_period_keeps_the_plant_on_the_controllers_grid() -> None:
+    """SYNC 10's write came 1.44 periods after its deadline (the controller preempted after its
+    lateness check): the drive free-ran a period meanwhile, and the plant stays on the controller's
+    grid (rounding the 2.44 periods to SYNC 11 put it a period ahead from there on)."""
+    clock, steps = _counted()
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T, k)
+    clock.free_run(t + 9 * T + 16 * T // 10)
+    clock.on_sync(t + 10 * T + 144 * T // 100, 10)
+    assert len(steps) == 10
+    for k in range(11, 20):
+        clock.on_sync(t + k * T, k)
+        assert len(steps) == k
