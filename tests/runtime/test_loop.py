@@ -310,6 +310,20 @@ def test_heartbeat_check_tolerates_one_lost_heartbeat_only_while_feedback_flows(
         loop._check_drives(fb, 0)
 
 
+def _realtime_drives(tmp_path: Path) -> tuple[Config, str, VirtualDrives, threading.Thread]:
+    """A real-time config without warm-up or OS settings, and virtual drives serving its own ``virtual`` channel."""
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
+        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
+                 "max_missed_feedback": 50, "max_stall_s": 0.25},
+        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
+    channel = f"late-{uuid.uuid4().hex}"
+    sim = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", cfg.hil.protocol,
+                        cfg.hil.drive_logic, "realtime")
+    thread = threading.Thread(target=sim.serve, daemon=True)
+    thread.start()
+    return cfg, channel, sim, thread
+
+
 @pytest.mark.parametrize(("late_periods", "skipped"), [(0.7, 1), (3.3, 3)])
 def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
         tmp_path: Path, late_periods: float, skipped: int) -> None:
@@ -318,15 +332,8 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
     time; a command computed before a stall is stale)."""
     from spray_hil.runtime import loop as loop_module
 
-    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
-        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
-                 "max_missed_feedback": 50, "max_stall_s": 0.25},
-        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
-    hil, channel = cfg.hil, f"late-{uuid.uuid4().hex}"
-    sim = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
-                        hil.drive_logic, "realtime")
-    thread = threading.Thread(target=sim.serve, daemon=True)
-    thread.start()
+    cfg, channel, sim, thread = _realtime_drives(tmp_path)
+    hil = cfg.hil
     sniffer = can.Bus(interface="virtual", channel=channel)
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
@@ -361,15 +368,8 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     off the observer's time, so the controller is not handed that sample (it coasts one cycle)."""
     import time
 
-    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
-        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
-                 "max_missed_feedback": 50, "max_stall_s": 0.25},
-        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
-    hil, channel = cfg.hil, f"late-send-{uuid.uuid4().hex}"
-    sim = VirtualDrives(can.Bus(interface="virtual", channel=channel), cfg, "straight", hil.protocol,
-                        hil.drive_logic, "realtime")
-    thread = threading.Thread(target=sim.serve, daemon=True)
-    thread.start()
+    cfg, channel, sim, thread = _realtime_drives(tmp_path)
+    hil = cfg.hil
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
