@@ -65,7 +65,7 @@ class ChannelLimits(Frozen):
 
 def send_stamp(stamp_ns: int, wall_now_ns: int) -> int | None:
     """A client's send stamp (CLOCK_REALTIME ns) if this hub can take it as the frame's time, else None."""
-    if wall_now_ns - MAX_SEND_STAMP_AGE_NS <= stamp_ns <= wall_now_ns:
+    if wall_now_ns - fastlink.MAX_STAMP_AGE_NS <= stamp_ns <= wall_now_ns:
         return stamp_ns
     return None
 
@@ -123,9 +123,6 @@ def id_word(frame: CanFrame) -> int:
         fastlink.RTR_FLAG if frame.is_remote_frame else 0)
 
 
-#: how far before the hub's own reading a client's send stamp may lie and still be taken as the
-#: frame's time (same machine, same CLOCK_REALTIME): anything else is a stamp from another clock
-MAX_SEND_STAMP_AGE_NS = 1_000_000_000
 _VERDICTS_KEPT = 4096  # id words whose filter verdict a receiver's cache keeps
 
 
@@ -445,12 +442,12 @@ class Channel:
         lens: list[int] = []
         stamps: list[int] = []
         bits = 0
-        oldest = t_ns - MAX_SEND_STAMP_AGE_NS
         for raw_id, dlc, ts, data in records:
             n = 0 if raw_id & fastlink.RTR_FLAG else dlc
             # the sender's stamp where it gave one: on a direct bus the frame is on the wire when it
             # is sent, and a late turn of the hub's loop would otherwise shift a SYNC's sample time
-            stamp = ts if oldest <= ts <= t_ns else t_ns
+            sent = send_stamp(ts, t_ns)
+            stamp = t_ns if sent is None else sent
             out.append(pack(raw_id, dlc, stamp, data[:n]))
             stamps.append(stamp)
             lens.append(n)

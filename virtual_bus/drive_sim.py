@@ -229,8 +229,9 @@ class VirtualDrives:
             self._last_fault[i] = node.faults
             self.stats.faults.append(f"node {node.node_id}: {node.state.name} {node.faults!r}")
 
-    def _on_sync(self, msg: Sync, now_ns: int, bus_ns: int | None = None) -> None:
-        """``bus_ns``: when the SYNC was on the bus (:func:`~spray_hil.virtual_bus.serving.bus_time_ns`)."""
+    def _on_sync(self, msg: Sync, now_ns: int, stamp_ns: int = 0) -> None:
+        """``stamp_ns``: the bus's CLOCK_REALTIME stamp of the SYNC (0: none), mapped by
+        :func:`~spray_hil.virtual_bus.serving.bus_time_ns`."""
         self.stats.syncs += 1
         if self._time_mode == "lockstep":
             if not self._first_sync:
@@ -239,7 +240,7 @@ class VirtualDrives:
             # the encoders latch at the SYNC's time on the wire: taken at our handling time, a SYNC
             # we got to half a period late sampled the plant a period ahead of the controller's
             # clock (its speed estimate then spikes, and the next sample's dips)
-            at_ns = now_ns if bus_ns is None else bus_ns
+            at_ns = bus_time_ns(stamp_ns, now_ns, self._clock)
             if now_ns - at_ns >= self.period_ns // 2:
                 self.stats.late_syncs += 1
             self._sync_clock.on_sync(at_ns, msg.counter)
@@ -265,9 +266,9 @@ class VirtualDrives:
                                                                      currents[i]))
             self._send_payload(ident, data, now_ns)
 
-    def step_frame(self, frame: CanFrame, now_ns: int, bus_ns: int | None = None) -> None:
-        """Feed one received frame to both drives (SYNC: physics, feedback); ``bus_ns`` as for :meth:`_on_sync`."""
-        self._step_frame(frame, now_ns, bus_ns)
+    def step_frame(self, frame: CanFrame, now_ns: int, stamp_ns: int = 0) -> None:
+        """Feed one received frame to both drives (SYNC: physics, feedback); ``stamp_ns`` as for :meth:`_on_sync`."""
+        self._step_frame(frame, now_ns, stamp_ns)
         self._flush()
 
     def serve_raw_batch(self, frames: list[RawFrame], now_ns: int) -> None:
@@ -284,7 +285,7 @@ class VirtualDrives:
             if id_word <= STD_ID_MAX and dlc <= 8:  # a standard data frame: no flag to interpret
                 msg = fast(id_word, dlc, data)
                 if msg is not None:
-                    self._step_decoded(None, msg, now_ns, bus_time_ns(ts, now_ns, self._clock) if type(msg) is Sync else None)
+                    self._step_decoded(None, msg, now_ns, ts)
                     continue
                 frame = CanFrame(id_word, data[:dlc], timestamp_ns=now_ns)
             else:
@@ -293,7 +294,7 @@ class VirtualDrives:
                 except FrameError:
                     self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
                     continue
-            self._step_frame(frame, now_ns, bus_time_ns(ts, now_ns, self._clock))
+            self._step_frame(frame, now_ns, ts)
         self._flush()
 
     def _concerned(self, decoded: Message | FrameRejected) -> tuple[bool, ...]:
@@ -307,19 +308,19 @@ class VirtualDrives:
             return tuple(decoded.targets(n.node_id) for n in self.nodes)  # type: ignore[union-attr]
         return self._none  # feedback and heartbeats of drives: nothing for a drive to do
 
-    def _step_frame(self, frame: CanFrame, now_ns: int, bus_ns: int | None = None) -> None:
+    def _step_frame(self, frame: CanFrame, now_ns: int, stamp_ns: int = 0) -> None:
         try:
             decoded: Message | FrameRejected = decode(frame, self._protocol)
         except FrameRejected as exc:
             decoded = exc
-        self._step_decoded(frame, decoded, now_ns, bus_ns)
+        self._step_decoded(frame, decoded, now_ns, stamp_ns)
 
     def _step_decoded(self, frame: CanFrame | None, decoded: Message | FrameRejected, now_ns: int,
-                      bus_ns: int | None = None) -> None:
+                      stamp_ns: int = 0) -> None:
         """One received frame, decoded; ``frame`` may be None only where ``decoded`` is a message (not refused).
 
-        ``bus_ns``: when the frame was on the bus, where known (a SYNC's sample time); the
-        firmware's timers run on ``now_ns``, the handling time.
+        ``stamp_ns``: the bus's stamp of the frame (0: none), a SYNC's sample time once mapped onto
+        our clock (real time only); the firmware's timers run on ``now_ns``, the handling time.
         """
         if self._start_ns is None:
             self._start_ns = now_ns
@@ -339,7 +340,7 @@ class VirtualDrives:
             elif not self._silent(i, now_ns):
                 self._heartbeat_if_due(i, now_ns)  # e.g. the new session after an NMT frame, at once
         if sync is not None:
-            self._on_sync(sync, now_ns, bus_ns)
+            self._on_sync(sync, now_ns, stamp_ns)
 
     def _heartbeat_if_due(self, i: int, now_ns: int) -> None:
         node = self.nodes[i]
@@ -394,7 +395,7 @@ class VirtualDrives:
         except FrameError:
             self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
             return False
-        self.step_frame(frame, now_ns, bus_time_ns(round(msg.timestamp * 1e9), now_ns, self._clock))
+        self.step_frame(frame, now_ns, round(msg.timestamp * 1e9))
         return True
 
     def serve_reconnecting(

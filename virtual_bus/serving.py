@@ -19,11 +19,9 @@ import can
 from spray_hil.drivers.transport import link_dead_reason, supports_raw
 from spray_hil.errors import BusError
 from spray_hil.frames import RawFrame
+from spray_hil.virtual_bus.fastlink import MAX_STAMP_AGE_NS
 
 RECV_SLICE_S = 0.005
-#: the most a frame's bus stamp may precede its handling and still be taken as its time (a larger
-#: gap is a clock that is not the bus's, e.g. a fake clock in a test: the handling time is used)
-MAX_BUS_LAG_NS = 1_000_000_000
 
 
 def bus_time_ns(stamp_wall_ns: int, now_ns: int, clock: Callable[[], int]) -> int:
@@ -34,13 +32,13 @@ def bus_time_ns(stamp_wall_ns: int, now_ns: int, clock: Callable[[], int]) -> in
     much later (descheduled on a loaded machine, or the frame waiting behind others). A real drive
     latches its encoder when the SYNC is on its wire, not when its firmware gets round to it.
     Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
-    [0, :data:`MAX_BUS_LAG_NS`] before now.
+    [0, :data:`~spray_hil.virtual_bus.fastlink.MAX_STAMP_AGE_NS`] before now.
     """
     if stamp_wall_ns <= 0:
         return now_ns
     local_ns = clock()
     lag_ns = time.time_ns() - stamp_wall_ns - (local_ns - now_ns)  # how long before the wake-up
-    if 0 <= lag_ns <= MAX_BUS_LAG_NS:
+    if 0 <= lag_ns <= MAX_STAMP_AGE_NS:
         return now_ns - lag_ns
     return now_ns
 

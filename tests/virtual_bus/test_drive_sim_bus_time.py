@@ -16,7 +16,8 @@ import pytest
 from spray_hil.config import Config, load_builtin_config
 from spray_hil.protocol import Sync, encode_sync
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
-from spray_hil.virtual_bus.serving import MAX_BUS_LAG_NS, bus_time_ns
+from spray_hil.virtual_bus.fastlink import MAX_STAMP_AGE_NS
+from spray_hil.virtual_bus.serving import bus_time_ns
 
 T0 = 5_000_000_000
 
@@ -97,7 +98,7 @@ def test_bus_time_maps_a_wall_clock_stamp_onto_the_callers_clock() -> None:
         now - 500_000, abs=200_000)
 
 
-@pytest.mark.parametrize("stamp_offset_ns", [None, 10_000_000, -(MAX_BUS_LAG_NS + 10**9)])
+@pytest.mark.parametrize("stamp_offset_ns", [None, 10_000_000, -(MAX_STAMP_AGE_NS + 10**9)])
 def test_a_missing_or_implausible_stamp_falls_back_to_the_handling_time(stamp_offset_ns: int | None) -> None:
     """None: unstamped (0); +10 ms: a stamp in the future; beyond a second old: another clock."""
     now = 42_000_000_000
