@@ -340,11 +340,12 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
             period = loop.period_ns
             real_sleep = loop_module.sleep_until
-            woke_late: list[bool] = []
+            woke_late: list[int] = []
 
             def oversleep_once(deadline_ns: int) -> None:
-                if loop._k == 30 and not woke_late:  # this one wake-up comes late
-                    woke_late.append(True)
+                # this one wake-up comes late (a loaded machine may have coasted cycle 30 itself)
+                if loop._k >= 30 and not woke_late:
+                    woke_late.append(loop._k)
                     deadline_ns += int(late_periods * period)
                 real_sleep(deadline_ns)
 
@@ -354,12 +355,13 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
         sim.close()
         thread.join(5)
     timing = result.timing
+    assert woke_late
     # (a loaded machine may add to the lateness: 0.7 periods can become a whole one, coasted as a stall)
     assert timing["overruns"] >= skipped and timing["late_skips"] <= timing["overruns"]
     assert timing["cycles"] + timing["overruns"] == 100  # the skipped periods are coasted, not lost
     syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
     sniffer.shutdown()
-    for k in range(30, 30 + skipped):  # no SYNC (nor the command before it) for the periods slept through
+    for k in range(woke_late[0], woke_late[0] + skipped):  # no SYNC (nor the command before it) for the periods slept through
         assert k % 256 not in syncs[1:], (k, syncs[25:40])
 
 
