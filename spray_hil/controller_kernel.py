@@ -32,7 +32,7 @@ from spray_hil.controller import (
 from spray_hil.fuzzy import FuzzyController, fuzzy_feedback_of, lookup
 from spray_hil.guidance import feedforward_of, navigation_of
 from spray_hil.kinematics import Pose, arc_wheel_displacements, odometry_increment, tracking_error_of, wrap_angle
-from spray_hil.observer import WheelEstimate, observer_propagate, observer_update
+from spray_hil.observer import GAIN_HORIZON, WheelEstimate, observer_propagate, observer_update
 from spray_hil.pid import (
     IntegralFeedbackLaw, PidController, feedforward_of as model_feedforward_of, integral_law_voltage, integrator_advance,
     integrator_after_saturation, pid_feedback_of,
@@ -55,10 +55,11 @@ _CNT_L, _CNT_R, _POSE_X, _POSE_Y, _POSE_TH, _ULAST_L, _ULAST_R, _UACT_L, _UACT_R
 # the baselines per wheel: integrator, its value before the last step, that step, PID derivative filter
 _I_L, _BEFORE_L, _STEP_L, _RATE_F_L, _I_R, _BEFORE_R, _STEP_R, _RATE_F_R = range(18, 26)
 _NONFINITE = 26  # cycles whose law output was not finite (sent as 0 V)
-N_STATE = 27
-# controller constants: observer [F | G] rows (15), Kalman gain (4), then scalars; the plant's
-# (_RESOLUTION … _SUBSTEPS) are the offline kernel's, unused here
-_FG, _GAIN = 0, 15
+_GAP = 27  # periods coasted since the last measurement (both wheels: they coast together)
+N_STATE = 28
+# controller constants: observer [F | G] rows (15), scalars, then the Kalman gains by gap (4 each,
+# GAIN_HORIZON rows); the plant's (_RESOLUTION … _SUBSTEPS) are the offline kernel's, unused here
+_FG = 0
 (
     _RAD_PER_COUNT, _MOTOR_RAD_PER_COUNT, _WHEEL_PER_MOTOR, _R, _B, _T, _PERIOD_NS, _GK, _GB, _LOOK, _MAX_NAV, _LIMIT,
     _LAW, _C1, _C2, _LAW_T, _SP0, _SP1, _SP2, _SGAMMA, _COMPENSATE, _LAW_GAIN, _TRAJ, _TP0, _TP1, _TP2,
@@ -66,8 +67,9 @@ _FG, _GAIN = 0, 15
     # baselines: PID (kp, kd, α) or fuzzy (1/E, 1/DE, U), then the integral gain, its period,
     # feed-forward on/off and the nominal model's A1, A2, A3, C
     _Q0, _Q1, _Q2, _KI, _KI_T, _FF, _A1, _A2, _A3, _AC,
-) = range(19, 59)
-N_PAR = 59
+) = range(15, 55)
+_GAINS = 55
+N_PAR = _GAINS + 4 * GAIN_HORIZON
 
 # out: what ControlOutput carries. Voltages sent, pose at t_k, pose error and the reference at
 # t_{k+1} (ReferenceSample's fields in order), saturated and non-finite (1.0/0.0), then per wheel
@@ -120,7 +122,6 @@ def controller_cycle(
     the caller checks.
     """
     fg = (cp[0], cp[1], cp[2], cp[3], cp[4], cp[5], cp[6], cp[7], cp[8], cp[9], cp[10], cp[11], cp[12], cp[13], cp[14])
-    gain = (cp[_GAIN], cp[_GAIN + 1], cp[_GAIN + 2], cp[_GAIN + 3])
     rad_per_count, motor_rad_per_count, wheel_per_motor = cp[_RAD_PER_COUNT], cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR]
     r, b = cp[_R], cp[_B]
     law = int(cp[_LAW])
@@ -139,8 +140,11 @@ def controller_cycle(
         )
         cs[_POSE_X], cs[_POSE_Y], cs[_POSE_TH] = px, py, pth
         cs[_CNT_L], cs[_CNT_R] = v_l, v_r
+        cs[_GAP] += 1.0
     else:
         if cs[_STARTED] != 0.0:
+            at = _GAINS + 4 * int(min(cs[_GAP], GAIN_HORIZON - 1))
+            gain = (cp[at], cp[at + 1], cp[at + 2], cp[at + 3])
             zl = observer_update(fg, gain, cs[0], cs[1], cs[2], cs[3], c_l, rad_per_count, cs[_ULAST_L])
             zr = observer_update(fg, gain, cs[4], cs[5], cs[6], cs[7], c_r, rad_per_count, cs[_ULAST_R])
             px, py, pth = odometry_from_counts(
@@ -152,6 +156,7 @@ def controller_cycle(
             zr = ((c_r + 0.5) * rad_per_count, 0.0, 0.0, 0.0)
             cs[_STARTED] = 1.0
         cs[_CNT_L], cs[_CNT_R] = c_l, c_r
+        cs[_GAP] = 0.0
     cs[0], cs[1], cs[2], cs[3] = zl
     cs[4], cs[5], cs[6], cs[7] = zr
     pl = observer_propagate(fg, zl[0], zl[1], zl[2], zl[3], cs[_UACT_L])
@@ -288,7 +293,8 @@ def controller_constants(ctrl: TrackingController, trajectory: object) -> tuple[
     cs[_STARTED] = 1.0 if ctrl._started else 0.0
     cp = [0.0] * N_PAR
     cp[_FG:_FG + 15] = obs_l._fg
-    cp[_GAIN:_GAIN + 4] = obs_l._k
+    cs[_GAP] = float(obs_l.gap)
+    cp[_GAINS:] = [k for row in obs_l.gains for k in row]
     cp[_RAD_PER_COUNT] = obs_l._rad_per_count
     cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR] = ctrl._motor_rad_per_count, ctrl._wheel_per_motor
     cp[_R], cp[_B], cp[_T], cp[_PERIOD_NS] = ctrl._r, ctrl._b, ctrl._t, float(ctrl.period_ns)

@@ -13,7 +13,9 @@ The measurement noise is the encoder's quantization variance q²/12. Measurement
 are taken at the SYNC instants; a voltage computed in cycle k acts over
 [t(k+1), t(k+2)) (one period of transport delay, see :mod:`spray_hil.controller`),
 so the observer also provides the one-step prediction z(k+1|k) that the control
-laws act on.
+laws act on. A period without a measurement (lost feedback, a coasted period of the
+real-time loop) is a prediction alone; the next measurement is corrected with the gain
+for that gap (:func:`kalman_gains`), not the every-period one.
 """
 
 from __future__ import annotations
@@ -79,17 +81,37 @@ _set_angle, _set_speed, _set_accel, _set_disturbance = (
 )
 
 
-def kalman_gain(model: WheelModel, cfg: ObserverConfig) -> NDArray[np.float64]:
-    """Steady-state (predictor-corrector) Kalman gain of the augmented model."""
-    f, g = augmented(model)
+# Gains for a measurement after up to this many periods without one (coasted: lost feedback, a stall
+# of the loop). A longer gap uses the last; the loop stops long before (max_stall_s, max_missed_feedback).
+GAIN_HORIZON = 32
+
+
+def kalman_gains(model: WheelModel, cfg: ObserverConfig, horizon: int = GAIN_HORIZON) -> NDArray[np.float64]:
+    """Kalman gains by gap: row m−1 corrects a measurement m periods after the last one (row 0: every period).
+
+    Row 0 is the steady-state (predictor-corrector) gain. The others carry the steady-state
+    posterior covariance through m predictions without a measurement (P ← F·P·Fᵀ + Q) before the
+    gain is formed, which is the Kalman filter's own treatment of the missing measurements of an
+    isolated gap. One fixed gain for every gap over-trusts the prediction after a long one: its
+    error map (I − K·H)·F^m has a spectral radius above 1 from four coasted periods on at 500 Hz
+    (1.94; 3.72 at five), and the estimate then jumps or diverges on a loaded machine.
+    """
+    f, _ = augmented(model)
     t = model.period_s
     q = np.diag([0.0, 0.0, cfg.acceleration_std_rad_s3_per_sqrt_s**2 * t, cfg.disturbance_std_v_per_sqrt_s**2 * t])
     q[0, 0] = q[1, 1] = 1e-12  # keeps the Riccati equation well posed
     quantum = 1.0 / model.counts_per_rad
-    r = np.array([[quantum**2 / 12.0 + (cfg.extra_measurement_std_counts * quantum) ** 2]])
+    r = quantum**2 / 12.0 + (cfg.extra_measurement_std_counts * quantum) ** 2
     h = np.array([[1.0, 0.0, 0.0, 0.0]])
-    p = scipy.linalg.solve_discrete_are(f.T, h.T, q, r)
-    return (p @ h.T @ np.linalg.inv(h @ p @ h.T + r)).ravel()
+    prior = scipy.linalg.solve_discrete_are(f.T, h.T, q, np.array([[r]]))
+    gains = np.empty((horizon, 4))
+    gains[0] = prior[:, 0] / (prior[0, 0] + r)
+    p = prior - np.outer(gains[0], prior[0])  # the steady-state posterior
+    p = f @ p @ f.T + q
+    for m in range(1, horizon):
+        p = f @ p @ f.T + q
+        gains[m] = p[:, 0] / (p[0, 0] + r)
+    return gains
 
 
 def augmented(model: WheelModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -133,7 +155,7 @@ def observer_update(
 
 
 class WheelObserver:
-    """Steady-state Kalman observer for one wheel (all arithmetic on plain floats).
+    """Steady-state Kalman observer for one wheel, with gains by gap (all arithmetic on plain floats).
 
     The propagation is F·z + G·u written out: the disturbance row of F is
     [0, 0, 0, 1] and that of G is 0, so d carries over unchanged.
@@ -143,12 +165,17 @@ class WheelObserver:
         f, g = augmented(model)
         # rows 0..2 of [F | G], flat: (f00, f01, f02, f03, g0, f10, ...)
         self._fg = tuple(float(v) for i in range(3) for v in (*f[i], g[i]))
-        self._k = tuple(float(v) for v in kalman_gain(model, cfg))
+        # by gap (kalman_gains): a measurement after `gap` coasted periods is corrected with row `gap`
+        self.gains: tuple[tuple[float, float, float, float], ...] = tuple(
+            (float(k0), float(k1), float(k2), float(k3)) for k0, k1, k2, k3 in kalman_gains(model, cfg))
+        self._last_gap = len(self.gains) - 1
+        self.gap = 0  # periods coasted since the last measurement
         self._z = (0.0, 0.0, 0.0, 0.0)
         self._rad_per_count = 1.0 / model.counts_per_rad
 
     def reset(self, counts: int) -> None:
         self._z = ((counts + 0.5) * self._rad_per_count, 0.0, 0.0, 0.0)
+        self.gap = 0
 
     def _propagate(self, u: float) -> tuple[float, float, float, float]:
         z0, z1, z2, z3 = self._z
@@ -157,15 +184,20 @@ class WheelObserver:
     def update(self, counts: int, applied_v: float) -> WheelEstimate:
         """Predict with the voltage applied over the last period, correct with the new count."""
         z0, z1, z2, z3 = self._z
-        z = self._z = observer_update(self._fg, self._k, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
+        gap = self.gap
+        gain = self.gains[gap if gap < self._last_gap else self._last_gap]
+        self.gap = 0
+        z = self._z = observer_update(self._fg, gain, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def coast(self, applied_v: float) -> WheelEstimate:
-        """Predict without a measurement (its feedback frame was lost)."""
+        """Predict without a measurement (its feedback frame was lost, or the loop coasted the period)."""
+        self.gap += 1
         z = self._z = self._propagate(applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def get_state(self) -> tuple[float, ...]:
+        """z = [θ, θ′, θ″, d] (the gap since the last measurement is :attr:`gap`)."""
         return self._z
 
     def set_state(self, state: tuple[float, ...]) -> None:

@@ -115,11 +115,12 @@ def test_compiled_controller_equals_the_python_controller(
 @needs_numba
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_long_run_saturates_coasts_and_holds_like_the_python_controller(kind: str) -> None:
-    """600 cycles of a fixed, varied sequence: saturation, lost feedbacks, HELD and OFF outputs, a hold_zero, a reset."""
+    """600 cycles of a fixed, varied sequence: saturation, lost feedbacks (single and six in a row), HELD and
+    OFF outputs, a hold_zero, a reset."""
     events: list[tuple[Any, ...]] = []
     for k in range(600):
         drive = None if k % 3 else ((DriveOutput.HELD, DriveOutput.LATCHED) if k % 7 else (DriveOutput.OFF, DriveOutput.OFF))
-        lost = 9 if k % 11 == 5 else 0
+        lost = 9 if k % 11 == 5 or 200 <= k < 206 else 0  # single losses, and a gap of six (its own gain)
         jump = 900 if 100 <= k < 110 else 0  # the left wheel slips far ahead: every law saturates
         before = HOLD_ZERO if k == 300 else RESET if k == 450 else 0
         events.append((30 + (k * 7919) % 23 + jump, 25 + (k * 104729) % 37, lost, drive, before))
