@@ -2,14 +2,21 @@
 
 Like python-can's ``BusABC``: :class:`DrivePair` owns the public behaviour
 (argument checks, lifecycle, encoder unwrapping, error wrapping) and a backend
-implements a small internal surface (``_control``, ``_exchange``, ``_health``,
-``_shutdown``).
+implements a small internal surface (``_control``, ``_send_cycle``, ``_collect``,
+``_health``, ``_shutdown``).
+
+A control cycle's bus I/O is one :meth:`DrivePair.cycle` (send, then wait for the
+answers), or split in two where the loop computes between them, as ros2_control's
+``read()``/``write()``: :meth:`~DrivePair.collect` the answers to the last SYNC, compute,
+then :meth:`~DrivePair.send_cycle` the command and the next SYNC. The real-time loop does
+the latter: it wakes once a period, when the answers are already in.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -64,7 +71,8 @@ class WheelFeedback:
     register wrap); ``raw_counts`` the register values. ``fault_flags`` come
     from each drive's latest heartbeat (0 before the first one).
     ``sync_sent_ns`` is taken just before SYNC is handed to the bus,
-    ``received_ns`` when the second feedback frame arrived (driver clock).
+    ``received_ns`` when the second feedback frame arrived (driver clock; the bus's own
+    arrival stamp where it has one, else when it was read).
     """
 
     cycle: int
@@ -194,15 +202,38 @@ class DrivePair(ABC):
         Raises ``TimeoutError_`` if a feedback is missing after ``timeout_ns`` and
         ``BusError`` if the link is gone.
         """
+        if type(timeout_ns) is not int or timeout_ns <= 0:
+            self._check_cycle_args(cycle_index, timeout_ns)
+        start_ns = self._now_ns()
+        self.send_cycle(command, cycle_index)
+        return self.collect(cycle_index, max(1, start_ns + timeout_ns - self._now_ns()))
+
+    def send_cycle(self, command: WheelCommand | None, cycle_index: int) -> None:
+        """The first half of :meth:`cycle`: ``command`` (None: none), then SYNC(cycle_index); no waiting.
+
+        Its answers are :meth:`collect` ed next (a cycle's; an earlier SYNC's answers are stale by then).
+        """
         if self._closed:
-            self._check_open("cycle")
+            self._check_open("send_cycle")
         # every cycle: the plain case in one test each, the detailed checks (and messages) otherwise
         if command is not None and not (type(command) is WheelCommand and math.isfinite(command.left_v)
                                         and math.isfinite(command.right_v)):
             self._check_command(command)
+        if type(cycle_index) is not int or cycle_index < 0:
+            self._check_cycle_args(cycle_index, 1)
+        self._send_cycle(command, cycle_index)
+
+    def collect(self, cycle_index: int, timeout_ns: int) -> WheelFeedback:
+        """The second half of :meth:`cycle`: both drives' feedback for the SYNC(cycle_index) sent last,
+        waiting up to ``timeout_ns`` (what is already received is taken first, however late).
+
+        Raises ``TimeoutError_`` if a feedback is missing and ``BusError`` if the link is gone.
+        """
+        if self._closed:
+            self._check_open("collect")
         if type(cycle_index) is not int or cycle_index < 0 or type(timeout_ns) is not int or timeout_ns <= 0:
             self._check_cycle_args(cycle_index, timeout_ns)
-        raw = self._exchange(command, cycle_index, timeout_ns)
+        raw = self._collect(cycle_index, timeout_ns)
         unwrap_l, unwrap_r = self._unwrap
         raw_l, raw_r = raw.raw_counts
         counts = (unwrap_l.update(raw_l), unwrap_r.update(raw_r))
@@ -217,6 +248,10 @@ class DrivePair(ABC):
             received_ns=raw.received_ns,
             cmd_fresh=raw.cmd_fresh,
         )
+
+    def _now_ns(self) -> int:
+        """The driver's clock (monotonic ns); a backend with its own clock overrides it."""
+        return time.monotonic_ns()
 
     @staticmethod
     def _check_command(command: object) -> None:
@@ -242,7 +277,12 @@ class DrivePair(ABC):
     def _control(self, action: DriveAction) -> None: ...
 
     @abstractmethod
-    def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback: ...
+    def _send_cycle(self, command: WheelCommand | None, cycle_index: int) -> None:
+        """Command frames (if any), then SYNC(cycle_index), handed to the bus; remembers when."""
+
+    @abstractmethod
+    def _collect(self, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
+        """Both answers to the SYNC(cycle_index) sent last, waiting up to ``timeout_ns``."""
 
     @abstractmethod
     def _health(self) -> DriveHealth: ...

@@ -39,7 +39,7 @@ from spray_hil.drivers.transport import (
     supports_raw,
 )
 from spray_hil.errors import BusError, FrameError, TimeoutError_
-from spray_hil.frames import CanFrame
+from spray_hil.frames import CanFrame, bus_arrival_ns
 from spray_hil.raw_codec import RawMasterCodec
 from spray_hil.protocol import (
     ALIVE_MODULUS,
@@ -153,7 +153,12 @@ class CanDrivePair(DrivePair):
         # buses with the raw-frame fast path (the hub's sprayhub link) skip python-can's
         # per-frame Message; a batch read at once is handed out frame by frame from here
         self._raw = supports_raw(bus)
-        self._rx: deque[CanFrame] = deque()
+        self._rx: deque[tuple[CanFrame, int]] = deque()  # with each frame's arrival (see _arrival_ns)
+        # the bus's own receive stamps (wall clock) mean something on the driver's clock only
+        # when that is the machine's monotonic clock (a test's fake clock: read times instead)
+        self._bus_stamps = clock_ns is time.monotonic_ns
+        self._arrival_ns = 0  # the arrival of the frame _recv returned last (bus stamp mapped, else read time)
+        self._sync_sent = (-1, 0)  # (cycle, when) of the SYNC sent last
 
     @classmethod
     def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> CanDrivePair:
@@ -246,15 +251,17 @@ class CanDrivePair(DrivePair):
     def _names(self, nodes: Any) -> str:
         return ", ".join(f"{side} drive (node {n})" for side, n in zip(("left", "right"), self._nodes) if n in nodes)
 
-    def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
+    def _now_ns(self) -> int:
+        return self._clock()
+
+    def _send_cycle(self, command: WheelCommand | None, cycle_index: int) -> None:
         start_ns = self._clock()
-        deadline_ns = start_ns + timeout_ns
         self._raise_if_link_down()
         frames: list[CanFrame] = []
         if command is not None:
             sessions = self._sessions
             if len(sessions) < len(self._nodes):  # a heartbeat not yet heard: wait for it (boundedly)
-                self._await_sessions(self._nodes, max(deadline_ns, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns),
+                self._await_sessions(self._nodes, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns,
                                      f"cycle {cycle_index}: no command sent")
             alive = self._alive.copy()
             codec, now = self._codec, self._clock()
@@ -266,7 +273,15 @@ class CanDrivePair(DrivePair):
         sync_sent_ns = self._clock()
         frames.append(self._codec.sync(echo, sync_sent_ns))
         self._send_all(frames)  # commands, then SYNC: one write where the bus allows it
+        self._sync_sent = (cycle_index, sync_sent_ns)
 
+    def _collect(self, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
+        deadline_ns = self._clock() + timeout_ns
+        self._raise_if_link_down()
+        sent_index, sync_sent_ns = self._sync_sent
+        if sent_index != cycle_index:
+            raise ValueError(f"collect({cycle_index}): the SYNC sent last was cycle {sent_index}'s")
+        echo = cycle_index % SYNC_MODULUS
         got: dict[int, Feedback] = {}
         received_ns = sync_sent_ns
         late_reads = 0
@@ -283,7 +298,7 @@ class CanDrivePair(DrivePair):
             else:
                 frame = self._recv(remaining_ns)
             if frame is not None and self._absorb(frame, echo, got):
-                received_ns = frame.timestamp_ns
+                received_ns = self._arrival_ns
         # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
         # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
         # reported with the FAULT say why
@@ -435,12 +450,14 @@ class CanDrivePair(DrivePair):
         if msg is None:
             self._check_link()
             return None
+        now = self._clock()
         try:
-            frame = message_to_frame(msg, self._clock())
+            frame = message_to_frame(msg, now)
         except FrameError:
             with self._lock:
                 self._rejected[str(RejectReason.INVALID_FRAME)] += 1
             return None
+        self._arrival_ns = bus_arrival_ns(round(msg.timestamp * 1e9), now, time.time_ns()) if self._bus_stamps else now
         if self._tap is not None:
             self._tap("rx", frame)
         return frame
@@ -456,21 +473,24 @@ class CanDrivePair(DrivePair):
                 self._check_link()
                 return None
             now, tap = self._clock(), self._tap
-            for id_word, dlc, _ts, data in batch:
+            wall = time.time_ns() if self._bus_stamps else 0
+            for id_word, dlc, ts, data in batch:
                 try:
                     frame = CanFrame.from_raw(id_word, dlc, data, now)
                 except FrameError:
                     with self._lock:
                         self._rejected[str(RejectReason.INVALID_FRAME)] += 1
                     continue
-                # seen (and stamped) on arrival: a frame left for the next cycle must not be
-                # recorded after that cycle's SYNC, with a time before it
+                # seen (and stamped) when read: a frame left for the next cycle must not be
+                # recorded after that cycle's SYNC, with a time before it; its arrival on the
+                # bus is kept beside it (the SYNC→feedback latency)
                 if tap is not None:
                     tap("rx", frame)
-                self._rx.append(frame)
+                self._rx.append((frame, bus_arrival_ns(ts, now, wall) if wall else now))
             if not self._rx:
                 return None
-        return self._rx.popleft()
+        frame, self._arrival_ns = self._rx.popleft()
+        return frame
 
     def _check_link(self) -> None:
         # socketcand's recv() returns None on EOF as on a timeout: ask the socket itself

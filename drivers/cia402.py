@@ -77,6 +77,7 @@ class Cia402DrivePair(DrivePair):
         self._heartbeats: dict[int, tuple[str, int]] = {}
         self._emcy: dict[int, EmcyError] = {}
         self._received: set[tuple[int, int]] = set()
+        self._sent = (-1, 0, False)  # (cycle, when, with a command) of the SYNC sent last
         self._timeouts = self._cycles = 0
         self._cw = CW_DISABLE_VOLTAGE
         self.nodes = tuple(BaseNode402(n, load_object_dictionary(n, cia.eds)) for n in cia.node_ids)
@@ -294,17 +295,26 @@ class Cia402DrivePair(DrivePair):
         return target_torque_per_mille(current_a, self.rated_torque_n_m[i], self._motor.torque_constant_n_m_per_a,
                                        self._max_torque_per_mille())
 
-    def _exchange(self, command: WheelCommand | None, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
+    def _now_ns(self) -> int:
+        return self._clock()
+
+    def _send_cycle(self, command: WheelCommand | None, cycle_index: int) -> None:
         self._raise_if_link_down()
-        deadline = self._clock() + timeout_ns
         if command is not None:
             # a WheelCommand is in the drive's units: for this family (drive.command: current) amps
             torques = (self._torque_for(0, command.left_v), self._torque_for(1, command.right_v)) if command.enable else (0, 0)
             self._send_rpdos(torques)
         with self._cond:
             self._received.clear()
-        sync_ns = self._clock()
+        self._sent = (cycle_index, self._clock(), command is not None)
         self.net.sync.transmit()
+
+    def _collect(self, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
+        self._raise_if_link_down()
+        deadline = self._clock() + timeout_ns
+        sent_index, sync_ns, commanded = self._sent
+        if sent_index != cycle_index:
+            raise ValueError(f"collect({cycle_index}): the SYNC sent last was cycle {sent_index}'s")
         wanted = {(n.id, k) for n in self.nodes for k in (1, 2)}
         with self._cond:
             while not wanted <= self._received and self._link_error is None:
@@ -333,7 +343,7 @@ class Cia402DrivePair(DrivePair):
         return RawWheelFeedback(
             cycle=cycle_index, raw_counts=(counts[0], counts[1]), current_a=(currents[0], currents[1]),
             drive_state=(states[0], states[1]), fault_flags=(flags[0], flags[1]),
-            cmd_fresh=(command is not None, command is not None), sync_sent_ns=sync_ns, received_ns=received_ns,
+            cmd_fresh=(commanded, commanded), sync_sent_ns=sync_ns, received_ns=received_ns,
         )
 
     def _fault_code(self, node_id: int) -> int:

@@ -24,6 +24,25 @@ CAN_ERR_FLAG = 0x2000_0000
 #: SocketCAN's other id-word flags (``linux/can.h``): 29-bit id, remote frame.
 CAN_EFF_FLAG = 0x8000_0000
 CAN_RTR_FLAG = 0x4000_0000
+
+#: the most a frame's wall-clock stamp may precede the reading it is compared with and still be
+#: taken as the frame's time on the bus (hub: a sender's stamp; drives: the bus's stamp of a SYNC;
+#: the controller: a feedback's arrival): one further back, or one from the future, is another
+#: clock's (another machine, a fake clock in a test)
+MAX_STAMP_AGE_NS = 1_000_000_000
+
+
+def bus_arrival_ns(stamp_wall_ns: int, now_ns: int, wall_now_ns: int) -> int:
+    """When a frame stamped ``stamp_wall_ns`` (CLOCK_REALTIME) was on the bus, on the reader's clock.
+
+    ``now_ns`` and ``wall_now_ns`` are the reader's clock and the wall clock read together.
+    Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
+    [0, :data:`MAX_STAMP_AGE_NS`] before ``wall_now_ns``.
+    """
+    lag_ns = wall_now_ns - stamp_wall_ns
+    if stamp_wall_ns > 0 and 0 <= lag_ns <= MAX_STAMP_AGE_NS:
+        return now_ns - lag_ns
+    return now_ns
 #: A received frame without an object per frame, as the raw-frame fast path carries it:
 #: ``(id_word, dlc, timestamp_ns, data)`` with SocketCAN's flag bits in ``id_word`` and ``data``
 #: padded to 8 bytes (the order of ``struct can_frame`` and of the hub's binary records).

@@ -30,10 +30,6 @@ from typing import Final
 
 from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, CanFrame
 
-#: the most a frame's stamp may precede the reading it is compared with and still be taken as the
-#: frame's time (hub: a sender's stamp; drives: the bus's stamp of a SYNC): one further back, or
-#: one from the future, is another clock's (another machine, a fake clock in a test)
-MAX_STAMP_AGE_NS: Final = 1_000_000_000
 
 RECORD: Final = struct.Struct("<IB3xq8s")
 RECORD_SIZE: Final = RECORD.size  # 24

@@ -18,8 +18,7 @@ import can
 
 from spray_hil.drivers.transport import link_dead_reason, supports_raw
 from spray_hil.errors import BusError
-from spray_hil.frames import RawFrame
-from spray_hil.virtual_bus.fastlink import MAX_STAMP_AGE_NS
+from spray_hil.frames import RawFrame, bus_arrival_ns
 
 RECV_SLICE_S = 0.005
 
@@ -32,15 +31,10 @@ def bus_time_ns(stamp_wall_ns: int, now_ns: int, clock: Callable[[], int]) -> in
     much later (descheduled on a loaded machine, or the frame waiting behind others). A real drive
     latches its encoder when the SYNC is on its wire, not when its firmware gets round to it.
     Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
-    [0, :data:`~spray_hil.virtual_bus.fastlink.MAX_STAMP_AGE_NS`] before now.
+    [0, :data:`~spray_hil.frames.MAX_STAMP_AGE_NS`] before now.
     """
-    if stamp_wall_ns <= 0:
-        return now_ns
-    local_ns = clock()
-    lag_ns = time.time_ns() - stamp_wall_ns - (local_ns - now_ns)  # how long before the wake-up
-    if 0 <= lag_ns <= MAX_STAMP_AGE_NS:
-        return now_ns - lag_ns
-    return now_ns
+    # the wall clock as it was at the wake-up (now_ns), read once now
+    return bus_arrival_ns(stamp_wall_ns, now_ns, time.time_ns() - (clock() - now_ns))
 
 
 def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callable[[], int], end_ns: int | None,

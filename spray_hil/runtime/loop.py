@@ -1,15 +1,24 @@
 """The real-time controller loop: the same controller as offline (its cycle compiled where numba covers it), talking to drives.
 
-One cycle k (deadline t0 + k·T on the monotonic clock in real time; as fast as
-the drives answer in lockstep) is a sequence of named steps::
+One cycle k is a sequence of named steps. In lockstep (as fast as the drives answer)::
 
-    _catch_up        after a stall of this process: coast through the lost periods
-    _sleep_until     wait for the deadline (real time only)
-    _exchange        drives.cycle(command from cycle k−1, k, timeout): all bus I/O of the
-                     cycle; a missing feedback goes to _watch_feedback (coast or stop)
+    _exchange        drives.cycle(command from cycle k−1, k, timeout): command, SYNC k, both
+                     answers; a missing feedback goes to _watch_feedback (coast or stop)
     _check_drives    a drive in FAULT, a silent heartbeat
     _control         out = controller.step(k·T, counts): pure computation
     _record          timing accounts, trace row, LoopState to the sinks (never blocking)
+
+In real time (:meth:`ControlLoop._period`; SYNC k is due at t0 + k·T on the monotonic clock)
+the loop wakes once a period, when SYNC k's answers are already in (ros2_control's read →
+update → write)::
+
+    _sleep_until     the deadline of SYNC k+1
+    _collect         drives.collect(k): SYNC k's answers, already received (a missing one coasts)
+    _check_drives, _control   as above, on sample k
+    _catch_up_to_send  SYNC k+1 half a period or more late (a stall, a late wake-up): coast those
+                     periods instead (_catch_up, _coast); nothing computed before a stall is sent
+    _send            drives.send_cycle(command from sample k, k+1): command and SYNC in one write
+    _record          as above
 
 preceded once by ``_start`` (clear faults, first SYNC, reset, enable).
 
@@ -125,6 +134,8 @@ class _Run:
     late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
     late_samples: int = 0  # cycles whose SYNC left half a period or more late: their sample coasted
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
+    sent_k: int = -1  # real time: the cycle whose SYNC was sent last
+    unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent
 
 
 class ControlLoop:
@@ -302,43 +313,104 @@ class ControlLoop:
         probe.step(self.period_ns, (0, 0))
 
     def _cycle(self, run: _Run) -> None:
-        """Control period k, step by step (module docstring); advances ``run.k``."""
-        self._k = run.k
-        deadline_ns = run.t0_ns + run.k * self.period_ns
+        """Control period k (module docstring): lockstep's exchange, or real time's :meth:`_period`; advances ``run.k``."""
         if not self.lockstep:
-            # the stall check runs after the sleep too: a process frozen while it slept must
-            # not send, after it wakes, the command it computed before the freeze
-            while True:
-                deadline_ns = self._catch_up(run, deadline_ns)
-                if run.k >= run.n:
-                    return
-                self._k = run.k
-                self._sleep_until(deadline_ns)
-                late = time.monotonic_ns() - deadline_ns
-                if late < self.period_ns // 2 or run.k <= run.k0:
-                    break
-                if late < self.period_ns:
-                    # the drives sample at SYNC: sent this late it would sample the plant half a
-                    # period or more off the time the observer assumes, and the estimate would jump
-                    # (a burst of full-scale corrections); coast this period instead, as after a stall
-                    self._coast(run, 1)
-                    run.late_skips += 1
-                    run.overruns += 1  # a coasted period like a stalled one (they are a part of the overruns)
-                    deadline_ns += self.period_ns
+            self._period(run)
+            return
+        self._k = run.k
         start_ns = time.monotonic_ns()
         got_feedback = self._exchange(run, start_ns)
-        measured = got_feedback
         if run.k > run.k0 and got_feedback:
             self._check_drives(run.fb, start_ns)
-            if not self.lockstep and run.fb.sync_sent_ns - deadline_ns >= self.period_ns // 2:
+        out = self._control(run, got_feedback, start_ns)
+        self._record(run, run.k, 0, start_ns, got_feedback, out)
+        run.k += 1
+
+    def _period(self, run: _Run) -> None:
+        """Real time: sample k's control, then SYNC k+1 at its deadline; one wake-up a period.
+
+        SYNC k went out a period ago and its answers are in by now: wake at the deadline of
+        SYNC k+1, collect them (what is buffered; a missing one coasts), step the controller on
+        sample k, send its command and SYNC k+1 in one write, then record. ros2_control's
+        read → update → write, with the bus's arrival stamps for the round trip: the loop does
+        not wait for the answers, and sleeps once a period instead of twice.
+        """
+        k = run.k
+        # a process frozen while it slept sends nothing it computed before the freeze: nothing is
+        # computed before the wake-up, and the stall check runs after it (_catch_up_to_send)
+        self._k = k + 1  # (while it sleeps to the deadline of SYNC k+1)
+        self._sleep_until(run.t0_ns + (k + 1) * self.period_ns)
+        self._k = k
+        start_ns = time.monotonic_ns()
+        got_feedback = measured = self._collect(run, start_ns) if k > run.k0 else True
+        if k > run.k0 and got_feedback:
+            self._check_drives(run.fb, start_ns)
+            if run.fb.sync_sent_ns - (run.t0_ns + k * self.period_ns) >= self.period_ns // 2:
                 # preempted after the lateness check, before the SYNC's write: the drives sampled half
                 # a period or more off the time the observer assumes. The sample coasts (the model
                 # alone this cycle); the next on-time sample is consistent with the model again
                 run.late_samples += 1
                 measured = False
         out = self._control(run, measured, start_ns)
-        self._record(run, deadline_ns, start_ns, got_feedback, out)
         run.k += 1
+        if run.k < run.n:
+            self._send(run, self._catch_up_to_send(run))
+        self._record(run, k, run.t0_ns + (k + 1) * self.period_ns, start_ns, got_feedback, out)
+
+    def _catch_up_to_send(self, run: _Run) -> int:
+        """Before SYNC ``run.k`` leaves: if its deadline is half a period or more behind, coast the periods
+        instead (stall: :meth:`_catch_up`; a late wake-up: one period, then sleep to the next); its deadline."""
+        deadline_ns = run.t0_ns + run.k * self.period_ns
+        while True:
+            deadline_ns = self._catch_up(run, deadline_ns)
+            if run.k >= run.n:
+                return deadline_ns
+            late = time.monotonic_ns() - deadline_ns
+            if late < self.period_ns // 2:
+                return deadline_ns
+            # the drives sample at SYNC: sent this late it would sample the plant half a period or more
+            # off the time the observer assumes, and the estimate would jump (a burst of full-scale
+            # corrections); coast this period instead, as after a stall
+            self._coast(run, 1)
+            run.late_skips += 1
+            run.overruns += 1  # a coasted period like a stalled one (they are a part of the overruns)
+            deadline_ns += self.period_ns
+            if run.k >= run.n:
+                return deadline_ns
+            self._k = run.k
+            self._sleep_until(deadline_ns)
+
+    def _send(self, run: _Run, deadline_ns: int) -> None:
+        """The command and SYNC ``run.k`` (real time); a heartbeat still unheard leaves it unsent (its sample is missing)."""
+        if run.k >= run.n:
+            return
+        self._k = run.k
+        try:
+            self.drives.send_cycle(run.command, run.k)
+            run.sent_k = run.k
+        except TimeoutError_ as exc:
+            run.unsent = exc
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
+
+    def _collect(self, run: _Run, start_ns: int) -> bool:
+        """Sample ``run.k``'s answers, sent a period ago (real time); False if one is missing (coast)."""
+        if run.sent_k != run.k:
+            exc, run.unsent = run.unsent or TimeoutError_(f"cycle {run.k}: no SYNC was sent"), None
+            self._watch_feedback(run, start_ns, exc)
+            return False
+        try:
+            # what is already received, and at most until the feedback timeout after the SYNC's deadline
+            wait_ns = run.t0_ns + run.k * self.period_ns + run.timeout_ns - start_ns
+            run.fb = self.drives.collect(run.k, wait_ns if wait_ns > 0 else 1)
+            self._last_feedback_ns = run.fb.received_ns
+        except TimeoutError_ as exc:
+            self._watch_feedback(run, start_ns, exc)
+            return False
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", start_ns) from exc
+        run.missed = 0
+        return True
 
     def _catch_up(self, run: _Run, deadline_ns: int) -> int:
         """After a stall of this process: coast through the lost periods; returns the new deadline.
@@ -477,13 +549,17 @@ class ControlLoop:
         elif run.implausible:
             run.implausible = 0
 
-    def _record(self, run: _Run, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
-        """Timing accounts, the metrics and trace-window row, the history, the state to the sinks, ``on_cycle``."""
+    def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
+        """Sample k's timing accounts, metrics and trace-window row, history, state to the sinks, ``on_cycle``.
+
+        Real time: ``jitter`` is the period's wake-up lateness, ``compute`` its work from the wake-up
+        (collect, control, send, this); lockstep: feedback read → recorded.
+        """
         done = time.monotonic_ns()
-        fb, k = run.fb, run.k
+        fb = run.fb
         jitter = start_ns - deadline_ns if not self.lockstep else 0
         latency = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
-        compute = done - fb.received_ns
+        compute = done - (fb.received_ns if self.lockstep else start_ns)
         run.jitter_ns.add(abs(jitter))
         if got_feedback:
             run.latency_ns.add(latency)

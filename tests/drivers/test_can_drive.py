@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from drive_fakes import Rig, unique_channel
@@ -296,3 +298,21 @@ def _targets(frame: CanFrame, node_id: int, protocol: ProtocolConfig) -> bool:
 def _replay(rig: Rig, frame: CanFrame) -> None:
     """Put a recorded frame on the bus again, unchanged (through the driver's bus: the fakes receive it)."""
     rig.driver._bus.send(frame_to_message(frame))
+
+
+def test_send_then_collect_is_one_cycle_and_stamps_the_answers_arrival_not_their_read(make_rig) -> None:
+    """The real-time loop's split cycle: SYNC out, later the answers already received; their time is
+    when they were on the bus (python-can's stamp), not when the driver read them."""
+    rig: Rig = make_rig()
+    rig.driver.enable()
+    rig.driver.send_cycle(WheelCommand(1.0, -1.0), 0)
+    wait_until(lambda: any(k == 0 for k, _, _ in rig.drives.latched), 5.0, "the drives to answer SYNC 0")
+    time.sleep(0.05)  # the answers wait in the driver's queue
+    read_ns = time.monotonic_ns()
+    fb = rig.driver.collect(0, 1)  # nothing left to wait for: what is received is taken
+    assert fb.cycle == 0 and fb.counts == (7, -5) and fb.cmd_fresh == (True, True)
+    assert fb.sync_sent_ns <= fb.received_ns < read_ns
+    rig.driver.send_cycle(None, 1)
+    with pytest.raises(ValueError, match=r"collect\(2\): the SYNC sent last was cycle 1's"):
+        rig.driver.collect(2, TIMEOUT_NS)
+    assert rig.driver.collect(1, TIMEOUT_NS).counts == (14, -10)

@@ -375,21 +375,21 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
-            real_cycle, real_step = pair.cycle, loop.controller.step
+            real_send, real_step = pair.send_cycle, loop.controller.step
             preempted: list[int] = []
             handed: dict[int, bool] = {}
 
-            def preempted_once(command: Any, k: int, timeout_ns: int) -> Any:
+            def preempted_once(command: Any, k: int) -> Any:
                 if k >= 30 and not preempted:  # (a loaded machine may have coasted cycle 30 itself)
                     preempted.append(k)
                     time.sleep(0.7 * loop.period_ns / 1e9)
-                return real_cycle(command, k, timeout_ns)
+                return real_send(command, k)
 
             def step(t_ns: int, counts: Any, *args: Any) -> Any:
                 handed[t_ns // loop.period_ns] = counts is not None
                 return real_step(t_ns, counts, *args)
 
-            pair.cycle = preempted_once  # type: ignore[method-assign]
+            pair.send_cycle = preempted_once  # type: ignore[method-assign]
             loop.controller.step = step  # type: ignore[method-assign]
             result = loop.run()
     finally:
@@ -398,3 +398,36 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     assert preempted and result.timing["late_samples"] >= 1
     assert handed[preempted[0]] is False  # that cycle's sample coasted
     assert sum(handed.values()) >= 10  # the other cycles' samples were used
+
+
+def test_real_time_wakes_once_a_period_and_never_waits_on_the_bus_in_one(tmp_path: Path) -> None:
+    """Real time: one sleep per period, then the answers already received (collect), the command and
+    the next SYNC (send_cycle); the blocking cycle() only at startup and at the safe stop."""
+    cfg, channel, sim, thread = _realtime_drives(tmp_path)
+    calls = {"sleep": 0, "cycle": 0, "send": 0, "collect": 0}
+    try:
+        with CanDrivePair(can.Bus(interface="virtual", channel=channel), cfg.hil.protocol) as pair:
+            loop = ControlLoop(cfg, cfg.hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
+            real = {"sleep": loop._sleep_until, "cycle": pair.cycle, "send": pair.send_cycle, "collect": pair.collect}
+
+            def counted(name: str) -> Any:
+                def call(*args: Any) -> Any:
+                    calls[name] += 1
+                    return real[name](*args)
+                return call
+
+            loop._sleep_until = counted("sleep")  # type: ignore[method-assign]
+            pair.cycle, pair.send_cycle, pair.collect = counted("cycle"), counted("send"), counted("collect")  # type: ignore[method-assign]
+            result = loop.run()
+    finally:
+        sim.close()
+        thread.join(5)
+    timing = result.timing
+    periods = timing["cycles"] + timing["overruns"]
+    assert periods == 100
+    assert calls["cycle"] == 2  # startup's SYNC, the safe stop's
+    # the stall's coasted periods are slept through at once, a late wake-up's one by one
+    assert timing["cycles"] <= calls["sleep"] <= timing["cycles"] + timing["late_skips"]
+    # (cycle() is send_cycle() then collect(): its two calls count there too)
+    sent = calls["send"] - calls["cycle"]
+    assert sent == 99 - timing["overruns"] and calls["collect"] == calls["send"]

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spray_hil.errors import FrameError
-from spray_hil.frames import CanFrame, format_candump, parse_candump
+from spray_hil.frames import MAX_STAMP_AGE_NS, CanFrame, bus_arrival_ns, format_candump, parse_candump
 
 
 def test_candump_format_examples() -> None:
@@ -80,3 +80,21 @@ def test_parse_rejects_malformed_lines(line: str) -> None:
 def test_bad_channel_name() -> None:
     with pytest.raises(FrameError, match="channel"):
         format_candump(CanFrame(1, b""), "can 0")
+
+
+@pytest.mark.parametrize(("stamp", "expected"), [
+    (9_999_700_000, 4_999_700_000),  # 300 µs before the reading: 300 µs before on the reader's clock
+    (10_000_000_000, 5_000_000_000),  # stamped as it was read
+    (0, 5_000_000_000),  # unstamped: the reading
+    (10_000_000_001, 5_000_000_000),  # from the future: another clock's
+    (10_000_000_000 - MAX_STAMP_AGE_NS - 1, 5_000_000_000),  # older than the bound: another clock's
+    (10_000_000_000 - MAX_STAMP_AGE_NS, 4_000_000_000),
+])
+def test_bus_arrival_maps_a_wall_clock_stamp_onto_the_readers_clock(stamp: int, expected: int) -> None:
+    assert bus_arrival_ns(stamp, 5_000_000_000, 10_000_000_000) == expected
+
+
+@settings(max_examples=200)
+@given(stamp=st.integers(-2**62, 2**62), now=st.integers(0, 2**62), wall=st.integers(0, 2**62))
+def test_bus_arrival_is_never_after_the_reading_nor_further_back_than_the_bound(stamp: int, now: int, wall: int) -> None:
+    assert now - MAX_STAMP_AGE_NS <= bus_arrival_ns(stamp, now, wall) <= now

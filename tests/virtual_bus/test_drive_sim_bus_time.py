@@ -16,7 +16,7 @@ import pytest
 from spray_hil.config import Config, load_builtin_config
 from spray_hil.protocol import Sync, encode_sync
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
-from spray_hil.virtual_bus.fastlink import MAX_STAMP_AGE_NS
+from spray_hil.frames import MAX_STAMP_AGE_NS
 from spray_hil.virtual_bus.serving import bus_time_ns
 
 T0 = 5_000_000_000
