@@ -297,7 +297,7 @@ class CanDrivePair(DrivePair):
                     break
             else:
                 frame = self._recv(remaining_ns)
-            if frame is not None and self._absorb(frame, echo, got):
+            if frame is not None and self._absorb(frame, echo, got, sync_sent_ns):
                 received_ns = self._arrival_ns
         # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
         # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
@@ -308,7 +308,7 @@ class CanDrivePair(DrivePair):
             ):
                 frame = self._recv(deadline_ns - self._clock())
                 if frame is not None:
-                    self._absorb(frame, echo, got)
+                    self._absorb(frame, echo, got, sync_sent_ns)
 
         if len(got) < len(self._nodes):
             missing = [node for node in self._nodes if node not in got]
@@ -379,8 +379,12 @@ class CanDrivePair(DrivePair):
         # a node never heard from announces nothing: nothing to wait for
         return hb is None or (hb[0].state is DriveState.FAULT and bool(hb[0].faults))
 
-    def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback]) -> bool:
-        """Book one received frame; True if it is a new feedback for this cycle."""
+    def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback], sent_ns: int = 0) -> bool:
+        """Book one received frame; True if it is a new feedback for this cycle.
+
+        A feedback on the bus before ``sent_ns`` (its SYNC's send) answers an earlier SYNC with the
+        same counter (the warm-up's, or one 256 cycles back): stale, however its echo reads.
+        """
         try:
             msg = self._codec.decode(frame)
         except FrameRejected as exc:
@@ -388,13 +392,13 @@ class CanDrivePair(DrivePair):
                 self._rejected[str(exc.reason)] += 1
             return False
         if isinstance(msg, Feedback):
-            if msg.cycle_echo == echo and msg.node_id not in got:
+            if msg.cycle_echo == echo and msg.node_id not in got and self._arrival_ns >= sent_ns:
                 got[msg.node_id] = msg
                 with self._lock:
                     self._feedback_rx_ns[msg.node_id] = frame.timestamp_ns
                 return True
             with self._lock:
-                self._rejected["stale_feedback" if msg.cycle_echo != echo else "duplicate_feedback"] += 1
+                self._rejected["duplicate_feedback" if msg.cycle_echo == echo and msg.node_id in got else "stale_feedback"] += 1
             return False
         if isinstance(msg, Heartbeat):
             with self._lock:

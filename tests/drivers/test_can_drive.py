@@ -316,3 +316,16 @@ def test_send_then_collect_is_one_cycle_and_stamps_the_answers_arrival_not_their
     with pytest.raises(ValueError, match=r"collect\(2\): the SYNC sent last was cycle 1's"):
         rig.driver.collect(2, TIMEOUT_NS)
     assert rig.driver.collect(1, TIMEOUT_NS).counts == (14, -10)
+
+
+def test_an_answer_on_the_bus_before_its_sync_left_is_stale_whatever_its_echo(make_rig) -> None:
+    """A SYNC's counter repeats (the warm-up's, every 256 cycles): an answer with the right echo that
+    was received before the SYNC was sent answers an earlier one, and is not taken for this one's."""
+    rig: Rig = make_rig()
+    rig.driver.send_cycle(None, 0)
+    wait_until(lambda: len([k for k, _, _ in rig.drives.latched if k == 0]) == 1, 5.0, "the answers to the first SYNC 0")
+    time.sleep(0.05)  # ... waiting in the driver's queue
+    rig.driver.send_cycle(None, 0)  # the same counter again
+    fb = rig.driver.collect(0, TIMEOUT_NS)
+    assert fb.received_ns >= fb.sync_sent_ns and fb.counts == (14, -10)  # the second SYNC's sample
+    assert rig.driver.health().rejected["stale_feedback"] == 2
