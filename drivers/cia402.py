@@ -49,6 +49,7 @@ from spray_hil.drivers.base import DriveAction, DriveHealth, DrivePair, NodeHeal
 from spray_hil.drivers.cia402_net import Cia402Network, FrameTap, load_object_dictionary
 from spray_hil.drivers.transport import TransportConfig, link_dead_reason, open_bus
 from spray_hil.errors import BusError, ConfigError, DriveFaultError, TimeoutError_
+from spray_hil.frames import bus_arrival_ns
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig
 
 # BaseNode402 warns that 0x6060/0x6061 are not in a PDO: the mode is set once by SDO, on purpose
@@ -78,6 +79,10 @@ class Cia402DrivePair(DrivePair):
         self._emcy: dict[int, EmcyError] = {}
         self._received: set[tuple[int, int]] = set()
         self._sent = (-1, 0, False)  # (cycle, when, with a command) of the SYNC sent last
+        # when the frame being fed arrived (its bus stamp on the driver's clock where that is the
+        # machine's monotonic one), and when the newest TPDO did: the SYNC→feedback latency
+        self._bus_stamps = clock_ns is time.monotonic_ns
+        self._rx_ns = self._last_tpdo_ns = 0
         self._timeouts = self._cycles = 0
         self._cw = CW_DISABLE_VOLTAGE
         self.nodes = tuple(BaseNode402(n, load_object_dictionary(n, cia.eds)) for n in cia.node_ids)
@@ -200,6 +205,8 @@ class Cia402DrivePair(DrivePair):
                 msg = self._bus.recv(timeout=_PUMP_SLICE_S)
                 now = self._clock()
                 if msg is not None:
+                    self._rx_ns = (bus_arrival_ns(round(msg.timestamp * 1e9), now, time.time_ns())
+                                   if self._bus_stamps else now)
                     self.net.feed(msg, now)
                 else:
                     dead = link_dead_reason(self._bus)
@@ -227,6 +234,7 @@ class Cia402DrivePair(DrivePair):
     def _on_tpdo(self, node_id: int, number: int) -> None:
         with self._cond:
             self._received.add((node_id, number))
+            self._last_tpdo_ns = self._rx_ns
             self._cond.notify_all()
 
     # ------------------------------------------------------------- control
@@ -323,7 +331,7 @@ class Cia402DrivePair(DrivePair):
                     break
                 self._cond.wait(left)
             missing = wanted - self._received
-            received_ns = self._clock()
+            received_ns = self._last_tpdo_ns if not missing else self._clock()
         self._raise_if_link_down()
         if missing:
             self._timeouts += 1
