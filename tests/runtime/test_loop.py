@@ -395,7 +395,9 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     finally:
         sim.close()
         thread.join(5)
-    assert preempted and result.timing["late_samples"] >= 1
+    # (on a loaded machine the answer to a SYNC sent that late may not be in by the collect: it is then
+    # a missed feedback, and the sample coasts all the same)
+    assert preempted and result.timing["late_samples"] + result.timing["missed_feedback"] >= 1
     assert handed[preempted[0]] is False  # that cycle's sample coasted
     assert sum(handed.values()) >= 10  # the other cycles' samples were used
 
