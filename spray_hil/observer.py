@@ -93,8 +93,9 @@ def kalman_gains(model: WheelModel, cfg: ObserverConfig, horizon: int = GAIN_HOR
     posterior covariance through m predictions without a measurement (P ← F·P·Fᵀ + Q) before the
     gain is formed, which is the Kalman filter's own treatment of the missing measurements of an
     isolated gap. One fixed gain for every gap over-trusts the prediction after a long one: its
-    error map (I − K·H)·F^m has a spectral radius above 1 from four coasted periods on at 500 Hz
-    (1.94; 3.72 at five), and the estimate then jumps or diverges on a loaded machine.
+    error map over m coasted periods, (I − K·H)·F^(m+1), has a spectral radius above 1 from three
+    coasted periods on at 500 Hz (1.94; 3.72 at four), and the estimate then jumps or diverges on
+    a loaded machine.
     """
     f, _ = augmented(model)
     t = model.period_s
