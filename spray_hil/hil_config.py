@@ -75,7 +75,9 @@ class LoopConfig(Frozen):
 
     time_mode: Literal["realtime", "lockstep"] = "realtime"
     driver: str = Field("can", description="drive family, from the spray_hil.drivers registry")
-    feedback_timeout_fraction: float = Field(0.8, gt=0, le=10, description="wait for feedback this share of a period")
+    feedback_timeout_fraction: float = Field(0.8, gt=0, le=10, description=(
+        "feedback is due this share of a period after its SYNC's deadline (real time: the loop collects it a "
+        "period later, and waits past then only for a share above 1)"))
     # well below the virtual drives' stretched lockstep watchdog (2 s): a frame lost on the bus
     # (a fault script's drop) costs one coasted cycle, not a watchdog trip
     lockstep_feedback_timeout_s: float = Field(0.5, gt=0, le=60, description="lockstep: how long a SYNC may take")
