@@ -399,10 +399,14 @@ class ControlLoop:
             exc, run.unsent = run.unsent or TimeoutError_(f"cycle {run.k}: no SYNC was sent"), None
             self._watch_feedback(run, start_ns, exc)
             return False
+        # what is already received, and at most until the feedback timeout after the SYNC's deadline
+        wait_ns = run.t0_ns + run.k * self.period_ns + run.timeout_ns - start_ns
+        return self._feedback(run, start_ns, self.drives.collect, run.k, wait_ns if wait_ns > 0 else 1)
+
+    def _feedback(self, run: _Run, start_ns: int, fetch: Callable[..., WheelFeedback], *args: int | WheelCommand | None) -> bool:
+        """``run.fb = fetch(*args)``; False if a feedback is missing (to _watch_feedback: coast or stop)."""
         try:
-            # what is already received, and at most until the feedback timeout after the SYNC's deadline
-            wait_ns = run.t0_ns + run.k * self.period_ns + run.timeout_ns - start_ns
-            run.fb = self.drives.collect(run.k, wait_ns if wait_ns > 0 else 1)
+            run.fb = fetch(*args)
             self._last_feedback_ns = run.fb.received_ns
         except TimeoutError_ as exc:
             self._watch_feedback(run, start_ns, exc)
@@ -446,18 +450,10 @@ class ControlLoop:
         sleep_until(deadline_ns, self.hil.loop.spin_us * 1000)
 
     def _exchange(self, run: _Run, start_ns: int) -> bool:
-        """Cycle k−1's command out, SYNC k, both feedbacks in; False if feedback is missing (coast)."""
-        try:
-            if run.k > run.k0:  # the first cycle's feedback came with the startup SYNC
-                run.fb = self.drives.cycle(run.command, run.k, run.timeout_ns)
-                self._last_feedback_ns = run.fb.received_ns
-        except TimeoutError_ as exc:
-            self._watch_feedback(run, start_ns, exc)
-            return False
-        except BusError as exc:
-            raise SafetyStop("bus_lost", f"bus link lost: {exc}", start_ns) from exc
-        run.missed = 0
-        return True
+        """Cycle k−1's command out, SYNC k, both feedbacks in (lockstep); False if feedback is missing (coast)."""
+        if run.k <= run.k0:  # the first cycle's feedback came with the startup SYNC
+            return True
+        return self._feedback(run, start_ns, self.drives.cycle, run.command, run.k, run.timeout_ns)
 
     def _watch_feedback(self, run: _Run, start_ns: int, exc: TimeoutError_) -> None:
         """A missing feedback: coast one period, or stop if too many cycles or too long without."""
