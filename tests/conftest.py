@@ -13,11 +13,19 @@ collide across workers.
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
 
 _TESTS = Path(__file__).resolve().parent
+
+# A suite started in the background (`make test &`, a CI runner's job) inherits SIGINT ignored, as
+# POSIX shells start background jobs, and hands that on to every child: the CLIs the tests stop
+# with SIGINT (Ctrl-C) would then never see it. The tests' own process puts Python's handler back,
+# so its children start with the default disposition, as from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # whole modules that start processes
 _PROCESS_MODULES = {

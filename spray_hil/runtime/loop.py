@@ -354,20 +354,21 @@ class ControlLoop:
         out = self._control(run, measured, start_ns)
         run.k += 1
         if run.k < run.n:
-            self._send(run, self._catch_up_to_send(run))
+            self._catch_up_to_send(run)
+            self._send(run)
         self._record(run, k, run.t0_ns + (k + 1) * self.period_ns, start_ns, got_feedback, out)
 
-    def _catch_up_to_send(self, run: _Run) -> int:
+    def _catch_up_to_send(self, run: _Run) -> None:
         """Before SYNC ``run.k`` leaves: if its deadline is half a period or more behind, coast the periods
-        instead (stall: :meth:`_catch_up`; a late wake-up: one period, then sleep to the next); its deadline."""
+        instead (stall: :meth:`_catch_up`; a late wake-up: one period, then sleep to the next)."""
         deadline_ns = run.t0_ns + run.k * self.period_ns
         while True:
             deadline_ns = self._catch_up(run, deadline_ns)
             if run.k >= run.n:
-                return deadline_ns
+                return
             late = time.monotonic_ns() - deadline_ns
             if late < self.period_ns // 2:
-                return deadline_ns
+                return
             # the drives sample at SYNC: sent this late it would sample the plant half a period or more
             # off the time the observer assumes, and the estimate would jump (a burst of full-scale
             # corrections); coast this period instead, as after a stall
@@ -376,11 +377,11 @@ class ControlLoop:
             run.overruns += 1  # a coasted period like a stalled one (they are a part of the overruns)
             deadline_ns += self.period_ns
             if run.k >= run.n:
-                return deadline_ns
+                return
             self._k = run.k
             self._sleep_until(deadline_ns)
 
-    def _send(self, run: _Run, deadline_ns: int) -> None:
+    def _send(self, run: _Run) -> None:
         """The command and SYNC ``run.k`` (real time); a heartbeat still unheard leaves it unsent (its sample is missing)."""
         if run.k >= run.n:
             return

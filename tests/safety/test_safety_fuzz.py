@@ -249,25 +249,29 @@ def test_fuzz_controller_driver_returns_only_the_real_feedback() -> None:
                 reason = _expected_reason(frame, echo if i < last else echo + 1)
                 if reason is not None:
                     expected[reason] += 1
+            # the SYNC first: an answer on the bus before its SYNC left cannot be its answer
+            pair.send_cycle(None, cycles)
             for frame in batch:
                 drive_side.send(frame_to_message(frame))
             garbage += len(batch) - 2
-            fb = pair.cycle(None, cycles, 1_000_000_000)
+            fb = pair.collect(cycles, 1_000_000_000)
             assert fb.raw_counts == counts and fb.drive_state == states
         # drain the garbage left behind after the last cycle's feedback
         valid = [encode_feedback(Feedback(n, (cycles + 1) % 256, 0, 0.0, DriveState.DISABLED), PROTO) for n in (1, 2)]
+        pair.send_cycle(None, cycles + 1)
         for frame in valid:
             drive_side.send(frame_to_message(frame))
-        pair.cycle(None, cycles + 1, 1_000_000_000)
+        pair.collect(cycles + 1, 1_000_000_000)
         # frames the bus itself cannot turn into a classical frame
         for _ in range(100):
             drive_side.send(can.Message(arbitration_id=0x181, is_fd=True, data=bytes(rng.randrange(256) for _ in range(16)),
                                         is_extended_id=False))
         expected["invalid_frame"] += 100
         garbage += 100
+        pair.send_cycle(None, cycles + 2)
         for n in (1, 2):
             drive_side.send(frame_to_message(encode_feedback(Feedback(n, (cycles + 2) % 256, 0, 0.0, DriveState.DISABLED), PROTO)))
-        pair.cycle(None, cycles + 2, 1_000_000_000)
+        pair.collect(cycles + 2, 1_000_000_000)
         health = pair.health()
     finally:
         pair.close()
