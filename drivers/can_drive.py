@@ -32,6 +32,7 @@ from spray_hil.drivers.base import (
 from spray_hil.drivers.transport import (
     TransportConfig,
     batched,
+    clock_pair,
     frame_to_message,
     link_dead_reason,
     message_to_frame,
@@ -69,6 +70,9 @@ _NMT_FOR_ACTION = {
 
 
 _LATE_READS = 32  # frames read after the deadline before a feedback counts as missing
+# how far before its SYNC's send a feedback's mapped arrival may seem to lie and still be its answer
+# (the wall-to-monotonic mapping's error); an answer to an earlier SYNC is a period or more older
+_STAMP_TOLERANCE_NS = 100_000
 _NMT_ATTEMPTS = 3  # sends of one NMT frame before a drive that keeps its session counts as not answering
 _FIRST_HEARTBEAT_WAITS = 3  # heartbeat timeouts to wait for the very first heartbeat (the sessions)
 _HB_REORDER_WINDOW = 3  # a heartbeat this many counts behind the newest is an old one delivered late
@@ -298,7 +302,7 @@ class CanDrivePair(DrivePair):
             else:
                 frame = self._recv(remaining_ns)
             if frame is not None and self._absorb(frame, echo, got, sync_sent_ns):
-                received_ns = self._arrival_ns
+                received_ns = max(self._arrival_ns, sync_sent_ns)
         # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
         # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
         # reported with the FAULT say why
@@ -392,7 +396,7 @@ class CanDrivePair(DrivePair):
                 self._rejected[str(exc.reason)] += 1
             return False
         if isinstance(msg, Feedback):
-            if msg.cycle_echo == echo and msg.node_id not in got and self._arrival_ns >= sent_ns:
+            if msg.cycle_echo == echo and msg.node_id not in got and self._arrival_ns >= sent_ns - _STAMP_TOLERANCE_NS:
                 got[msg.node_id] = msg
                 with self._lock:
                     self._feedback_rx_ns[msg.node_id] = frame.timestamp_ns
@@ -461,7 +465,11 @@ class CanDrivePair(DrivePair):
             with self._lock:
                 self._rejected[str(RejectReason.INVALID_FRAME)] += 1
             return None
-        self._arrival_ns = bus_arrival_ns(round(msg.timestamp * 1e9), now, time.time_ns()) if self._bus_stamps else now
+        if self._bus_stamps:
+            mono, wall = clock_pair()
+            self._arrival_ns = bus_arrival_ns(round(msg.timestamp * 1e9), mono, wall)
+        else:
+            self._arrival_ns = now
         if self._tap is not None:
             self._tap("rx", frame)
         return frame
@@ -477,7 +485,7 @@ class CanDrivePair(DrivePair):
                 self._check_link()
                 return None
             now, tap = self._clock(), self._tap
-            wall = time.time_ns() if self._bus_stamps else 0
+            mono, wall = clock_pair() if self._bus_stamps else (now, 0)
             for id_word, dlc, ts, data in batch:
                 try:
                     frame = CanFrame.from_raw(id_word, dlc, data, now)
@@ -490,7 +498,7 @@ class CanDrivePair(DrivePair):
                 # bus is kept beside it (the SYNC→feedback latency)
                 if tap is not None:
                     tap("rx", frame)
-                self._rx.append((frame, bus_arrival_ns(ts, now, wall) if wall else now))
+                self._rx.append((frame, bus_arrival_ns(ts, mono, wall) if wall else now))
             if not self._rx:
                 return None
         frame, self._arrival_ns = self._rx.popleft()

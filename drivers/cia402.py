@@ -47,7 +47,7 @@ from spray_hil.cia402 import (
 from spray_hil.config import Config, DriveConfig, MotorConfig
 from spray_hil.drivers.base import DriveAction, DriveHealth, DrivePair, NodeHealth, RawWheelFeedback, WheelCommand
 from spray_hil.drivers.cia402_net import Cia402Network, FrameTap, load_object_dictionary
-from spray_hil.drivers.transport import TransportConfig, link_dead_reason, open_bus
+from spray_hil.drivers.transport import TransportConfig, clock_pair, link_dead_reason, open_bus
 from spray_hil.errors import BusError, ConfigError, DriveFaultError, TimeoutError_
 from spray_hil.frames import bus_arrival_ns
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig
@@ -205,8 +205,11 @@ class Cia402DrivePair(DrivePair):
                 msg = self._bus.recv(timeout=_PUMP_SLICE_S)
                 now = self._clock()
                 if msg is not None:
-                    self._rx_ns = (bus_arrival_ns(round(msg.timestamp * 1e9), now, time.time_ns())
-                                   if self._bus_stamps else now)
+                    if self._bus_stamps:
+                        mono, wall = clock_pair()
+                        self._rx_ns = bus_arrival_ns(round(msg.timestamp * 1e9), mono, wall)
+                    else:
+                        self._rx_ns = now
                     self.net.feed(msg, now)
                 else:
                     dead = link_dead_reason(self._bus)

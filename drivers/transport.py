@@ -121,6 +121,25 @@ def message_to_frame(msg: can.Message, timestamp_ns: int | None = None) -> CanFr
     )
 
 
+def clock_pair(attempts: int = 3, window_ns: int = 20_000) -> tuple[int, int]:
+    """(monotonic, wall) ns read together: the monotonic reading is the midpoint of two around the wall's.
+
+    Mapping a bus's wall-clock stamp onto the monotonic clock is off by however long passes between
+    the two reads: a thread preempted there would misplace a frame by the preemption. Reads until
+    the bracket is within ``window_ns`` (at most ``attempts`` times; the narrowest bracket wins).
+    """
+    best = (0, 0, -1)
+    for _ in range(attempts):
+        before = time.monotonic_ns()
+        wall = time.time_ns()
+        after = time.monotonic_ns()
+        if best[2] < 0 or after - before < best[2]:
+            best = ((before + after) // 2, wall, after - before)
+        if after - before <= window_ns:
+            break
+    return best[0], best[1]
+
+
 def link_dead_reason(bus: can.BusABC) -> str | None:
     """Why the link under ``bus`` is known to be dead, or None if alive or unknowable.
 

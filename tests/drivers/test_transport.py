@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from drive_fakes import unique_channel
@@ -12,6 +14,7 @@ from pydantic import ValidationError
 from spray_hil.drivers.transport import (
     ALLOWED_INTERFACES,
     TransportConfig,
+    clock_pair,
     frame_to_message,
     link_dead_reason,
     message_to_frame,
@@ -96,3 +99,10 @@ def test_fd_and_remote_messages() -> None:
         message_to_frame(can.Message(arbitration_id=1, data=bytes(12), is_fd=True))
     rtr = message_to_frame(can.Message(arbitration_id=0x201, is_remote_frame=True, dlc=4, is_extended_id=False))
     assert rtr.is_remote_frame and rtr.data == b""
+
+
+def test_clock_pair_reads_both_clocks_together() -> None:
+    m0, w0 = time.monotonic_ns(), time.time_ns()
+    mono, wall = clock_pair()
+    m1, w1 = time.monotonic_ns(), time.time_ns()
+    assert m0 <= mono <= m1 and w0 <= wall <= w1
