@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 
-from spray_hil.drivers.transport import link_dead_reason, supports_raw
+from spray_hil.drivers.transport import clock_pair, link_dead_reason, supports_raw
 from spray_hil.errors import BusError
 from spray_hil.frames import RawFrame, bus_arrival_ns
 
@@ -33,8 +33,13 @@ def bus_time_ns(stamp_wall_ns: int, now_ns: int, clock: Callable[[], int]) -> in
     Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
     [0, :data:`~spray_hil.frames.MAX_STAMP_AGE_NS`] before now.
     """
-    # the wall clock as it was at the wake-up (now_ns), read once now
-    return bus_arrival_ns(stamp_wall_ns, now_ns, time.time_ns() - (clock() - now_ns))
+    # the wall clock as it was at the wake-up (now_ns), read once now (the two clocks read together:
+    # a preemption between two plain reads would misplace the SYNC by its length)
+    if clock is time.monotonic_ns:
+        mono, wall = clock_pair()
+    else:
+        mono, wall = clock(), time.time_ns()
+    return bus_arrival_ns(stamp_wall_ns, now_ns, wall - (mono - now_ns))
 
 
 def serve_bus(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Callable[[], int], end_ns: int | None,
