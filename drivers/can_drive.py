@@ -31,6 +31,7 @@ from spray_hil.drivers.base import (
 )
 from spray_hil.drivers.transport import (
     TransportConfig,
+    arrival_ns,
     batched,
     clock_pair,
     frame_to_message,
@@ -465,11 +466,7 @@ class CanDrivePair(DrivePair):
             with self._lock:
                 self._rejected[str(RejectReason.INVALID_FRAME)] += 1
             return None
-        if self._bus_stamps:
-            mono, wall = clock_pair()
-            self._arrival_ns = bus_arrival_ns(round(msg.timestamp * 1e9), mono, wall)
-        else:
-            self._arrival_ns = now
+        self._arrival_ns = arrival_ns(round(msg.timestamp * 1e9)) if self._bus_stamps else now
         if self._tap is not None:
             self._tap("rx", frame)
         return frame

@@ -47,9 +47,8 @@ from spray_hil.cia402 import (
 from spray_hil.config import Config, DriveConfig, MotorConfig
 from spray_hil.drivers.base import DriveAction, DriveHealth, DrivePair, NodeHealth, RawWheelFeedback, WheelCommand
 from spray_hil.drivers.cia402_net import Cia402Network, FrameTap, load_object_dictionary
-from spray_hil.drivers.transport import TransportConfig, clock_pair, link_dead_reason, open_bus
+from spray_hil.drivers.transport import TransportConfig, arrival_ns, link_dead_reason, open_bus
 from spray_hil.errors import BusError, ConfigError, DriveFaultError, TimeoutError_
-from spray_hil.frames import bus_arrival_ns
 from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, ProtocolConfig
 
 # BaseNode402 warns that 0x6060/0x6061 are not in a PDO: the mode is set once by SDO, on purpose
@@ -205,11 +204,7 @@ class Cia402DrivePair(DrivePair):
                 msg = self._bus.recv(timeout=_PUMP_SLICE_S)
                 now = self._clock()
                 if msg is not None:
-                    if self._bus_stamps:
-                        mono, wall = clock_pair()
-                        self._rx_ns = bus_arrival_ns(round(msg.timestamp * 1e9), mono, wall)
-                    else:
-                        self._rx_ns = now
+                    self._rx_ns = arrival_ns(round(msg.timestamp * 1e9)) if self._bus_stamps else now
                     self.net.feed(msg, now)
                 else:
                     dead = link_dead_reason(self._bus)

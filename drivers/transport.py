@@ -21,7 +21,7 @@ from typing import Any, Final, Protocol, runtime_checkable
 import can
 
 from spray_hil.errors import BusError, ConfigError, FrameError
-from spray_hil.frames import CanFrame, RawFrame
+from spray_hil.frames import CanFrame, RawFrame, bus_arrival_ns
 from spray_hil.hil_config import ALLOWED_INTERFACES, TransportConfig
 
 __all__ = [
@@ -138,6 +138,12 @@ def clock_pair(attempts: int = 3, window_ns: int = 20_000) -> tuple[int, int]:
         if after - before <= window_ns:
             break
     return best[0], best[1]
+
+
+def arrival_ns(stamp_wall_ns: int) -> int:
+    """A frame's wall-clock bus stamp as a time on the monotonic clock (the reading now where the stamp is not current)."""
+    mono, wall = clock_pair()
+    return bus_arrival_ns(stamp_wall_ns, mono, wall)
 
 
 def link_dead_reason(bus: can.BusABC) -> str | None:

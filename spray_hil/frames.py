@@ -32,16 +32,19 @@ CAN_RTR_FLAG = 0x4000_0000
 MAX_STAMP_AGE_NS = 1_000_000_000
 
 
+def stamp_is_current(stamp_wall_ns: int, wall_now_ns: int) -> bool:
+    """Whether a wall-clock stamp is this machine's: set, and within [0, :data:`MAX_STAMP_AGE_NS`] before ``wall_now_ns``."""
+    return stamp_wall_ns > 0 and 0 <= wall_now_ns - stamp_wall_ns <= MAX_STAMP_AGE_NS
+
+
 def bus_arrival_ns(stamp_wall_ns: int, now_ns: int, wall_now_ns: int) -> int:
     """When a frame stamped ``stamp_wall_ns`` (CLOCK_REALTIME) was on the bus, on the reader's clock.
 
     ``now_ns`` and ``wall_now_ns`` are the reader's clock and the wall clock read together.
-    Falls back to ``now_ns`` for an unstamped frame (0) or a stamp not within
-    [0, :data:`MAX_STAMP_AGE_NS`] before ``wall_now_ns``.
+    Falls back to ``now_ns`` for a stamp that is not current (:func:`stamp_is_current`).
     """
-    lag_ns = wall_now_ns - stamp_wall_ns
-    if stamp_wall_ns > 0 and 0 <= lag_ns <= MAX_STAMP_AGE_NS:
-        return now_ns - lag_ns
+    if stamp_is_current(stamp_wall_ns, wall_now_ns):
+        return now_ns - (wall_now_ns - stamp_wall_ns)
     return now_ns
 #: A received frame without an object per frame, as the raw-frame fast path carries it:
 #: ``(id_word, dlc, timestamp_ns, data)`` with SocketCAN's flag bits in ``id_word`` and ``data``

@@ -90,8 +90,8 @@ def kalman_gains(model: WheelModel, cfg: ObserverConfig, horizon: int = GAIN_HOR
     """Kalman gains by gap: row m−1 corrects a measurement m periods after the last one (row 0: every period).
 
     Row 0 is the steady-state (predictor-corrector) gain. The others carry the steady-state
-    posterior covariance through m predictions without a measurement (P ← F·P·Fᵀ + Q) before the
-    gain is formed, which is the Kalman filter's own treatment of the missing measurements of an
+    prior covariance (the posterior one period on) through the gap's further predictions without a
+    measurement (P ← F·P·Fᵀ + Q) before the gain is formed, which is the Kalman filter's own treatment of the missing measurements of an
     isolated gap. One fixed gain for every gap over-trusts the prediction after a long one: its
     error map over m coasted periods, (I − K·H)·F^(m+1), has a spectral radius above 1 from three
     coasted periods on at 500 Hz (1.94; 3.72 at four), and the estimate then jumps or diverges on
@@ -107,8 +107,7 @@ def kalman_gains(model: WheelModel, cfg: ObserverConfig, horizon: int = GAIN_HOR
     prior = scipy.linalg.solve_discrete_are(f.T, h.T, q, np.array([[r]]))
     gains = np.empty((horizon, 4))
     gains[0] = prior[:, 0] / (prior[0, 0] + r)
-    p = prior - np.outer(gains[0], prior[0])  # the steady-state posterior
-    p = f @ p @ f.T + q
+    p = prior
     for m in range(1, horizon):
         p = f @ p @ f.T + q
         gains[m] = p[:, 0] / (p[0, 0] + r)

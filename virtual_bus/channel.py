@@ -41,7 +41,7 @@ from typing import Any, Protocol
 from pydantic import Field
 
 from spray_hil.config import Frozen
-from spray_hil.frames import MAX_STAMP_AGE_NS, CanFrame
+from spray_hil.frames import CanFrame, stamp_is_current
 from spray_hil.protocol import frame_bits_worst_case
 from spray_hil.virtual_bus import fastlink
 from spray_hil.virtual_bus.codec import NS_PER_S, format_error, format_frame
@@ -65,9 +65,7 @@ class ChannelLimits(Frozen):
 
 def send_stamp(stamp_ns: int, wall_now_ns: int) -> int | None:
     """A client's send stamp (CLOCK_REALTIME ns) if this hub can take it as the frame's time, else None."""
-    if wall_now_ns - MAX_STAMP_AGE_NS <= stamp_ns <= wall_now_ns:
-        return stamp_ns
-    return None
+    return stamp_ns if stamp_is_current(stamp_ns, wall_now_ns) else None
 
 
 class Clock(Protocol):

@@ -30,7 +30,6 @@ from typing import Final
 
 from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, CanFrame
 
-
 RECORD: Final = struct.Struct("<IB3xq8s")
 RECORD_SIZE: Final = RECORD.size  # 24
 EFF_FLAG: Final = CAN_EFF_FLAG
