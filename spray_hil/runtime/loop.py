@@ -339,9 +339,13 @@ class ControlLoop:
         # a process frozen while it slept sends nothing it computed before the freeze: nothing is
         # computed before the wake-up, and the stall check runs after it (_catch_up_to_send)
         self._k = k + 1  # (while it sleeps to the deadline of SYNC k+1)
-        self._sleep_until(run.t0_ns + (k + 1) * self.period_ns)
+        deadline_ns = run.t0_ns + (k + 1) * self.period_ns
+        self._sleep_until(deadline_ns)
         self._k = k
         start_ns = time.monotonic_ns()
+        # a stall past the limit stops before anything is judged on bookkeeping it froze (the drives'
+        # heartbeats wait unread in the socket, and would look a stall's length old)
+        self._check_stall(start_ns - deadline_ns)
         got_feedback = measured = self._collect(run, start_ns) if k > run.k0 else True
         if k > run.k0 and got_feedback:
             self._check_drives(run.fb, start_ns)
@@ -356,7 +360,7 @@ class ControlLoop:
         if run.k < run.n:
             self._catch_up_to_send(run)
             self._send(run)
-        self._record(run, k, run.t0_ns + (k + 1) * self.period_ns, start_ns, got_feedback, out)
+        self._record(run, k, deadline_ns, start_ns, got_feedback, out)
 
     def _catch_up_to_send(self, run: _Run) -> None:
         """Before SYNC ``run.k`` leaves: if its deadline is half a period or more behind, coast the periods
@@ -427,11 +431,7 @@ class ControlLoop:
         behind = (time.monotonic_ns() - deadline_ns) // self.period_ns
         if behind < 1 or run.k <= run.k0:
             return deadline_ns
-        if behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
-            raise SafetyStop(
-                "overrun", f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
-                time.monotonic_ns(),
-            )
+        self._check_stall(behind * self.period_ns)
         # a stall that runs past the scenario's end only costs the periods that were left
         behind = min(int(behind), run.n - run.k)
         if behind < 1:
@@ -439,6 +439,15 @@ class ControlLoop:
         self._coast(run, behind)
         run.overruns += int(behind)
         return run.t0_ns + run.k * self.period_ns
+
+    def _check_stall(self, late_ns: int) -> None:
+        """A stall of this process longer than ``max_stall_s`` (whole periods of ``late_ns``): a safety stop."""
+        behind = late_ns // self.period_ns
+        if behind >= 1 and behind * self.period_ns > self.hil.loop.max_stall_s * 1e9:
+            raise SafetyStop(
+                "overrun", f"control loop stalled for {behind} periods ({behind * self.period_ns / 1e6:.1f} ms)",
+                time.monotonic_ns(),
+            )
 
     def _coast(self, run: _Run, periods: int) -> None:
         """``periods`` cycles on the controller's model alone (no bus I/O); the last one's command is sent next."""
