@@ -15,7 +15,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from types import MappingProxyType
 from typing import Any
 
@@ -41,8 +41,8 @@ from spray_hil.drivers.transport import (
     supports_raw,
 )
 from spray_hil.errors import BusError, FrameError, TimeoutError_
-from spray_hil.frames import CanFrame, bus_arrival_ns
-from spray_hil.raw_codec import RawMasterCodec
+from spray_hil.frames import MAX_DLC, STD_ID_MAX, CanFrame, RawFrame, bus_arrival_ns
+from spray_hil.raw_codec import FeedbackFields, RawMasterCodec
 from spray_hil.protocol import (
     ALIVE_MODULUS,
     HEARTBEAT_COUNTER_MODULUS,
@@ -61,6 +61,9 @@ from spray_hil.protocol import (
 
 #: ``on_frame(direction, frame)`` with direction "tx" or "rx"; called synchronously.
 FrameTap = Callable[[str, CanFrame], None]
+#: ``on_frames(direction, timestamp_ns, frames)``: frames sent or read together, as
+#: :data:`~spray_hil.frames.RawFrame` tuples (``FlightRecorder.log_raw_frames``); called synchronously
+RawFramesTap = Callable[[str, int, Sequence[RawFrame]], None]
 
 _NMT_FOR_ACTION = {
     DriveAction.ENABLE: NmtCommandCode.ENABLE,
@@ -77,6 +80,7 @@ _STAMP_TOLERANCE_NS = 100_000
 _NMT_ATTEMPTS = 3  # sends of one NMT frame before a drive that keeps its session counts as not answering
 _FIRST_HEARTBEAT_WAITS = 3  # heartbeat timeouts to wait for the very first heartbeat (the sessions)
 _HB_REORDER_WINDOW = 3  # a heartbeat this many counts behind the newest is an old one delivered late
+_STATE = 4  # FeedbackFields' drive state
 
 
 def listen_filters(protocol: ProtocolConfig) -> list[dict[str, Any]]:
@@ -103,7 +107,9 @@ class CanDrivePair(DrivePair):
 
     ``bus`` is any python-can bus; with ``owns_bus`` (default) :meth:`close`
     shuts it down. ``clock_ns`` stamps frames and measures timeouts.
-    ``on_frame`` sees every frame sent ("tx") and received ("rx").
+    ``on_frame`` sees every frame sent ("tx") and received ("rx"). On a bus with the raw-frame
+    fast path, ``on_frames`` (if given) sees a cycle's frames instead, a batch in one call: no
+    ``CanFrame`` per frame on the cycle's path (the frames and their order are the same).
 
     ``heartbeat_period_ns`` is the drives' configured heartbeat period
     (``hil.drive_logic.heartbeat_period_ns``); a drive counts as silent, and an
@@ -123,6 +129,7 @@ class CanDrivePair(DrivePair):
         protocol: ProtocolConfig,
         *,
         on_frame: FrameTap | None = None,
+        on_frames: RawFramesTap | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         heartbeat_period_ns: int = 100_000_000,
         heartbeat_timeout_ns: int | None = None,
@@ -140,6 +147,7 @@ class CanDrivePair(DrivePair):
         self._protocol = protocol
         self._codec = RawMasterCodec(protocol)  # the reference codec's frames and errors, cheaper per cycle
         self._tap = on_frame
+        self._raw_tap = on_frames
         self._clock = clock_ns
         self._hb_timeout_ns = heartbeat_timeout_ns
         self._owns_bus = owns_bus
@@ -164,6 +172,7 @@ class CanDrivePair(DrivePair):
         self._bus_stamps = clock_ns is time.monotonic_ns
         self._arrival_ns = 0  # the arrival of the frame _recv returned last (bus stamp mapped, else read time)
         self._sync_sent = (-1, 0)  # (cycle, when) of the SYNC sent last
+        self._read_ns: dict[int, int] = {}  # node -> when the feedback taken last was read (to _feedback_rx_ns)
 
     @classmethod
     def open(cls, *, transport: TransportConfig, protocol: ProtocolConfig, **options: Any) -> CanDrivePair:
@@ -262,22 +271,25 @@ class CanDrivePair(DrivePair):
     def _send_cycle(self, command: WheelCommand | None, cycle_index: int) -> None:
         start_ns = self._clock()
         self._raise_if_link_down()
-        frames: list[CanFrame] = []
+        frames: list[tuple[int, bytes]] = []
+        codec = self._codec
         if command is not None:
             sessions = self._sessions
             if len(sessions) < len(self._nodes):  # a heartbeat not yet heard: wait for it (boundedly)
                 self._await_sessions(self._nodes, start_ns + _FIRST_HEARTBEAT_WAITS * self._hb_timeout_ns,
                                      f"cycle {cycle_index}: no command sent")
             alive = self._alive.copy()
-            codec, now = self._codec, self._clock()
             for node, volts in zip(self._nodes, (command.left_v, command.right_v), strict=True):
                 alive[node] = (alive[node] + 1) % ALIVE_MODULUS
-                frames.append(codec.command(node, volts, command.enable, alive[node], sessions[node], now))
+                frames.append(codec.command_raw(node, volts, command.enable, alive[node], sessions[node]))
             self._alive = alive  # only after both encoded: a rejected voltage sends nothing
-        echo = cycle_index % SYNC_MODULUS
+        frames.append(codec.sync_raw(cycle_index % SYNC_MODULUS))
         sync_sent_ns = self._clock()
-        frames.append(self._codec.sync(echo, sync_sent_ns))
-        self._send_all(frames)  # commands, then SYNC: one write where the bus allows it
+        # commands, then SYNC: one write where the bus allows it
+        if self._raw:
+            self._send_raw(frames, sync_sent_ns)
+        else:
+            self._send_all([CanFrame(ident, data, timestamp_ns=sync_sent_ns) for ident, data in frames])
         self._sync_sent = (cycle_index, sync_sent_ns)
 
     def _collect(self, cycle_index: int, timeout_ns: int) -> RawWheelFeedback:
@@ -287,29 +299,17 @@ class CanDrivePair(DrivePair):
         if sent_index != cycle_index:
             raise ValueError(f"collect({cycle_index}): the SYNC sent last was cycle {sent_index}'s")
         echo = cycle_index % SYNC_MODULUS
-        got: dict[int, Feedback] = {}
-        received_ns = sync_sent_ns
-        late_reads = 0
-        while len(got) < len(self._nodes):
-            remaining_ns = deadline_ns - self._clock()
-            if remaining_ns <= 0:
-                # a stall of this process may have let the deadline pass with the answer already
-                # waiting in the socket: take what is buffered (boundedly: a flood must not hold
-                # the cycle) before declaring it missing
-                late_reads += 1
-                frame = self._recv(1) if late_reads <= _LATE_READS else None
-                if frame is None:
-                    break
-            else:
-                frame = self._recv(remaining_ns)
-            if frame is not None and self._absorb(frame, echo, got, sync_sent_ns):
-                received_ns = max(self._arrival_ns, sync_sent_ns)
+        got: dict[int, FeedbackFields] = {}
+        if self._raw:
+            received_ns = self._gather_raw(echo, got, sync_sent_ns, deadline_ns)
+        else:
+            received_ns = self._gather(echo, got, sync_sent_ns, deadline_ns)
         # a drive announces a fault in a heartbeat sent before the feedback that shows it; should that
         # heartbeat come late (reordered), wait for it within the cycle's deadline, so that the flags
         # reported with the FAULT say why
-        if DriveState.FAULT in [fb.state for fb in got.values()]:
+        if DriveState.FAULT in [fb[_STATE] for fb in got.values()]:
             while self._clock() < deadline_ns and any(
-                fb.state is DriveState.FAULT and not self._fault_announced(node) for node, fb in got.items()
+                fb[_STATE] is DriveState.FAULT and not self._fault_announced(node) for node, fb in got.items()
             ):
                 frame = self._recv(deadline_ns - self._clock())
                 if frame is not None:
@@ -325,22 +325,136 @@ class CanDrivePair(DrivePair):
                 f"cycle {cycle_index}: no feedback from {names} within {timeout_ns / 1e6:.3f} ms of SYNC {echo}"
             )
         node_l, node_r = self._nodes
-        left, right = got[node_l], got[node_r]
+        _, _, counts_l, current_l, state_l, fresh_l, _ = got[node_l]
+        _, _, counts_r, current_r, state_r, fresh_r, _ = got[node_r]
         heartbeats = self._heartbeats  # written (under the lock) only by the thread that runs the cycles: this one
         hb_l, hb_r = heartbeats.get(node_l), heartbeats.get(node_r)
-        flags = (0 if hb_l is None else int(hb_l[0].faults), 0 if hb_r is None else int(hb_r[0].faults))
+        read_ns = self._read_ns
         with self._lock:
             self._cycles += 1
+            self._feedback_rx_ns[node_l] = read_ns[node_l]
+            self._feedback_rx_ns[node_r] = read_ns[node_r]
         return RawWheelFeedback(
-            cycle=cycle_index,
-            raw_counts=(left.counts_raw, right.counts_raw),
-            current_a=(left.current_a, right.current_a),
-            drive_state=(left.state, right.state),
-            fault_flags=(flags[0], flags[1]),
-            cmd_fresh=(left.cmd_fresh, right.cmd_fresh),
-            sync_sent_ns=sync_sent_ns,
-            received_ns=received_ns,
+            cycle_index, (counts_l, counts_r), (current_l, current_r), (state_l, state_r),
+            (0 if hb_l is None else int(hb_l[0].faults), 0 if hb_r is None else int(hb_r[0].faults)),
+            (fresh_l, fresh_r), sync_sent_ns, received_ns,
         )
+
+    def _gather(self, echo: int, got: dict[int, FeedbackFields], sent_ns: int, deadline_ns: int) -> int:
+        """:meth:`_collect`'s reads, a frame at a time; returns when the last feedback arrived (at least ``sent_ns``)."""
+        received_ns = sent_ns
+        late_reads = 0
+        while len(got) < len(self._nodes):
+            remaining_ns = deadline_ns - self._clock()
+            if remaining_ns <= 0:
+                # a stall of this process may have let the deadline pass with the answer already
+                # waiting in the socket: take what is buffered (boundedly: a flood must not hold
+                # the cycle) before declaring it missing
+                late_reads += 1
+                frame = self._recv(1) if late_reads <= _LATE_READS else None
+                if frame is None:
+                    break
+            else:
+                frame = self._recv(remaining_ns)
+            if frame is not None and self._absorb(frame, echo, got, sent_ns):
+                received_ns = max(self._arrival_ns, received_ns)
+        return received_ns
+
+    def _gather_raw(self, echo: int, got: dict[int, FeedbackFields], sent_ns: int, deadline_ns: int) -> int:
+        """:meth:`_gather` on a raw-frame bus: a whole batch per read, each feedback decoded from its bytes.
+
+        What the frame-at-a-time path does, without a ``CanFrame``, a message or a lock per frame; any
+        other frame (a heartbeat, something invalid) takes :meth:`_absorb` as there. The whole batch
+        is booked: nothing waits in the driver for the next cycle.
+        """
+        received_ns = sent_ns
+        while self._rx and len(got) < len(self._nodes):  # left by a frame-at-a-time read (an NMT wait)
+            frame, self._arrival_ns = self._rx.popleft()
+            if self._absorb(frame, echo, got, sent_ns):
+                received_ns = max(self._arrival_ns, received_ns)
+        late_reads = 0
+        decode, tolerance, read_ns = self._codec.feedback_raw, sent_ns - _STAMP_TOLERANCE_NS, self._read_ns
+        while len(got) < len(self._nodes):
+            remaining_ns = deadline_ns - self._clock()
+            if remaining_ns <= 0:
+                # past the deadline: what is buffered (a stall of ours), boundedly (see _gather)
+                if late_reads >= _LATE_READS:
+                    break
+                remaining_ns = 1
+            batch = self._read_batch(remaining_ns)
+            if not batch:
+                if remaining_ns == 1:
+                    break
+                continue
+            if remaining_ns == 1:
+                late_reads += len(batch)
+            now = self._clock()
+            mono, wall = clock_pair() if self._bus_stamps else (now, 0)
+            plain = True
+            for id_word, dlc, ts, data in batch:
+                fields = decode(id_word, dlc, data)
+                arrival = bus_arrival_ns(ts, mono, wall) if wall else now
+                if fields is None:
+                    if id_word > STD_ID_MAX or not 0 <= dlc <= MAX_DLC:
+                        plain = False
+                    try:
+                        frame = CanFrame.from_raw(id_word, dlc, data, now)
+                    except FrameError:
+                        with self._lock:
+                            self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+                        continue
+                    self._arrival_ns = arrival
+                    if self._absorb(frame, echo, got, sent_ns):
+                        received_ns = max(arrival, received_ns)
+                    continue
+                node = fields[0]
+                if fields[1] == echo and node not in got and arrival >= tolerance:
+                    got[node] = fields
+                    read_ns[node] = now
+                    if arrival > received_ns:
+                        received_ns = arrival
+                else:
+                    with self._lock:
+                        self._rejected["duplicate_feedback" if fields[1] == echo else "stale_feedback"] += 1
+            self._tap_rx(batch, now, plain)
+        return received_ns
+
+    def _read_batch(self, timeout_ns: int) -> list[RawFrame]:
+        """One ``recv_raw`` of up to ``timeout_ns`` (bounded by the poll slice); [] on a timeout."""
+        self._raise_if_link_down()
+        try:
+            batch: list[RawFrame] = self._bus.recv_raw(min(timeout_ns, self._poll_slice_ns) / 1e9)  # type: ignore[attr-defined]
+        except (can.CanError, OSError) as exc:
+            self._mark_down(f"receive failed: {exc}")
+            raise BusError(f"receiving on {self._bus.channel_info}: {exc}") from exc
+        if not batch:
+            self._check_link()
+        return batch
+
+    def _tap_rx(self, batch: list[RawFrame], now: int, plain: bool) -> None:
+        """The taps' view of a batch read at ``now``: ``on_frames`` once, or ``on_frame`` a frame each.
+
+        Only frames classical CAN can carry are seen (an invalid one is counted, as on the
+        frame-at-a-time path); ``plain``: the batch holds standard data frames only.
+        """
+        raw_tap, tap = self._raw_tap, self._tap
+        if raw_tap is not None and plain:
+            raw_tap("rx", now, batch)
+            return
+        if raw_tap is None and tap is None:
+            return
+        valid: list[RawFrame] = []
+        for raw in batch:
+            try:
+                frame = CanFrame.from_raw(raw[0], raw[1], raw[3], now)
+            except FrameError:
+                continue
+            if raw_tap is not None:
+                valid.append(raw)
+            elif tap is not None:
+                tap("rx", frame)
+        if raw_tap is not None and valid:
+            raw_tap("rx", now, valid)
 
     def _health(self) -> DriveHealth:
         now = self._clock()
@@ -384,7 +498,7 @@ class CanDrivePair(DrivePair):
         # a node never heard from announces nothing: nothing to wait for
         return hb is None or (hb[0].state is DriveState.FAULT and bool(hb[0].faults))
 
-    def _absorb(self, frame: CanFrame, echo: int, got: dict[int, Feedback], sent_ns: int = 0) -> bool:
+    def _absorb(self, frame: CanFrame, echo: int, got: dict[int, FeedbackFields], sent_ns: int = 0) -> bool:
         """Book one received frame; True if it is a new feedback for this cycle.
 
         A feedback on the bus before ``sent_ns`` (its SYNC's send) answers an earlier SYNC with the
@@ -398,9 +512,9 @@ class CanDrivePair(DrivePair):
             return False
         if isinstance(msg, Feedback):
             if msg.cycle_echo == echo and msg.node_id not in got and self._arrival_ns >= sent_ns - _STAMP_TOLERANCE_NS:
-                got[msg.node_id] = msg
-                with self._lock:
-                    self._feedback_rx_ns[msg.node_id] = frame.timestamp_ns
+                got[msg.node_id] = (msg.node_id, msg.cycle_echo, msg.counts_raw, msg.current_a, msg.state,
+                                    msg.cmd_fresh, msg.current_clipped)
+                self._read_ns[msg.node_id] = frame.timestamp_ns  # booked with the cycle (_collect)
                 return True
             with self._lock:
                 self._rejected["duplicate_feedback" if msg.cycle_echo == echo and msg.node_id in got else "stale_feedback"] += 1
@@ -420,20 +534,25 @@ class CanDrivePair(DrivePair):
         return False  # our own commands/SYNC/NMT (echo or another master) need nothing
 
     def _send_all(self, frames: list[CanFrame]) -> None:
-        if not self._raw:
-            with batched(self._bus):
-                for frame in frames:
-                    self._send(frame)
-            return
+        """Frames in order, in one write where the bus batches (python-can buses without the raw path)."""
+        with batched(self._bus):
+            for frame in frames:
+                self._send(frame)
+
+    def _send_raw(self, frames: list[tuple[int, bytes]], sent_ns: int) -> None:
+        """A cycle's frames ``(id, payload)`` in one write on a raw-frame bus; the taps see them stamped ``sent_ns``."""
         try:
             with self._send_lock:
-                self._bus.send_raw([(f.arbitration_id, f.data) for f in frames])  # type: ignore[attr-defined]
+                self._bus.send_raw(frames)  # type: ignore[attr-defined]
         except (can.CanError, OSError) as exc:
             self._mark_down(f"send failed: {exc}")
-            raise BusError(f"sending {', '.join(map(str, frames))} on {self._bus.channel_info}: {exc}") from exc
-        if self._tap is not None:
-            for frame in frames:
-                self._tap("tx", frame)
+            sent = ", ".join(str(CanFrame(ident, data)) for ident, data in frames)
+            raise BusError(f"sending {sent} on {self._bus.channel_info}: {exc}") from exc
+        if self._raw_tap is not None:
+            self._raw_tap("tx", sent_ns, [(ident, len(data), 0, data) for ident, data in frames])
+        elif self._tap is not None:
+            for ident, data in frames:
+                self._tap("tx", CanFrame(ident, data, timestamp_ns=sent_ns))
 
     def _send(self, frame: CanFrame) -> None:
         try:

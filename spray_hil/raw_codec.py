@@ -16,12 +16,15 @@ bytes). This module does the same for the two frames of every control cycle and 
   method can produce go through the reference encoder (so its errors are the reference's).
 
 On the master's side, :class:`RawMasterCodec` does the same for its three frames out (two
-commands, SYNC) and the two in (the drives' feedback) of every cycle, through ``CanFrame`` (the
-driver's taps and batches take frames): :meth:`~RawMasterCodec.command` and
-:meth:`~RawMasterCodec.sync` give the frames :func:`spray_hil.protocol.encode_command` and
-:func:`~spray_hil.protocol.encode_sync` give, :meth:`~RawMasterCodec.decode` the message (or the
-``FrameRejected``) of :func:`spray_hil.protocol.decode`; anything but a plain valid value takes the
-reference function itself.
+commands, SYNC) and the two in (the drives' feedback) of every cycle:
+:meth:`~RawMasterCodec.command_raw` and :meth:`~RawMasterCodec.sync_raw` give the ``(id, payload)``
+of the frames :func:`spray_hil.protocol.encode_command` and :func:`~spray_hil.protocol.encode_sync`
+give (:meth:`~RawMasterCodec.command` and :meth:`~RawMasterCodec.sync` the frames themselves),
+:meth:`~RawMasterCodec.feedback_raw` the fields of a raw frame's valid feedback (None for
+anything else) and :meth:`~RawMasterCodec.decode` the message (or the ``FrameRejected``) of
+:func:`spray_hil.protocol.decode`; anything but a plain valid value takes the reference function
+itself. A raw-frame bus (the hub's ``sprayhub`` link) then carries a cycle without a
+``CanFrame`` or a message object per frame.
 
 All are checked against the reference codec with hypothesis (tests/spray_hil/test_raw_codec.py).
 The CRC starts from the register value after the frame's two id bytes, computed once per id.
@@ -63,12 +66,15 @@ from spray_hil.protocol import (
     voltage_raw_limit,
 )
 
-__all__ = ["RawDriveCodec", "RawMasterCodec"]
+__all__ = ["FeedbackFields", "RawDriveCodec", "RawMasterCodec"]
 
 _FEEDBACK_BODY: Final = struct.Struct("<IHB")
 _COMMAND_BODY: Final = struct.Struct("<hHH")
 _FEEDBACK_FIELDS: Final = struct.Struct("<IHBB")
 _SYNCS: Final = tuple(Sync(k) for k in range(SYNC_MODULUS))  # frozen: one object per counter value will do
+#: a valid feedback's fields in Feedback's order: node, cycle echo, raw counts, current (A), state,
+#: cmd_fresh, current_clipped
+FeedbackFields = tuple[int, int, int, float, DriveState, bool, bool]
 
 
 class RawDriveCodec:
@@ -157,9 +163,9 @@ class RawMasterCodec:
         self._feedback = {cfg.feedback_id(n): (n, crc_after_id(cfg.feedback_id(n))) for n in cfg.node_ids}
         self._counts_width = cfg.counts_width_bits
 
-    def command(self, node_id: int, voltage_v: float, enable: bool, alive: int, session: int,
-                timestamp_ns: int = 0) -> CanFrame:
-        """The frame ``encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), cfg, timestamp_ns)``."""
+    def command_raw(self, node_id: int, voltage_v: float, enable: bool, alive: int, session: int) -> tuple[int, bytes]:
+        """``(id, payload)`` of ``encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), cfg)``
+        (its errors for anything it refuses): what a raw-frame bus sends as it is."""
         entry = self._commands.get(node_id)
         raw = self._limit_raw + 1
         if (entry is not None and type(voltage_v) is float and type(alive) is int and type(session) is int
@@ -167,12 +173,26 @@ class RawMasterCodec:
             raw = round(voltage_v / VOLTAGE_SCALE_V)  # NaN fails the bound above, as does ±inf
         if raw > self._limit_raw or raw < -self._limit_raw or type(enable) is not bool:
             # the reference's checks and errors (a voltage out of range, a bad node, counter, type)
-            return encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), self._cfg, timestamp_ns)
+            frame = encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), self._cfg)
+            return frame.arbitration_id, frame.data
         ident, crc = entry  # type: ignore[misc]
         body = _COMMAND_BODY.pack(raw, alive | _CMD_ENABLE if enable else alive, session)
         t = _CRC8H2F
         crc = t[t[t[t[t[t[crc ^ body[0]] ^ body[1]] ^ body[2]] ^ body[3]] ^ body[4]] ^ body[5]]
-        return CanFrame(ident, body + bytes((crc ^ 0xFF,)), timestamp_ns=timestamp_ns)
+        return ident, body + bytes((crc ^ 0xFF,))
+
+    def command(self, node_id: int, voltage_v: float, enable: bool, alive: int, session: int,
+                timestamp_ns: int = 0) -> CanFrame:
+        """The frame ``encode_command(VoltageCommand(node_id, voltage_v, enable, alive, session), cfg, timestamp_ns)``."""
+        ident, data = self.command_raw(node_id, voltage_v, enable, alive, session)
+        return CanFrame(ident, data, timestamp_ns=timestamp_ns)
+
+    def sync_raw(self, counter: int) -> tuple[int, bytes]:
+        """``(id, payload)`` of ``encode_sync(Sync(counter), cfg)`` (its errors)."""
+        if type(counter) is not int or not 0 <= counter < SYNC_MODULUS:
+            frame = encode_sync(Sync(counter), self._cfg)
+            return frame.arbitration_id, frame.data
+        return self._sync_id, self._syncs[counter]
 
     def sync(self, counter: int, timestamp_ns: int = 0) -> CanFrame:
         """The frame ``encode_sync(Sync(counter), cfg, timestamp_ns)``."""
@@ -180,21 +200,32 @@ class RawMasterCodec:
             return encode_sync(Sync(counter), self._cfg, timestamp_ns)
         return CanFrame(self._sync_id, self._syncs[counter], timestamp_ns=timestamp_ns)
 
-    def decode(self, frame: CanFrame) -> Message:
-        """``decode(frame, cfg)``: the same message, or the same ``FrameRejected``."""
-        entry = self._feedback.get(frame.arbitration_id)
-        data = frame.data
-        if entry is None or len(data) != 8 or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
-            return decode(frame, self._cfg)
+    def feedback_raw(self, id_word: int, dlc: int, data: bytes) -> FeedbackFields | None:
+        """The fields of the valid feedback in the raw frame ``(id_word, dlc, data)``, in
+        :class:`~spray_hil.protocol.Feedback`'s order; None for anything else (another kind, a
+        flag bit, a wrong DLC or CRC, an invalid value): the reference decoder then says what it is.
+
+        ``data`` holds at least ``dlc`` bytes. No object per frame: the master's driver reads two
+        feedbacks a cycle straight from the bus's batch.
+        """
+        entry = self._feedback.get(id_word)
+        if entry is None or dlc != 8:
+            return None
         node, crc = entry
         t = _CRC8H2F
         crc = t[t[t[t[t[t[t[crc ^ data[0]] ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]] ^ data[6]]
-        counts, word, echo, check = _FEEDBACK_FIELDS.unpack(data)
+        counts, word, echo, check = _FEEDBACK_FIELDS.unpack_from(data)
         state = (word >> 12) & 0x3
         if check != crc ^ 0xFF or counts >> self._counts_width or state > DriveState.FAULT:
-            return decode(frame, self._cfg)  # its reason, its message
+            return None
         raw = word & 0xFFF
         if raw & 0x800:
             raw -= 0x1000
-        return Feedback(node, echo, counts, raw * CURRENT_SCALE_A, _DRIVE_STATES[state], bool(word & 0x4000),
-                        bool(word & 0x8000))
+        return node, echo, counts, raw * CURRENT_SCALE_A, _DRIVE_STATES[state], bool(word & 0x4000), bool(word & 0x8000)
+
+    def decode(self, frame: CanFrame) -> Message:
+        """``decode(frame, cfg)``: the same message, or the same ``FrameRejected``."""
+        fields = None
+        if not (frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame):
+            fields = self.feedback_raw(frame.arbitration_id, len(frame.data), frame.data)
+        return decode(frame, self._cfg) if fields is None else Feedback(*fields)

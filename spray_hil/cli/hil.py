@@ -254,25 +254,30 @@ def _fault_arg(text: str) -> Any:
 # ------------------------------------------------------------------- run
 
 
-def _open_drives(cfg: Config, hil: HilConfig, on_frame: Any) -> Any:
+def _open_drives(cfg: Config, hil: HilConfig, recorder: Any) -> Any:
+    """The configured drive pair, its frames tapped into ``recorder`` (a FlightRecorder, or None)."""
+    from spray_hil.drivers.can_drive import CanDrivePair
     from spray_hil.drivers.registry import get_driver_class
 
     cls = get_driver_class(hil.loop.driver)
+    on_frame = None if recorder is None else recorder.log_frame
     if hil.loop.driver == "cia402":  # its bring-up needs the motor, the drive and hil.cia402
         return cls.open(transport=hil.transport, protocol=hil.protocol, config=cfg.model_copy(update={"hil": hil}),
                         on_frame=on_frame)
+    # a cycle's frames in one call where the bus has the raw path (CanDrivePair's on_frames)
+    batched = {} if recorder is None or not issubclass(cls, CanDrivePair) else {"on_frames": recorder.log_raw_frames}
     # the driver's own silence bound follows the drives' configured heartbeat (1.5 periods)
     return cls.open(transport=hil.transport, protocol=hil.protocol, on_frame=on_frame,
-                    heartbeat_period_ns=hil.drive_logic.heartbeat_period_ns)
+                    heartbeat_period_ns=hil.drive_logic.heartbeat_period_ns, **batched)
 
 
 def _run_once(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, telemetry: Any, recorder: Any,
-              tap: Any, summary: dict[str, Any]) -> Any:
+              summary: dict[str, Any]) -> Any:
     """One unsupervised ControlLoop; fills ``summary``, returns the trace (None after a fault)."""
     from spray_hil.runtime.loop import ControlLoop
 
     trace = None
-    with _open_drives(cfg, hil, tap) as drives:
+    with _open_drives(cfg, hil, recorder) as drives:
         loop = ControlLoop(cfg, hil, scenario, drives, duration_s=duration, telemetry=telemetry, recorder=recorder)  # type: ignore[arg-type]
         try:
             result = loop.run()
@@ -334,18 +339,17 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
         # last, so that only this (the loop's) thread runs SCHED_FIFO: the recorder's and
         # telemetry's threads, started above, keep the normal scheduler (the policy is per thread)
         summary["realtime"] = _apply_realtime(hil, "run")
-        tap = recorder.log_frame if recorder is not None else None
         trace = None
         if supervise:
             from spray_hil.runtime.supervisor import Supervisor
 
             # reconnect attempts must be short: the supervisor backs off between them
             fast = hil.model_copy(update={"transport": hil.transport.model_copy(update={"connect_timeout_ns": 250_000_000})})
-            sup = Supervisor(cfg, hil, scenario, lambda: _open_drives(cfg, fast, tap), duration_s=duration,  # type: ignore[arg-type]
+            sup = Supervisor(cfg, hil, scenario, lambda: _open_drives(cfg, fast, recorder), duration_s=duration,  # type: ignore[arg-type]
                              telemetry=live, recorder=recorder)
             summary.update(sup.run())
         else:
-            trace = _run_once(cfg, hil, scenario, duration, live, recorder, tap, summary)
+            trace = _run_once(cfg, hil, scenario, duration, live, recorder, summary)
         if out_dir is not None and trace is not None and trace.t_s.size > 1:
             from spray_hil.cli.figures import plot_run
 

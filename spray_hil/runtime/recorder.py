@@ -55,13 +55,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
 from spray_hil.errors import ConfigError, FrameError
-from spray_hil.frames import CanFrame
+from spray_hil.frames import MAX_DLC, STD_ID_MAX, CanFrame, RawFrame
 from spray_hil.runtime import record_wire as wire
 from spray_hil.runtime.recorder_proc import (  # noqa: F401 - re-exported: the file layout's names
     BASE_FRAME,
@@ -246,6 +246,35 @@ class FlightRecorder:
         batch = self._batch
         batch.append(record)
         self._batch_counts[_FRAME] += 1
+        if len(batch) >= self._batch_limit:
+            self._send()
+
+    def log_raw_frames(self, direction: str, timestamp_ns: int, frames: Sequence[RawFrame]) -> None:
+        """Record frames sent or read together at ``timestamp_ns`` (:data:`~spray_hil.frames.RawFrame`
+        tuples, as a raw-frame bus carries them; their own stamps are not used): one call a batch.
+
+        A frame with a flag bit (extended, remote, error) or a DLC above 8 takes :meth:`log_frame`'s
+        way (a frame classical CAN cannot carry is counted as an encode error, like any record
+        that cannot be packed).
+        """
+        if self._stopped:
+            return
+        code = _DIRECTION.get(direction)
+        if code is None:
+            raise FrameError(f"recorder: frame direction must be 'tx' or 'rx', got {direction!r}")
+        batch, stamp, ts = self._batch, self._stamp(), timestamp_ns or self._clock_ns()
+        for id_word, dlc, _bus_ns, data in frames:
+            if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC:  # a standard data frame: no flags
+                batch.append(_pack_frame(wire.FRAME, _FRAME_BODY_SIZE, stamp, code, ts, id_word, 0, dlc, data))
+                self._batch_counts[_FRAME] += 1
+                continue
+            try:
+                frame = CanFrame.from_raw(id_word, dlc, data, ts)
+            except (FrameError, TypeError):
+                self._encode_errors += 1
+                self._counts_sent = False
+                continue
+            self.log_frame(direction, frame)
         if len(batch) >= self._batch_limit:
             self._send()
 

@@ -63,7 +63,16 @@ from spray_hil.frames import CanFrame
 from spray_hil.hil_config import TelemetryConfig
 from spray_hil.runtime.handoff import drain_until_closed
 from spray_hil.schemas import SCHEMA_FILES, schema_bytes
-from spray_hil.state import LOOP_STATE_SCHEMA, FaultEvent, LoopState, StateRow, dumps_compact, state_from_row, to_json_bytes
+from spray_hil.state import (
+    LOOP_STATE_SCHEMA,
+    FaultEvent,
+    LoopState,
+    StateRow,
+    dumps_compact,
+    row_to_json_bytes,
+    state_from_row,
+    to_json_bytes,
+)
 from spray_hil.state import FAULT_EVENT_SCHEMA, fault_to_json_dict
 
 ROBOT_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
@@ -182,6 +191,11 @@ class TelemetryStats:
 
 def _as_state(sample: LoopState | StateRow) -> LoopState:
     return sample if isinstance(sample, LoopState) else state_from_row(sample)
+
+
+def _state_json(sample: LoopState | StateRow) -> bytes:
+    # the loop hands rows: their JSON straight from the row, no LoopState built in between
+    return to_json_bytes(sample) if isinstance(sample, LoopState) else row_to_json_bytes(sample)
 
 
 class TelemetryPublisher:
@@ -373,7 +387,7 @@ class TelemetryPublisher:
             except IndexError:  # pragma: no cover - only this thread pops
                 break
             self._taken += 1
-            if self._put(self._state_pub, lambda: to_json_bytes(_as_state(state)), state_ns):
+            if self._put(self._state_pub, lambda: _state_json(state), state_ns):
                 self._published += 1
 
     def _put(self, publisher: zenoh.Publisher, encode: Callable[[], bytes], unix_ns: int) -> bool:

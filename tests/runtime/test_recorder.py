@@ -519,3 +519,37 @@ def test_recorder_is_a_loop_sink_behind_a_fanout(tmp_path: Path) -> None:
     assert [(f.direction, f.frame) for f in log.frames] == [("rx", frame)]
     assert [(f.t_ns, f.source, f.code) for f in log.faults] == [(4_000_000, "controller", "drive_fault")]
     assert [e.name for e in log.events] == ["supervisor.safety_stop"]
+
+
+def test_raw_frames_in_batches_are_logged_as_log_frame_logs_them(tmp_path: Path) -> None:
+    """log_raw_frames (a driver's batch of RawFrame tuples) gives the frames log_frame gives, in order;
+    a frame classical CAN cannot carry is an encode error, not a record."""
+    from spray_hil.frames import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
+
+    # error frames aside: SocketCAN's error frames carry an error class, not an extended id
+    frames = [(d, f) for d, f in random_frames(400, seed=11) if not f.is_error_frame]
+
+    def raw(frame: CanFrame) -> tuple[int, int, int, bytes]:
+        flags = ((CAN_EFF_FLAG if frame.is_extended_id else 0) | (CAN_RTR_FLAG if frame.is_remote_frame else 0)
+                 | (CAN_ERR_FLAG if frame.is_error_frame else 0))
+        return (frame.arbitration_id | flags, len(frame.data), 123, frame.data.ljust(8, b"\xaa"))
+
+    path = tmp_path / "raw.mcap"
+    with FlightRecorder(path, config_json=CONFIG, dbc_text=None) as rec:
+        for start in range(0, len(frames), 5):
+            group = frames[start:start + 5]
+            direction, stamp = group[0][0], group[0][1].timestamp_ns
+            batch = [raw(f) for d, f in group if d == direction]
+            rec.log_raw_frames(direction, stamp, batch)
+        rec.log_raw_frames("rx", 7_000_000, [(0x123, 9, 0, bytes(8)), (0x800, 2, 0, bytes(8))])  # dlc 9; 12-bit id
+        with pytest.raises(FrameError, match="direction"):
+            rec.log_raw_frames("sideways", 1, [])
+    expected = []
+    for start in range(0, len(frames), 5):
+        group = frames[start:start + 5]
+        direction, stamp = group[0][0], group[0][1].timestamp_ns
+        expected += [(direction, CanFrame.from_raw(raw(f)[0], raw(f)[1], raw(f)[3], stamp))
+                     for d, f in group if d == direction]
+    log = read_log(path)
+    assert [(f.direction, f.frame) for f in log.frames] == expected
+    assert log.stats is not None and log.stats["encode_errors"] == 2

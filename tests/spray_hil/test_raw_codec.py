@@ -234,3 +234,51 @@ def test_master_sync_is_the_reference_encoder(cfg: ProtocolConfig) -> None:
     codec = RawMasterCodec(cfg)
     for counter in (*range(256), -1, 256, True):
         assert _outcome(codec.sync, counter, 7) == _outcome(lambda: encode_sync(Sync(counter), cfg, 7))  # noqa: B023
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(data=st.data())
+@settings(max_examples=500)
+def test_master_feedback_raw_is_the_reference_decode_or_none(cfg: ProtocolConfig, data: st.DataObject) -> None:
+    """The raw frame's fields exactly when the reference decodes that frame to a Feedback, and then its fields."""
+    frame = data.draw(near_valid_feedback(cfg))
+    flags = ((0x8000_0000 if frame.is_extended_id else 0) | (0x4000_0000 if frame.is_remote_frame else 0)
+             | (0x2000_0000 if frame.is_error_frame else 0))
+    pad = data.draw(st.sampled_from([b"\0", b"\xff"]))
+    fields = RawMasterCodec(cfg).feedback_raw(frame.arbitration_id | flags, len(frame.data), frame.data.ljust(8, pad))
+    ref = _outcome(decode, frame, cfg)
+    if isinstance(ref, Feedback):
+        assert fields is not None and Feedback(*fields) == ref
+    else:
+        assert fields is None
+
+
+def test_master_feedback_raw_byte_literals() -> None:
+    cfg = ProtocolConfig()
+    codec = RawMasterCodec(cfg)
+    # node 1: counts 0x01020304, current word 0x5032 (+0.50 A, ENABLED, cmd_fresh), echo 7, its CRC
+    ref = encode_feedback(Feedback(1, 7, 0x01020304, 0.5, DriveState.ENABLED, True, False), cfg)
+    assert ref.data[:7] == bytes.fromhex("0403020132 50 07".replace(" ", ""))
+    assert codec.feedback_raw(ref.arbitration_id, 8, ref.data) == (1, 7, 0x01020304, 0.5, DriveState.ENABLED, True, False)
+    bad_crc = ref.data[:7] + bytes((ref.data[7] ^ 1,))
+    assert codec.feedback_raw(ref.arbitration_id, 8, bad_crc) is None
+    assert codec.feedback_raw(ref.arbitration_id, 7, ref.data) is None  # a wrong DLC
+    assert codec.feedback_raw(ref.arbitration_id | 0x8000_0000, 8, ref.data) is None  # extended
+    assert codec.feedback_raw(cfg.heartbeat_id(1), 8, ref.data) is None  # another kind
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["default", "other-ids"])
+@given(node=st.one_of(st.sampled_from([1, 2, 5, 77]), st.integers(-1, 130)), volts=_VOLTS,
+       enable=st.one_of(st.booleans(), st.sampled_from([0, 1])),
+       alive=st.one_of(st.integers(0, 4095), st.integers(-2, 5000)),
+       session=st.one_of(st.integers(0, 0xFFFF), st.integers(-2, 0x10002)), counter=st.integers(-2, 258))
+@settings(max_examples=300)
+def test_master_raw_payloads_are_the_reference_frames(cfg: ProtocolConfig, node: int, volts: float, enable: bool,
+                                                      alive: int, session: int, counter: int) -> None:
+    codec = RawMasterCodec(cfg)
+    ref = _outcome(lambda: encode_command(VoltageCommand(node, volts, enable, alive, session), cfg))
+    got = _outcome(codec.command_raw, node, volts, enable, alive, session)
+    assert got == ((ref.arbitration_id, ref.data) if isinstance(ref, CanFrame) else ref)
+    ref_sync = _outcome(lambda: encode_sync(Sync(counter), cfg))
+    got_sync = _outcome(codec.sync_raw, counter)
+    assert got_sync == ((ref_sync.arbitration_id, ref_sync.data) if isinstance(ref_sync, CanFrame) else ref_sync)

@@ -24,6 +24,9 @@ from spray_hil.state import (
     fault_to_json_dict,
     from_json_bytes,
     from_json_dict,
+    row_of,
+    row_to_json_bytes,
+    state_from_row,
     to_json_bytes,
     to_json_dict,
 )
@@ -75,6 +78,30 @@ def test_non_finite_floats_are_left_out_and_read_as_nan(state: LoopState) -> Non
     for name, value in _floats(state):
         got = dict(_floats(back))[name]
         assert got == value if math.isfinite(value) else math.isnan(got)
+
+
+@settings(max_examples=200, deadline=None)
+@given(states(any_float))
+def test_a_rows_json_is_its_states_json(state: LoopState) -> None:
+    """row_to_json_bytes (telemetry's encoder): the object to_json_bytes writes for the row's LoopState,
+    in the same key order, non-finite floats left out, valid against the shipped schema."""
+    row = row_of(state)
+    assert state_from_row(row) == state
+    data = row_to_json_bytes(row)
+    decoded = json.loads(data, parse_constant=_no_constants)
+    reference = json.loads(to_json_bytes(state), parse_constant=_no_constants)
+    assert decoded == reference
+    assert list(decoded) == list(reference) and list(decoded["left"]) == list(reference["left"])
+    LOOP_VALIDATOR.validate(decoded)
+    assert from_json_bytes(data) == state or not all(math.isfinite(v) for _, v in _floats(state))
+
+
+def test_a_row_json_with_null_in_a_string_or_a_bad_row_takes_the_reference_path() -> None:
+    state = dataclasses.replace(example_state(), fault="null pointer", ref_x_m=math.inf)
+    assert json.loads(row_to_json_bytes(row_of(state))) == json.loads(to_json_bytes(state))
+    assert "ref_x_m" not in json.loads(row_to_json_bytes(row_of(state)))
+    with pytest.raises(FrameError, match="49"):
+        row_to_json_bytes(row_of(state)[:-1])
 
 
 def _no_constants(token: str) -> None:
