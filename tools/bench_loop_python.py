@@ -109,14 +109,14 @@ def run_once(cycles: int, sinks: bool, tmp: Path) -> dict[str, float]:
     drive_end.on_receive = drives.serve_raw_batch
     drive_end.on_tick = drives.housekeeping_if_due
     recorder = telemetry = None
-    tap = None
+    tap = raw_tap = None
     if sinks:
         from spray_hil.runtime.recorder import FlightRecorder
 
         # real time base, as in a run: the loop itself runs in lockstep only to skip the waits
         recorder = FlightRecorder(tmp / "bench.mcap", config_json={"bench": True}, dbc_text=None)
-        tap = recorder.log_frame
-    pair = CanDrivePair(ctrl_end, hil.protocol, on_frame=tap, owns_bus=True)
+        tap, raw_tap = recorder.log_frame, recorder.log_raw_frames  # as spray-hil run taps it
+    pair = CanDrivePair(ctrl_end, hil.protocol, on_frame=tap, on_frames=raw_tap, owns_bus=True)
     marks: dict[int, tuple[int, int]] = {}
     warm, last = WARM_CYCLES, WARM_CYCLES + cycles
 

@@ -177,23 +177,37 @@ class SprayHubBus(can.BusABC):
         return out
 
     def _fill(self, timeout: float | None) -> bool:
-        """Wait up to ``timeout`` for bytes and append them to the pending buffer; False on a timeout."""
-        try:
-            ready, _, _ = select.select([self._sock], [], [], timeout)
-        except (OSError, ValueError) as exc:
-            raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
-        if not ready:
-            return False
+        """Wait up to ``timeout`` for bytes and append them to the pending buffer; False on a timeout.
+
+        The socket is asked first (non-blocking) and waited on only when it has nothing: the
+        real-time loop reads answers that arrived while it slept, so the wait would be a system
+        call for nothing in nearly every cycle.
+        """
+        chunk = self._recv_now()
+        if chunk is None:
+            try:
+                ready, _, _ = select.select([self._sock], [], [], timeout)
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            if not ready:
+                return False
+            chunk = self._recv_now()
+            if chunk is None:
+                return False
+        self._pending += chunk
+        return True
+
+    def _recv_now(self) -> bytes | None:
+        """What the socket holds now (None: nothing yet); raises when the link failed or the hub closed it."""
         try:
             chunk = self._sock.recv(_RECV_BYTES)
         except BlockingIOError:
-            return False
+            return None
         except OSError as exc:
             raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
         if not chunk:
             raise can.CanOperationError(f"{self.channel_info}: the hub closed the connection")
-        self._pending += chunk
-        return True
+        return chunk
 
     def _write(self, payload: bytes) -> None:
         view = memoryview(payload)

@@ -107,6 +107,16 @@ def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
             time.sleep((left - spin_ns) / 1e9)
 
 
+#: what :meth:`ControlLoop._account` needs of one cycle: t (s), pose, reference, voltages,
+#: currents, sliding variables, estimated speeds; jitter, latency (−1: no feedback), compute (ns)
+_Sample = tuple[float, Pose, ReferenceSample, tuple[float, float], tuple[float, float], tuple[float, float],
+                tuple[float, float], int, int, int]
+#: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
+#: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
+#: (a real-time cycle wakes after sleeping most of it) at twice the CPU or more
+_ACCOUNT_BATCH = 32
+
+
 @dataclass(slots=True, eq=False)
 class _Run:
     """The bookkeeping of one :meth:`ControlLoop.run`: fixed-size buffers taken up front, counters, the last exchange."""
@@ -136,6 +146,7 @@ class _Run:
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
     sent_k: int = -1  # real time: the cycle whose SYNC was sent last
     unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent
+    pending: list[_Sample] = field(default_factory=list)  # cycles not yet in the metrics, trace and histograms
 
 
 class ControlLoop:
@@ -556,7 +567,8 @@ class ControlLoop:
             run.implausible = 0
 
     def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
-        """Sample k's timing accounts, metrics and trace-window row, history, state to the sinks, ``on_cycle``.
+        """Sample k's timing accounts, metrics and trace-window row (booked :data:`_ACCOUNT_BATCH` cycles at
+        a time, :meth:`_account`), history, state to the sinks, ``on_cycle``.
 
         Real time: ``jitter`` is the period's wake-up lateness, ``compute`` its work from the wake-up
         (collect, control, send, this); lockstep: feedback read → recorded.
@@ -566,20 +578,14 @@ class ControlLoop:
         jitter = start_ns - deadline_ns if not self.lockstep else 0
         latency = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
         compute = done - (fb.received_ns if self.lockstep else start_ns)
-        run.jitter_ns.add(abs(jitter))
-        if got_feedback:
-            run.latency_ns.add(latency)
-        run.compute_ns.add(compute)
         t_ns = k * self.period_ns
         t_s = t_ns * 1e-9
         ref = self.trajectory.sample(t_s)
-        p = out.pose
-        path_m = self.trajectory.path_distance(p.x_m, p.y_m)
-        run.metrics.add(t_s, math.hypot(p.x_m - ref.x_m, p.y_m - ref.y_m), path_m, wrap_angle(ref.theta_rad - p.theta_rad),
-                        out.voltage_v, fb.current_a)
-        run.trace.add(t_s, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), path_m,
-                      out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
-                      (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s))
+        pending = run.pending
+        pending.append((t_s, out.pose, ref, out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
+                        (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s), jitter, latency, compute))
+        if len(pending) >= _ACCOUNT_BATCH:
+            self._account(run)
         if self.keep_history:
             run.history_u.append(out.voltage_v)
             run.history_c.append(fb.counts)
@@ -589,6 +595,22 @@ class ControlLoop:
             ))
         if self._on_cycle is not None:
             self._on_cycle(k, out)
+
+    def _account(self, run: _Run) -> None:
+        """The pending cycles into the metrics, the trace window and the timing histograms, in order."""
+        metrics, trace, path_distance = run.metrics, run.trace, self.trajectory.path_distance
+        jitter_ns, latency_ns, compute_ns = run.jitter_ns, run.latency_ns, run.compute_ns
+        for t_s, p, ref, voltage_v, current_a, sliding, speed, jitter, latency, compute in run.pending:
+            jitter_ns.add(abs(jitter))
+            if latency >= 0:
+                latency_ns.add(latency)
+            compute_ns.add(compute)
+            path_m = path_distance(p.x_m, p.y_m)
+            metrics.add(t_s, math.hypot(p.x_m - ref.x_m, p.y_m - ref.y_m), path_m, wrap_angle(ref.theta_rad - p.theta_rad),
+                        voltage_v, current_a)
+            trace.add(t_s, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), path_m, voltage_v, current_a,
+                      sliding, speed)
+        run.pending.clear()
 
     # ----------------------------------------------------------------- safety
 
@@ -619,6 +641,7 @@ class ControlLoop:
 
     def _result(self, run: _Run, stop: SafetyStop | None) -> LoopResult:
         """The summary from the streamed metrics and histograms; the trace is the last window."""
+        self._account(run)
         cpu = time.process_time_ns() - run.cpu0_ns
         trace = run.trace.trace()
         cycles = run.metrics.n

@@ -161,7 +161,7 @@ class FlightRecorder:
         self._stamp: Callable[[], int] = time.time_ns if time_mode == "realtime" else _by_cycle
         self._clock_ns = clock_ns
         self._wait_when_full = on_full == "wait"
-        self._batch: list[bytes] = []
+        self._batch: list[bytes | tuple[int, StateRow]] = []  # records, and states' rows to pack (_packed)
         self._pack_state_row = wire.StatePacker().pack_row
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
@@ -290,12 +290,9 @@ class FlightRecorder:
         """:meth:`log_state` of the LoopState whose row (spray_hil.state.ROW_FIELDS) this is (the loop's path)."""
         if self._stopped:
             return
-        try:
-            self._batch.append(self._pack_state_row(self._stamp(), row))
-            self._batch_counts[_STATE] += 1
-        except Exception:  # noqa: BLE001 - counted; the loop goes on
-            self._encode_errors += 1
-            self._counts_sent = False
+        # packed with the batch when it is sent (_packed): a few rows in a row stay in the caches
+        self._batch.append((self._stamp(), row))
+        self._batch_counts[_STATE] += 1
         if self._send_interval_ns:
             now = time.monotonic_ns()
             if now < self._next_send_ns:
@@ -330,7 +327,7 @@ class FlightRecorder:
         if not self._batch:
             return
         counts = self._batch_counts
-        data = b"".join(self._batch)
+        data = self._packed()
         self._batch.clear()
         self._batch_counts = [0, 0, 0, 0]
         if self._wait_when_full:
@@ -351,6 +348,25 @@ class FlightRecorder:
             self._counts_sent = False
         except OSError:
             self._stopped = True  # the recorder process is gone; its status says why
+
+    def _packed(self) -> bytes:
+        """The batch's records as bytes: the states' rows packed now (one that cannot be is counted, not sent)."""
+        batch = self._batch
+        if all(type(item) is bytes for item in batch):
+            return b"".join(batch)  # type: ignore[arg-type]
+        parts: list[bytes] = []
+        pack = self._pack_state_row
+        for item in batch:
+            if type(item) is bytes:
+                parts.append(item)
+                continue
+            try:
+                parts.append(pack(*item))  # type: ignore[misc]
+            except Exception:  # noqa: BLE001 - counted; the loop goes on
+                self._encode_errors += 1
+                self._counts_sent = False
+                self._batch_counts[_STATE] -= 1
+        return b"".join(parts)
 
     def _counts_record(self) -> bytes:
         return wire.pack_counts(self._dropped, self._encode_errors)
@@ -423,7 +439,8 @@ class FlightRecorder:
             return
         if not self._stopped:
             os.set_blocking(self._fd, True)
-            self._write_all(self._tail + b"".join(self._batch) + self._counts_record())
+            data = self._packed()  # first: a state that cannot be packed is in the counts record
+            self._write_all(self._tail + data + self._counts_record())
         self._batch.clear()
         self._closed = True
         self._stopped = True
