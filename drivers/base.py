@@ -120,18 +120,23 @@ class DriveHealth:
 class CountUnwrapper:
     """Turns a wrapping ``width``-bit counter into a continuous count (first sample sign-extended)."""
 
-    __slots__ = ("_width", "_raw", "_total")
+    __slots__ = ("_width", "_raw", "_total", "_modulus", "_half")
 
     def __init__(self, width: int) -> None:
+        unwrap_counts(0, 0, width)  # its check of the width
         self._width = width
         self._raw: int | None = None
         self._total = 0
+        self._modulus, self._half = 1 << width, 1 << (width - 1)
 
     def update(self, raw: int) -> int:
-        if self._raw is None:
+        last = self._raw
+        if last is None:
             self._total = sign_extend(raw, self._width)
         else:
-            self._total += unwrap_counts(self._raw, raw, self._width)
+            # unwrap_counts(last, raw, width), inline: twice every control cycle
+            delta = (raw - last) % self._modulus
+            self._total += delta - self._modulus if delta >= self._half else delta
         self._raw = raw
         return self._total
 
