@@ -113,8 +113,9 @@ _Sample = tuple[float, Pose, ReferenceSample, tuple[float, float], tuple[float, 
                 tuple[float, float], int, int, int]
 #: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
 #: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
-#: (a real-time cycle wakes after sleeping most of it) at twice the CPU or more
-_ACCOUNT_BATCH = 32
+#: (a real-time cycle wakes after sleeping most of it) at twice the CPU or more; 16 cycles' booking
+#: (≈ 0.1 ms here) stays small beside a period, after the cycle's SYNC has left
+_ACCOUNT_BATCH = 16
 
 
 @dataclass(slots=True, eq=False)
