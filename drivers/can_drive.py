@@ -319,6 +319,8 @@ class CanDrivePair(DrivePair):
             missing = [node for node in self._nodes if node not in got]
             with self._lock:
                 self._timeouts += 1
+                for node in got:  # a drive that did answer is not silent (health's feedback age)
+                    self._feedback_rx_ns[node] = self._read_ns[node]
             self._check_link()
             names = ", ".join(f"{side} (node {n})" for side, n in zip(("left", "right"), self._nodes) if n in missing)
             raise TimeoutError_(

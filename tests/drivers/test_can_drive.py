@@ -104,9 +104,15 @@ def test_silent_node_times_out_and_names_it(make_rig) -> None:
     rig: Rig = make_rig()
     rig.driver.cycle(None, 0, TIMEOUT_NS)
     rig.drives.faults.silent.add(2)
+    age_before = rig.driver.health().nodes[0].feedback_age_ns
     with pytest.raises(TimeoutError_, match=r"right \(node 2\)"):
         rig.driver.cycle(None, 1, 200_000_000)
-    assert rig.driver.health().timeouts == 1
+    health = rig.driver.health()
+    assert health.timeouts == 1
+    # the left drive answered that SYNC: its feedback is booked with that cycle, the right's is cycle 0's
+    left_age, right_age = health.nodes[0].feedback_age_ns, health.nodes[1].feedback_age_ns
+    assert age_before is not None and left_age is not None and right_age is not None
+    assert right_age - left_age > 0
     rig.drives.faults.silent.clear()
     assert rig.driver.cycle(None, 2, TIMEOUT_NS).cycle == 2  # recovers
 
