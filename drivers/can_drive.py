@@ -399,11 +399,8 @@ class CanDrivePair(DrivePair):
                 if fields is None:
                     if id_word > STD_ID_MAX or not 0 <= dlc <= MAX_DLC:
                         plain = False
-                    try:
-                        frame = CanFrame.from_raw(id_word, dlc, data, now)
-                    except FrameError:
-                        with self._lock:
-                            self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+                    frame = self._frame_of(id_word, dlc, data, now)
+                    if frame is None:
                         continue
                     self._arrival_ns = arrival
                     if self._absorb(frame, echo, got, sent_ns):
@@ -592,24 +589,25 @@ class CanDrivePair(DrivePair):
             self._tap("rx", frame)
         return frame
 
+    def _frame_of(self, id_word: int, dlc: int, data: bytes, now: int) -> CanFrame | None:
+        """The frame of a raw one read at ``now``; None, counted as invalid, for one classical CAN cannot carry."""
+        try:
+            return CanFrame.from_raw(id_word, dlc, data, now)
+        except FrameError:
+            with self._lock:
+                self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+            return None
+
     def _recv_raw(self, timeout_ns: int) -> CanFrame | None:
         if not self._rx:
-            try:
-                batch = self._bus.recv_raw(min(timeout_ns, self._poll_slice_ns) / 1e9)  # type: ignore[attr-defined]
-            except (can.CanError, OSError) as exc:
-                self._mark_down(f"receive failed: {exc}")
-                raise BusError(f"receiving on {self._bus.channel_info}: {exc}") from exc
+            batch = self._read_batch(timeout_ns)
             if not batch:
-                self._check_link()
                 return None
             now, tap = self._clock(), self._tap
             mono, wall = clock_pair() if self._bus_stamps else (now, 0)
             for id_word, dlc, ts, data in batch:
-                try:
-                    frame = CanFrame.from_raw(id_word, dlc, data, now)
-                except FrameError:
-                    with self._lock:
-                        self._rejected[str(RejectReason.INVALID_FRAME)] += 1
+                frame = self._frame_of(id_word, dlc, data, now)
+                if frame is None:
                     continue
                 # seen (and stamped) when read: a frame left for the next cycle must not be
                 # recorded after that cycle's SYNC, with a time before it; its arrival on the
