@@ -375,7 +375,7 @@ class CanDrivePair(DrivePair):
             if self._absorb(frame, echo, got, sent_ns):
                 received_ns = max(self._arrival_ns, received_ns)
         late_reads = 0
-        decode, tolerance, read_ns = self._codec.feedback_raw, sent_ns - _STAMP_TOLERANCE_NS, self._read_ns
+        decode, earliest_ns, take = self._codec.feedback_raw, sent_ns - _STAMP_TOLERANCE_NS, self._take_feedback
         while len(got) < len(self._nodes):
             remaining_ns = deadline_ns - self._clock()
             if remaining_ns <= 0:
@@ -406,15 +406,8 @@ class CanDrivePair(DrivePair):
                     if self._absorb(frame, echo, got, sent_ns):
                         received_ns = max(arrival, received_ns)
                     continue
-                node = fields[0]
-                if fields[1] == echo and node not in got and arrival >= tolerance:
-                    got[node] = fields
-                    read_ns[node] = now
-                    if arrival > received_ns:
-                        received_ns = arrival
-                else:
-                    with self._lock:
-                        self._rejected["duplicate_feedback" if fields[1] == echo else "stale_feedback"] += 1
+                if take(fields, echo, got, arrival, earliest_ns, now) and arrival > received_ns:
+                    received_ns = arrival
             self._tap_rx(batch, now, plain)
         return received_ns
 
@@ -510,14 +503,9 @@ class CanDrivePair(DrivePair):
                 self._rejected[str(exc.reason)] += 1
             return False
         if isinstance(msg, Feedback):
-            if msg.cycle_echo == echo and msg.node_id not in got and self._arrival_ns >= sent_ns - _STAMP_TOLERANCE_NS:
-                got[msg.node_id] = (msg.node_id, msg.cycle_echo, msg.counts_raw, msg.current_a, msg.state,
-                                    msg.cmd_fresh, msg.current_clipped)
-                self._read_ns[msg.node_id] = frame.timestamp_ns  # booked with the cycle (_collect)
-                return True
-            with self._lock:
-                self._rejected["duplicate_feedback" if msg.cycle_echo == echo and msg.node_id in got else "stale_feedback"] += 1
-            return False
+            return self._take_feedback((msg.node_id, msg.cycle_echo, msg.counts_raw, msg.current_a, msg.state,
+                                        msg.cmd_fresh, msg.current_clipped), echo, got, self._arrival_ns,
+                                       sent_ns - _STAMP_TOLERANCE_NS, frame.timestamp_ns)
         if isinstance(msg, Heartbeat):
             with self._lock:
                 last = self._heartbeats.get(msg.node_id)
@@ -531,6 +519,19 @@ class CanDrivePair(DrivePair):
                     self._heartbeats[msg.node_id] = (msg, frame.timestamp_ns)
                     self._sessions[msg.node_id] = msg.session
         return False  # our own commands/SYNC/NMT (echo or another master) need nothing
+
+    def _take_feedback(self, fields: FeedbackFields, echo: int, got: dict[int, FeedbackFields], arrival_ns: int,
+                       earliest_ns: int, read_ns: int) -> bool:
+        """Book a feedback into ``got`` if it answers this SYNC: its echo, the first from its node, on the
+        bus no earlier than ``earliest_ns``; else count it as a duplicate or stale. True if booked."""
+        node = fields[0]
+        if fields[1] == echo and node not in got and arrival_ns >= earliest_ns:
+            got[node] = fields
+            self._read_ns[node] = read_ns  # to _feedback_rx_ns with the cycle (_collect)
+            return True
+        with self._lock:
+            self._rejected["duplicate_feedback" if fields[1] == echo and node in got else "stale_feedback"] += 1
+        return False
 
     def _send_all(self, frames: list[CanFrame]) -> None:
         """Frames in order, in one write where the bus batches (python-can buses without the raw path)."""

@@ -230,17 +230,20 @@ def row_to_json_bytes(row: StateRow) -> bytes:
     write) takes the reference path, which leaves the member out (or says what is wrong). Telemetry's publishing thread
     encodes every sample it sends with this: about a fifth of the reference's CPU.
     """
-    if len(row) == len(ROW_FIELDS):
-        try:
-            text: bytes = _encode_struct(_RowLoop(
-                LOOP_STATE_SCHEMA, *row[:_LEFT0], _RowWheel(*row[_LEFT0:_LEFT_END]),
-                _RowWheel(*row[_RIGHT0:_RIGHT_END]), *row[_RIGHT_END:]))
-        except (TypeError, OverflowError):  # a value msgspec cannot write (an int beyond 64 bits): the reference's
-            pass
-        else:
-            if b"null" not in text:
-                return text
+    text = _row_text(row) if len(row) == len(ROW_FIELDS) else None
+    if text is not None and b"null" not in text:
+        return text
     return to_json_bytes(state_from_row(row))
+
+
+def _row_text(row: StateRow) -> bytes | None:
+    """msgspec's JSON of a row of the right length; None for a value it cannot write (an int beyond 64 bits)."""
+    try:
+        return _encode_struct(_RowLoop(  # type: ignore[no-any-return]
+            LOOP_STATE_SCHEMA, *row[:_LEFT0], _RowWheel(*row[_LEFT0:_LEFT_END]),
+            _RowWheel(*row[_RIGHT0:_RIGHT_END]), *row[_RIGHT_END:]))
+    except (TypeError, OverflowError):
+        return None
 
 
 def _wheel_dict(wheel: WheelState) -> dict[str, Any]:

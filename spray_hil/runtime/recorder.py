@@ -351,12 +351,9 @@ class FlightRecorder:
 
     def _packed(self) -> bytes:
         """The batch's records as bytes: the states' rows packed now (one that cannot be is counted, not sent)."""
-        batch = self._batch
-        if all(type(item) is bytes for item in batch):
-            return b"".join(batch)  # type: ignore[arg-type]
         parts: list[bytes] = []
         pack = self._pack_state_row
-        for item in batch:
+        for item in self._batch:
             if type(item) is bytes:
                 parts.append(item)
                 continue
