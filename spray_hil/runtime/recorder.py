@@ -133,7 +133,7 @@ class FlightRecorder:
         compression: Literal["zstd", "lz4", "none"] = "zstd",
         on_full: Literal["drop", "wait"] = "drop",
         clock_ns: Callable[[], int] = time.monotonic_ns,
-        send_interval_s: float = 0.005,
+        send_interval_s: float = 0.02,
         time_mode: Literal["realtime", "lockstep"] = "realtime",
         start_unix_ns: int | None = None,
     ) -> None:
@@ -161,7 +161,8 @@ class FlightRecorder:
         self._stamp: Callable[[], int] = time.time_ns if time_mode == "realtime" else _by_cycle
         self._clock_ns = clock_ns
         self._wait_when_full = on_full == "wait"
-        self._batch: list[bytes | tuple[int, StateRow]] = []  # records, and states' rows to pack (_packed)
+        self._batch: list[bytes | tuple[int, StateRow] | tuple[int, int, int, Sequence[RawFrame]]] = []
+        # records, and states' rows and frames to pack (_packed)
         self._pack_state_row = wire.StatePacker().pack_row
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
@@ -253,28 +254,19 @@ class FlightRecorder:
         """Record frames sent or read together at ``timestamp_ns`` (:data:`~spray_hil.frames.RawFrame`
         tuples, as a raw-frame bus carries them; their own stamps are not used): one call a batch.
 
-        A frame with a flag bit (extended, remote, error) or a DLC above 8 takes :meth:`log_frame`'s
-        way (a frame classical CAN cannot carry is counted as an encode error, like any record
-        that cannot be packed).
+        The frames are packed with the batch when it is sent (:meth:`_packed`), as the states' rows
+        are: the caller hands them over and must not change the sequence afterwards. A frame with
+        a flag bit (extended, remote, error) is packed as :meth:`log_frame` packs it; one classical
+        CAN cannot carry is counted as an encode error, like any record that cannot be packed.
         """
         if self._stopped:
             return
         code = _DIRECTION.get(direction)
         if code is None:
             raise FrameError(f"recorder: frame direction must be 'tx' or 'rx', got {direction!r}")
-        batch, stamp, ts = self._batch, self._stamp(), timestamp_ns or self._clock_ns()
-        for id_word, dlc, _bus_ns, data in frames:
-            if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC:  # a standard data frame: no flags
-                batch.append(_pack_frame(wire.FRAME, _FRAME_BODY_SIZE, stamp, code, ts, id_word, 0, dlc, data))
-                self._batch_counts[_FRAME] += 1
-                continue
-            try:
-                frame = CanFrame.from_raw(id_word, dlc, data, ts)
-            except (FrameError, TypeError):
-                self._encode_errors += 1
-                self._counts_sent = False
-                continue
-            self.log_frame(direction, frame)
+        batch = self._batch
+        batch.append((self._stamp(), code, timestamp_ns or self._clock_ns(), frames))
+        self._batch_counts[_FRAME] += len(frames)
         if len(batch) >= self._batch_limit:
             self._send()
 
@@ -350,20 +342,43 @@ class FlightRecorder:
             self._stopped = True  # the recorder process is gone; its status says why
 
     def _packed(self) -> bytes:
-        """The batch's records as bytes: the states' rows packed now (one that cannot be is counted, not sent)."""
+        """The batch's records as bytes: the states' rows and the frames packed now (one that cannot be
+        is counted, not sent)."""
         parts: list[bytes] = []
         pack = self._pack_state_row
         for item in self._batch:
             if type(item) is bytes:
                 parts.append(item)
-                continue
-            try:
-                parts.append(pack(*item))  # type: ignore[misc]
-            except Exception:  # noqa: BLE001 - counted; the loop goes on
-                self._encode_errors += 1
-                self._counts_sent = False
-                self._batch_counts[_STATE] -= 1
+            elif len(item) == 2:  # (log time, state row)
+                try:
+                    parts.append(pack(*item))  # type: ignore[misc]
+                except Exception:  # noqa: BLE001 - counted; the loop goes on
+                    self._not_packed(_STATE)
+            else:
+                self._pack_frames(parts, *item)  # type: ignore[misc]
         return b"".join(parts)
+
+    def _pack_frames(self, parts: list[bytes], stamp: int, code: int, ts: int, frames: Sequence[RawFrame]) -> None:
+        """:meth:`log_raw_frames`'s frames as FRAME records (the body of ``wire.pack_frame``, inlined)."""
+        frame_kind, size = wire.FRAME, _FRAME_BODY_SIZE
+        for raw in frames:
+            try:
+                id_word, dlc, _bus_ns, data = raw
+                if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC:  # a standard data frame: no flags
+                    parts.append(_pack_frame(frame_kind, size, stamp, code, ts, id_word, 0, dlc, data))
+                    continue
+                frame = CanFrame.from_raw(id_word, dlc, data, ts)
+                flags = (frame.is_extended_id and 1) | (frame.is_remote_frame and 2) | (frame.is_error_frame and 4)
+                parts.append(_pack_frame(frame_kind, size, stamp, code, ts, frame.arbitration_id, flags,
+                                         len(frame.data), frame.data))
+            except Exception:  # noqa: BLE001 - counted; the loop goes on
+                self._not_packed(_FRAME)
+
+    def _not_packed(self, kind: int) -> None:
+        """A deferred record that could not be packed: an encode error, no longer in the batch's counts."""
+        self._encode_errors += 1
+        self._counts_sent = False
+        self._batch_counts[kind] -= 1
 
     def _counts_record(self) -> bytes:
         return wire.pack_counts(self._dropped, self._encode_errors)
