@@ -59,21 +59,18 @@ from typing import Any
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
-from spray_hil.controller import ControlOutput, DriveOutput, WheelInternals
+from spray_hil.controller import ControlOutput, DriveOutput
 from spray_hil.controller_kernel import make_controller
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.protocol import DriveState, describe_faults
 from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
-from spray_hil.streaming import LogHistogram, StreamingMetrics, wrap_angle
-from spray_hil.trace import TraceWindow
-from spray_hil.state import SCHEMA_VERSION, StateRow
-from spray_hil.trajectories import ReferenceSample, end_time_s, make_trajectory
+from spray_hil.runtime.cycle_books import CycleBooks
+from spray_hil.trajectories import end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
 UNTIL_STOPPED = math.inf  # ``duration_s``: until a stop request, a signal or the end of the trajectory
-_STATE_NAMES = {int(s): s.name for s in DriveState}  # DriveState(code).name costs an enum call per wheel and cycle
 
 
 @dataclass
@@ -107,17 +104,6 @@ def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
             time.sleep((left - spin_ns) / 1e9)
 
 
-#: what :meth:`ControlLoop._account` needs of one cycle: t (s), pose, reference, voltages,
-#: currents, sliding variables, estimated speeds; jitter, latency (−1: no feedback), compute (ns)
-_Sample = tuple[float, Pose, ReferenceSample, tuple[float, float], tuple[float, float], tuple[float, float],
-                tuple[float, float], int, int, int]
-#: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
-#: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
-#: (a real-time cycle wakes after sleeping most of it) at twice the CPU or more; 16 cycles' booking
-#: (≈ 0.1 ms here) stays small beside a period, after the cycle's SYNC has left
-_ACCOUNT_BATCH = 16
-
-
 @dataclass(slots=True, eq=False)
 class _Run:
     """The bookkeeping of one :meth:`ControlLoop.run`: fixed-size buffers taken up front, counters, the last exchange."""
@@ -126,11 +112,7 @@ class _Run:
     k0: int
     k: int
     timeout_ns: int  # how long one exchange waits for feedback
-    trace: TraceWindow  # the last hil.loop.trace_window_s, for figures
-    metrics: StreamingMetrics
-    jitter_ns: LogHistogram  # |start − deadline|
-    latency_ns: LogHistogram  # SYNC → feedback, cycles with feedback only
-    compute_ns: LogHistogram  # feedback → recorded
+    books: CycleBooks  # the state rows, metrics, trace window and timing histograms
     cpu0_ns: int
     t0_ns: int = 0  # the clock at cycle 0: cycle k is due at t0 + k·T
     fb: WheelFeedback = field(init=False)  # the latest feedback (stale while coasting)
@@ -147,7 +129,6 @@ class _Run:
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
     sent_k: int = -1  # real time: the cycle whose SYNC was sent last
     unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent
-    pending: list[_Sample] = field(default_factory=list)  # cycles not yet in the metrics, trace and histograms
 
 
 class ControlLoop:
@@ -179,8 +160,6 @@ class ControlLoop:
         self.lockstep = hil.loop.time_mode == "lockstep"
         self._stop_reason = ""
         self._stop = threading.Event()
-        self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
-        self._robot_name, self._controller_kind = cfg.robot.name, cfg.controller.kind  # every cycle's row
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
         self._health_every = max(1, round(10_000_000 / self.period_ns))
         self.speed_limit_rad_s = (hil.loop.max_speed_estimate_ratio * cfg.drive.supply_voltage_v
@@ -210,8 +189,7 @@ class ControlLoop:
         run = self._run
         if run is None:
             return 0
-        return (run.trace.nbytes + run.metrics.nbytes + run.jitter_ns.nbytes + run.latency_ns.nbytes
-                + run.compute_ns.nbytes)
+        return run.books.nbytes
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
@@ -276,9 +254,8 @@ class ControlLoop:
             1, int(self.hil.loop.feedback_timeout_fraction * self.period_ns)
         )
         self._k = k0
-        self._run = _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, trace=TraceWindow(window),
-                         metrics=StreamingMetrics(self.cfg.scenario.settle_tolerance_m), jitter_ns=LogHistogram(),
-                         latency_ns=LogHistogram(), compute_ns=LogHistogram(), cpu0_ns=time.process_time_ns())
+        books = CycleBooks(self.cfg, self.scenario, self.trajectory, window, self._sink)
+        self._run = _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, books=books, cpu0_ns=time.process_time_ns())
         return self._run
 
     # ----------------------------------------------------------------- steps
@@ -568,8 +545,8 @@ class ControlLoop:
             run.implausible = 0
 
     def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
-        """Sample k's timing accounts, metrics and trace-window row (booked :data:`_ACCOUNT_BATCH` cycles at
-        a time, :meth:`_account`), history, state to the sinks, ``on_cycle``.
+        """Sample k's timing, its row to the books and the sinks (:class:`~spray_hil.runtime.cycle_books.CycleBooks`),
+        history, ``on_cycle``.
 
         Real time: ``jitter`` is the period's wake-up lateness, ``compute`` its work from the wake-up
         (collect, control, send, this); lockstep: feedback read → recorded.
@@ -579,39 +556,12 @@ class ControlLoop:
         jitter = start_ns - deadline_ns if not self.lockstep else 0
         latency = fb.received_ns - fb.sync_sent_ns if got_feedback else -1
         compute = done - (fb.received_ns if self.lockstep else start_ns)
-        t_ns = k * self.period_ns
-        t_s = t_ns * 1e-9
-        ref = self.trajectory.sample(t_s)
-        pending = run.pending
-        pending.append((t_s, out.pose, ref, out.voltage_v, fb.current_a, (out.left.sliding_s, out.right.sliding_s),
-                        (out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s), jitter, latency, compute))
-        if len(pending) >= _ACCOUNT_BATCH:
-            self._account(run)
+        run.books.book(k, out, fb, jitter, latency, compute, run.overruns)
         if self.keep_history:
             run.history_u.append(out.voltage_v)
             run.history_c.append(fb.counts)
-        if not self._sink.empty:
-            self._sink.log_state_row(self._state_row(
-                k, t_ns, out, ref, fb, jitter, latency, compute, run.overruns,
-            ))
         if self._on_cycle is not None:
             self._on_cycle(k, out)
-
-    def _account(self, run: _Run) -> None:
-        """The pending cycles into the metrics, the trace window and the timing histograms, in order."""
-        metrics, trace, path_distance = run.metrics, run.trace, self.trajectory.path_distance
-        jitter_ns, latency_ns, compute_ns = run.jitter_ns, run.latency_ns, run.compute_ns
-        for t_s, p, ref, voltage_v, current_a, sliding, speed, jitter, latency, compute in run.pending:
-            jitter_ns.add(abs(jitter))
-            if latency >= 0:
-                latency_ns.add(latency)
-            compute_ns.add(compute)
-            path_m = path_distance(p.x_m, p.y_m)
-            metrics.add(t_s, math.hypot(p.x_m - ref.x_m, p.y_m - ref.y_m), path_m, wrap_angle(ref.theta_rad - p.theta_rad),
-                        voltage_v, current_a)
-            trace.add(t_s, (p.x_m, p.y_m, p.theta_rad), (ref.x_m, ref.y_m, ref.theta_rad), path_m, voltage_v, current_a,
-                      sliding, speed)
-        run.pending.clear()
 
     # ----------------------------------------------------------------- safety
 
@@ -642,11 +592,12 @@ class ControlLoop:
 
     def _result(self, run: _Run, stop: SafetyStop | None) -> LoopResult:
         """The summary from the streamed metrics and histograms; the trace is the last window."""
-        self._account(run)
+        books = run.books
+        books.flush()
         cpu = time.process_time_ns() - run.cpu0_ns
-        trace = run.trace.trace()
-        cycles = run.metrics.n
-        metrics: dict[str, Any] = run.metrics.result()
+        trace = books.trace.trace()
+        cycles = books.metrics.n
+        metrics: dict[str, Any] = books.metrics.result()
         wall = (time.monotonic_ns() - run.t0_ns - run.k0 * self.period_ns) * 1e-9 if cycles else math.nan
         timing = {
             "time_mode": self.hil.loop.time_mode,
@@ -659,37 +610,8 @@ class ControlLoop:
             "late_skips": run.late_skips,
             "late_samples": run.late_samples,
             "startup_syncs": self.startup_syncs,
-            "jitter_us": run.jitter_ns.percentiles(),
-            "latency_us": run.latency_ns.percentiles(),
-            "compute_us": run.compute_ns.percentiles(),
+            **books.timing(),
             "cpu_us_per_cycle": cpu / max(cycles, 1) / 1e3,
         }
         fault = "" if stop is None else stop.reason
         return LoopResult(cycles, metrics, timing, fault, self._stop_reason, trace, run.history_u, run.history_c)
-
-    def _state_row(
-        self, k: int, t_ns: int, out: ControlOutput, ref: ReferenceSample, fb: WheelFeedback,
-        jitter_ns: int, latency_ns: int, compute_ns: int, overruns: int,
-    ) -> StateRow:
-        """The cycle's LoopState as its row (the one place the loop builds it; order: ROW_FIELDS).
-
-        One tuple instead of three frozen objects: the recorder packs it as it is, telemetry
-        builds the LoopState in its own thread for the samples it publishes.
-        """
-        p, lw, rw = out.pose, out.left, out.right
-        le, re_ = lw.estimate, rw.estimate
-        g = self._wheel_per_motor
-        current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
-        return (
-            SCHEMA_VERSION, self._robot_name, t_ns, k, self._controller_kind, self.scenario,
-            ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
-            out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m),
-            # left, then right: WHEEL_FIELDS
-            le.angle_rad, le.angle_rad * g, le.speed_rad_s, le.speed_rad_s * g, lw.desired_angle_rad,
-            lw.error_rad, lw.error_rate_rad_s, lw.error_accel_rad_s2, lw.sliding_s, lw.voltage_v,
-            current[0], _STATE_NAMES[state[0]], int(flags[0]),
-            re_.angle_rad, re_.angle_rad * g, re_.speed_rad_s, re_.speed_rad_s * g, rw.desired_angle_rad,
-            rw.error_rad, rw.error_rate_rad_s, rw.error_accel_rad_s2, rw.sliding_s, rw.voltage_v,
-            current[1], _STATE_NAMES[state[1]], int(flags[1]),
-            self.period_ns, jitter_ns, latency_ns, compute_ns, overruns, False, "",
-        )

@@ -1,0 +1,133 @@
+"""What the control loop books of every cycle: its state row, the timing histograms, the streaming metrics, the trace window.
+
+Pure bookkeeping, apart from handing each row to the loop's sinks (the recorder and telemetry,
+which never block). :class:`CycleBooks` takes its fixed-size buffers when a run begins
+(:mod:`spray_hil.streaming`, :class:`~spray_hil.trace.TraceWindow`): a run of a shift holds no
+more than a run of a minute.
+
+Each cycle becomes one :data:`~spray_hil.state.StateRow` (the LoopState's fields in
+``ROW_FIELDS`` order), built once: the sinks get it as it is, and the metrics, the trace and the
+histograms read theirs from it, :data:`ACCOUNT_BATCH` cycles at a time.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from spray_hil.config import Config, ScenarioName
+from spray_hil.controller import ControlOutput
+from spray_hil.drivers.base import WheelFeedback
+from spray_hil.protocol import DriveState
+from spray_hil.sinks import SinkFanout
+from spray_hil.state import ROW_INDEX, SCHEMA_VERSION, StateRow
+from spray_hil.streaming import LogHistogram, StreamingMetrics, wrap_angle
+from spray_hil.trace import TraceWindow
+from spray_hil.trajectories import Trajectory
+
+#: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
+#: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
+#: (a real-time cycle wakes after sleeping most of it) at twice the CPU or more; 16 cycles' booking
+#: (≈ 0.1 ms here) stays small beside a period, after the cycle's SYNC has left
+ACCOUNT_BATCH = 16
+
+_STATE_NAMES = {int(s): s.name for s in DriveState}  # DriveState(code).name costs an enum call per wheel and cycle
+
+# where flush finds its numbers in a row
+_T, _REF_X, _REF_Y, _REF_TH, _X, _Y, _TH = (ROW_INDEX[n] for n in (
+    "t_ns", "ref_x_m", "ref_y_m", "ref_theta_rad", "x_m", "y_m", "theta_rad"))
+_U_L, _U_R, _I_L, _I_R, _S_L, _S_R, _W_L, _W_R = (ROW_INDEX[n] for n in (
+    "left.voltage_v", "right.voltage_v", "left.current_a", "right.current_a", "left.sliding_s", "right.sliding_s",
+    "left.motor_speed_rad_s", "right.motor_speed_rad_s"))
+_JITTER, _LATENCY, _COMPUTE = ROW_INDEX["jitter_ns"], ROW_INDEX["latency_ns"], ROW_INDEX["compute_ns"]
+
+
+class CycleBooks:
+    """One run's books: ``book`` each cycle, ``flush`` before reading them (``metrics``, ``trace``, the histograms).
+
+    ``window`` is the trace window's length in cycles; ``sink`` gets every cycle's row.
+    """
+
+    __slots__ = ("metrics", "trace", "jitter_ns", "latency_ns", "compute_ns", "_pending", "_sink", "_sample",
+                 "_path_distance", "_robot", "_controller", "_scenario", "_wheel_per_motor", "_period_ns")
+
+    def __init__(self, cfg: Config, scenario: ScenarioName, trajectory: Trajectory, window: int,
+                 sink: SinkFanout) -> None:
+        self.metrics = StreamingMetrics(cfg.scenario.settle_tolerance_m)
+        self.trace = TraceWindow(window)  # the last hil.loop.trace_window_s, for figures
+        self.jitter_ns = LogHistogram()  # |start − deadline|
+        self.latency_ns = LogHistogram()  # SYNC → feedback, cycles with feedback only
+        self.compute_ns = LogHistogram()  # the cycle's work (see ControlLoop._record)
+        self._pending: list[StateRow] = []  # cycles not yet in the metrics, trace and histograms
+        self._sink = sink
+        self._sample, self._path_distance = trajectory.sample, trajectory.path_distance
+        self._robot, self._controller, self._scenario = cfg.robot.name, cfg.controller.kind, scenario
+        self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
+        self._period_ns = cfg.controller.period_ns
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffers: fixed when the books are opened, whatever the cycle count."""
+        return (self.trace.nbytes + self.metrics.nbytes + self.jitter_ns.nbytes + self.latency_ns.nbytes
+                + self.compute_ns.nbytes)
+
+    def book(self, k: int, out: ControlOutput, fb: WheelFeedback, jitter_ns: int, latency_ns: int,
+             compute_ns: int, overruns: int) -> None:
+        """Cycle ``k``'s row, to the sinks now and to the books with its batch; ``latency_ns`` −1: no feedback."""
+        t_ns = k * self._period_ns
+        row = self._row(k, t_ns, out, fb, jitter_ns, latency_ns, compute_ns, overruns)
+        pending = self._pending
+        pending.append(row)
+        if len(pending) >= ACCOUNT_BATCH:
+            self.flush()
+        if not self._sink.empty:
+            self._sink.log_state_row(row)
+
+    def flush(self) -> None:
+        """The pending cycles into the metrics, the trace window and the timing histograms, in order."""
+        metrics, trace, path_distance = self.metrics, self.trace, self._path_distance
+        jitter_ns, latency_ns, compute_ns = self.jitter_ns, self.latency_ns, self.compute_ns
+        for r in self._pending:
+            jitter_ns.add(abs(r[_JITTER]))
+            latency = r[_LATENCY]
+            if latency >= 0:
+                latency_ns.add(latency)
+            compute_ns.add(r[_COMPUTE])
+            t_s, x, y, ref_x, ref_y, ref_th = r[_T] * 1e-9, r[_X], r[_Y], r[_REF_X], r[_REF_Y], r[_REF_TH]
+            path_m = path_distance(x, y)
+            voltage_v, current_a = (r[_U_L], r[_U_R]), (r[_I_L], r[_I_R])
+            metrics.add(t_s, math.hypot(x - ref_x, y - ref_y), path_m, wrap_angle(ref_th - r[_TH]), voltage_v, current_a)
+            trace.add(t_s, (x, y, r[_TH]), (ref_x, ref_y, ref_th), path_m, voltage_v, current_a, (r[_S_L], r[_S_R]),
+                      (r[_W_L], r[_W_R]))
+        self._pending.clear()
+
+    def timing(self) -> dict[str, Any]:
+        """The histograms' percentiles (µs) under the loop summary's keys; call :meth:`flush` first."""
+        return {"jitter_us": self.jitter_ns.percentiles(), "latency_us": self.latency_ns.percentiles(),
+                "compute_us": self.compute_ns.percentiles()}
+
+    def _row(self, k: int, t_ns: int, out: ControlOutput, fb: WheelFeedback, jitter_ns: int, latency_ns: int,
+             compute_ns: int, overruns: int) -> StateRow:
+        """The cycle's LoopState as its row (the one place the loop builds it; order: ROW_FIELDS).
+
+        One tuple instead of three frozen objects: the recorder packs it as it is, telemetry
+        builds its JSON in its own thread for the samples it publishes.
+        """
+        ref = self._sample(t_ns * 1e-9)
+        p, lw, rw = out.pose, out.left, out.right
+        le, re_ = lw.estimate, rw.estimate
+        g = self._wheel_per_motor
+        current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
+        return (
+            SCHEMA_VERSION, self._robot, t_ns, k, self._controller, self._scenario,
+            ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
+            out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m),
+            # left, then right: WHEEL_FIELDS
+            le.angle_rad, le.angle_rad * g, le.speed_rad_s, le.speed_rad_s * g, lw.desired_angle_rad,
+            lw.error_rad, lw.error_rate_rad_s, lw.error_accel_rad_s2, lw.sliding_s, lw.voltage_v,
+            current[0], _STATE_NAMES[state[0]], int(flags[0]),
+            re_.angle_rad, re_.angle_rad * g, re_.speed_rad_s, re_.speed_rad_s * g, rw.desired_angle_rad,
+            rw.error_rad, rw.error_rate_rad_s, rw.error_accel_rad_s2, rw.sliding_s, rw.voltage_v,
+            current[1], _STATE_NAMES[state[1]], int(flags[1]),
+            self._period_ns, jitter_ns, latency_ns, compute_ns, overruns, False, "",
+        )
