@@ -39,17 +39,27 @@ class DriveAction(Enum):
     ESTOP = "estop"
 
 
-@dataclass(frozen=True, slots=True)
+# The three below are built every control cycle: their __init__ sets the slots directly, where the
+# generated frozen one goes through object.__setattr__ per field at twice the cost or more
+
+
+@dataclass(frozen=True, slots=True, init=False)
 class WheelCommand:
     """Terminal voltages for the next control period. ``enable=False`` keeps the drives'
     watchdogs fed while requesting 0 V."""
 
     left_v: float
     right_v: float
-    enable: bool = True
+    enable: bool
+
+    def __init__(self, left_v: float, right_v: float, enable: bool = True) -> None:
+        s0, s1, s2 = _set_command
+        s0(self, left_v)
+        s1(self, right_v)
+        s2(self, enable)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class RawWheelFeedback:
     """What a backend returns from one exchange (counts still wrapping)."""
 
@@ -62,8 +72,21 @@ class RawWheelFeedback:
     sync_sent_ns: int
     received_ns: int
 
+    def __init__(self, cycle: int, raw_counts: tuple[int, int], current_a: tuple[float, float],
+                 drive_state: tuple[DriveState, DriveState], fault_flags: tuple[int, int],
+                 cmd_fresh: tuple[bool, bool], sync_sent_ns: int, received_ns: int) -> None:
+        s0, s1, s2, s3, s4, s5, s6, s7 = _set_raw_feedback
+        s0(self, cycle)
+        s1(self, raw_counts)
+        s2(self, current_a)
+        s3(self, drive_state)
+        s4(self, fault_flags)
+        s5(self, cmd_fresh)
+        s6(self, sync_sent_ns)
+        s7(self, received_ns)
 
-@dataclass(frozen=True, slots=True)
+
+@dataclass(frozen=True, slots=True, init=False)
 class WheelFeedback:
     """Both drives' samples for one SYNC.
 
@@ -83,7 +106,25 @@ class WheelFeedback:
     fault_flags: tuple[int, int]
     sync_sent_ns: int
     received_ns: int
-    cmd_fresh: tuple[bool, bool] = (False, False)
+    cmd_fresh: tuple[bool, bool]
+
+    def __init__(self, cycle: int, counts: tuple[int, int], raw_counts: tuple[int, int], current_a: tuple[float, float],
+                 drive_state: tuple[DriveState, DriveState], fault_flags: tuple[int, int], sync_sent_ns: int,
+                 received_ns: int, cmd_fresh: tuple[bool, bool] = (False, False)) -> None:
+        s0, s1, s2, s3, s4, s5, s6, s7, s8 = _set_feedback
+        s0(self, cycle)
+        s1(self, counts)
+        s2(self, raw_counts)
+        s3(self, current_a)
+        s4(self, drive_state)
+        s5(self, fault_flags)
+        s6(self, sync_sent_ns)
+        s7(self, received_ns)
+        s8(self, cmd_fresh)
+
+
+_set_command, _set_raw_feedback, _set_feedback = (
+    tuple(cls.__dict__[name].__set__ for name in cls.__slots__) for cls in (WheelCommand, RawWheelFeedback, WheelFeedback))
 
 
 @dataclass(frozen=True, slots=True)

@@ -77,9 +77,10 @@ class LoopSafety:
 
     def _check_drives(self, fb: WheelFeedback, start_ns: int) -> None:
         """A drive in FAULT, or (real time) a drive whose heartbeat stopped: a safety stop."""
-        for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
-            if state == DriveState.FAULT:
-                raise SafetyStop("drive_fault", f"{side} drive reports FAULT: {describe_faults(flags)}", start_ns)
+        if DriveState.FAULT in fb.drive_state:
+            for side, state, flags in zip(("left", "right"), fb.drive_state, fb.fault_flags):
+                if state == DriveState.FAULT:
+                    raise SafetyStop("drive_fault", f"{side} drive reports FAULT: {describe_faults(flags)}", start_ns)
         # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
         if not self.lockstep and self._k % self._health_every == 0:
             try:
