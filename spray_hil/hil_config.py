@@ -150,6 +150,11 @@ class TelemetryConfig(Frozen):
         description="Zenoh config keys ('/'-separated, e.g. 'listen/endpoints', "
                     "'transport/link/tls/root_ca_certificate') set on top of the file or our defaults")
     queue_size: int = Field(64, ge=1, le=1_000_000)
+    max_delay_s: float = Field(
+        0.06, ge=0, le=10,
+        description="the longest a sample waits before the publishing thread puts it: the thread wakes once per "
+                    "this many samples' worth (each keeps its own timestamp), not once per sample, which saves the "
+                    "controller's process a wake-up's CPU per sample; 0: every sample at once. Faults go out at once")
 
     @field_validator("key_prefix")
     @classmethod

@@ -228,6 +228,10 @@ class TelemetryPublisher:
         self._wall_clock_ns = wall_clock_ns
         self._start_ns = clock_ns()
         self._every = max(1, round(loop_rate_hz / cfg.rate_hz))
+        # samples offered per wake-up of the publishing thread: each wake-up costs the controller's
+        # process more CPU than the encoding and the put that follow it (≈ 100 µs a sample one at
+        # a time here, ≈ 35 µs five in a row: tools/bench_telemetry_thread.py); never more than the queue holds
+        self._wake_every = max(1, min(int(cfg.max_delay_s * cfg.rate_hz + 1e-9), cfg.queue_size))
         self._countdown = 1  # the first state goes out at once
         # (sample, wall-clock Unix ns when the loop handed it over): the Zenoh timestamp
         # a LoopState, or the row of one (spray_hil.state.ROW_FIELDS), built into one in this
@@ -299,7 +303,8 @@ class TelemetryPublisher:
             return
         self._offered += 1
         self._queue.append((state, self._wall_clock_ns()))  # a full deque drops its oldest entry
-        self._wake.set()
+        if self._offered % self._wake_every == 1 % self._wake_every:  # the first at once, then a batch each
+            self._wake.set()
 
     def offer_row(self, row: StateRow) -> None:
         """:meth:`offer` of the LoopState whose row this is (spray_hil.state.ROW_FIELDS)."""

@@ -169,6 +169,42 @@ def test_decimation_and_fault_lane(endpoint: str, local_subscriber: Any) -> None
     assert pub.stats().faults_published == 1
 
 
+class WakeCounter:
+    """Counts the loop's wake-ups of the publishing thread (its event's ``set``), passing them on."""
+
+    def __init__(self, event: threading.Event) -> None:
+        self.sets = 0
+        self._set = event.set
+        event.set = self  # type: ignore[method-assign]
+
+    def __call__(self) -> None:
+        self.sets += 1
+        self._set()
+
+
+@pytest.mark.parametrize(("max_delay_s", "per_wake"), [(0.0, 1), (0.06, 3), (0.1, 5)])
+def test_the_loop_wakes_the_publisher_once_a_batch_and_every_sample_arrives_stamped(
+        endpoint: str, local_subscriber: Any, max_delay_s: float, per_wake: int) -> None:
+    _, states, faults = local_subscriber
+    cfg = TelemetryConfig(listen=(endpoint,), rate_hz=50.0, max_delay_s=max_delay_s)
+    with TelemetryPublisher(cfg, "asr-01", loop_rate_hz=50.0) as pub:
+        offer_until(pub, lambda: states, "the local subscriber to connect", first_cycle=10**6)
+        wait_until(lambda: pub.stats().published == pub.stats().offered, 30, "probe drain")
+        time.sleep(0.1)
+        states.clear()
+        wake = WakeCounter(pub._wake)
+        before = pub.stats().offered
+        for cycle in range(30):
+            pub.offer(example_state(cycle=cycle))
+        wait_until(lambda: len(states) >= 30, 30, "all 30 states")
+        assert pub.stats().offered - before == 30
+        assert wake.sets == 30 // per_wake  # one wake-up per batch, not per sample
+        pub.offer_fault(123, "left_drive", "OVERCURRENT", "9.1 A for 5 ms")
+        assert wake.sets == 30 // per_wake + 1  # a fault wakes it at once
+        wait_until(lambda: faults, 30, "the fault")
+    assert [from_json_dict(json.loads(b)).cycle for b in states] == list(range(30))
+
+
 def test_publisher_is_a_loop_sink_states_and_faults_published(endpoint: str, local_subscriber: Any) -> None:
     """Through the sink protocol: states and faults go out, frames and events are not streamed."""
     from spray_hil.frames import CanFrame
@@ -290,6 +326,8 @@ def test_config_validation() -> None:
         TelemetryConfig(mode="client")
     with pytest.raises(pydantic.ValidationError, match="key_prefix"):
         TelemetryConfig(key_prefix="a/*")
+    with pytest.raises(pydantic.ValidationError, match="max_delay_s"):
+        TelemetryConfig(max_delay_s=-0.1)
     with pytest.raises(ConfigError, match="loop_rate_hz"):
         TelemetryPublisher(TelemetryConfig(enabled=False), "asr-01", 0.0)
 
