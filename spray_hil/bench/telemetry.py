@@ -218,11 +218,13 @@ def bench_costs(seconds: float, workdir: Path) -> dict[str, Any]:
     }
 
 
-def bench_latency(seconds: float, rate_hz: float, workdir: Path) -> dict[str, Any]:
+def bench_latency(seconds: float, rate_hz: float, workdir: Path, max_delay_s: float | None = None) -> dict[str, Any]:
+    """Loop -> subscriber latency; ``max_delay_s`` None: the shipped batching of wake-ups, 0: each sample at once."""
     endpoint = _free_endpoint()
     n = max(50, int(seconds * rate_hz))
-    result_file = workdir / f"latency_{rate_hz:g}.json"
-    cfg = TelemetryConfig(listen=(endpoint,), rate_hz=rate_hz, queue_size=1024)
+    result_file = workdir / f"latency_{rate_hz:g}_{max_delay_s}.json"
+    batching = {} if max_delay_s is None else {"max_delay_s": max_delay_s}
+    cfg = TelemetryConfig(listen=(endpoint,), rate_hz=rate_hz, queue_size=1024, **batching)
     with TelemetryPublisher(cfg, "bench", LOOP_HZ) as pub:
         child = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(n),
                                   str(result_file)], stdout=subprocess.PIPE, text=True)
@@ -242,7 +244,7 @@ def bench_latency(seconds: float, rate_hz: float, workdir: Path) -> dict[str, An
             _loop(100, body)
         child.communicate(timeout=30)
     latencies = json.loads(result_file.read_text())
-    return {"rate_hz": rate_hz, **_summary_us([float(v) for v in latencies]),
+    return {"rate_hz": rate_hz, "max_delay_s": cfg.max_delay_s, **_summary_us([float(v) for v in latencies]),
             "dropped": pub.stats().dropped}
 
 
@@ -250,6 +252,7 @@ def run_benchmark(seconds: float = 5.0) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         return {"costs": bench_costs(seconds, Path(tmp)),
                 "latency_50hz": bench_latency(seconds, 50.0, Path(tmp)),
+                "latency_50hz_at_once": bench_latency(seconds, 50.0, Path(tmp), max_delay_s=0.0),
                 "latency_1khz": bench_latency(seconds, 1000.0, Path(tmp))}
 
 
@@ -267,8 +270,11 @@ def _print_table(result: dict[str, Any]) -> None:
             ("loop lateness, idle process", c["lateness_baseline"]),
             ("Foxglove log_state() (50 Hz, client subscribed)", c["foxglove_log_state"]),
             ("loop lateness, telemetry + recorder + Foxglove", c["lateness_with_telemetry_recorder_foxglove"]),
-            ("latency loop->subscriber @ 50 Hz", result["latency_50hz"]),
-            ("latency loop->subscriber @ 1 kHz", result["latency_1khz"])]
+            (f"latency loop->subscriber @ 50 Hz (wake-ups per {result['latency_50hz']['max_delay_s']:g} s)",
+             result["latency_50hz"]),
+            ("latency loop->subscriber @ 50 Hz (each sample at once)", result["latency_50hz_at_once"]),
+            (f"latency loop->subscriber @ 1 kHz (wake-ups per {result['latency_1khz']['max_delay_s']:g} s)",
+             result["latency_1khz"])]
     for name, s in rows:
         if s is None:
             table.add_row(name, "-", "-", "not installed (spray-hil[foxglove])")
