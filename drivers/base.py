@@ -24,8 +24,9 @@ from enum import Enum
 from types import MappingProxyType, TracebackType
 from typing import TYPE_CHECKING, Any, Self
 
+from spray_hil.counters import sign_extend, unwrap_counts
 from spray_hil.errors import BusError, ConfigError
-from spray_hil.protocol import DriveState, FaultFlags, Heartbeat, sign_extend, unwrap_counts
+from spray_hil.protocol import DriveState, FaultFlags, Heartbeat
 
 if TYPE_CHECKING:
     from spray_hil.drivers.transport import TransportConfig

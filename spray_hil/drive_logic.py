@@ -43,6 +43,7 @@ from types import MappingProxyType
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from spray_hil.counters import alive_step, next_session
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
     CURRENT_SCALE_A,
@@ -60,11 +61,9 @@ from spray_hil.protocol import (
     RejectReason,
     Sync,
     VoltageCommand,
-    alive_step,
     classify,
     current_to_raw,
     decode,
-    next_session,
 )
 
 

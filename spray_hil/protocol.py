@@ -1,4 +1,4 @@
-"""Drive CAN protocol: pure codec, configuration and bus-load arithmetic.
+"""Drive CAN protocol: the message types, their pure codec and the protocol configuration.
 
 The wire layout's source of truth is ``spray_hil/spray_drive.dbc`` (the tests
 decode this codec's frames with cantools against it, both directions);
@@ -11,6 +11,10 @@ Commands and addressed NMT frames also carry the target drive's *session*
 (announced in its heartbeat), so a frame recorded in one session is refused in
 any later one (docs/protocol.md, "Freshness"). Stateful checks (session,
 alive-counter window, watchdog) live in :mod:`spray_hil.drive_logic`.
+
+Beside the codec, each in its own module: the check byte (:mod:`spray_hil.crc`), the
+wrapping counters' arithmetic (:mod:`spray_hil.counters`) and the bus-load budget
+(:mod:`spray_hil.bus_load`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from spray_hil.crc import frame_crc
 from spray_hil.errors import FrameError
 from spray_hil.frames import STD_ID_MAX, CanFrame
 
@@ -209,58 +214,11 @@ class Sync:
 Message = VoltageCommand | Feedback | Heartbeat | NmtCommand | Sync
 
 
-# --------------------------------------------------------------------- CRC
-def _crc8_table(poly: int) -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC8H2F = _crc8_table(0x2F)
-
-
-def crc8_autosar(data: bytes) -> int:
-    """CRC-8/AUTOSAR (8H2F): poly 0x2F, init 0xFF, no reflection, xorout 0xFF.
-
-    Check value: ``crc8_autosar(b"123456789") == 0xDF``. Chosen over SAE J1850
-    (0x1D) because 0x2F keeps Hamming distance 4 over the short payloads here.
-    """
-    crc = 0xFF
-    for byte in data:
-        crc = _CRC8H2F[crc ^ byte]
-    return crc ^ 0xFF
-
-
-def frame_crc(arbitration_id: int, body: bytes) -> int:
-    """CRC of a frame: over the 11-bit id (little-endian, 2 bytes) then the payload sans CRC byte."""
-    if not 0 <= arbitration_id <= 0xFFFF:  # what bytes() refuses, refused as before
-        return crc8_autosar(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + body)
-    # crc8_autosar over the id's two bytes and the body, without building the joined bytes
-    table = _CRC8H2F
-    crc = crc_after_id(arbitration_id)
-    for byte in body:
-        crc = table[crc ^ byte]
-    return crc ^ 0xFF
-
-
-def crc_after_id(arbitration_id: int) -> int:
-    """The CRC-8/AUTOSAR register after a frame's two id bytes (init 0xFF, before the payload, no xorout).
-
-    A codec that sends one id often keeps it: :func:`frame_crc` goes on from it over the payload.
-    """
-    table = _CRC8H2F
-    return table[table[0xFF ^ (arbitration_id & 0xFF)] ^ (arbitration_id >> 8)]
-
-
+# ------------------------------------------------------------------ encode
 def _seal(arbitration_id: int, body: bytes, timestamp_ns: int) -> CanFrame:
     return CanFrame(arbitration_id, body + bytes((frame_crc(arbitration_id, body),)), timestamp_ns=timestamp_ns)
 
 
-# ------------------------------------------------------------------ encode
 _CMD_ENABLE = 0x1000  # bit 12 of command bytes 2-3, above the 12-bit alive counter
 _CMD_RESERVED = 0xE000
 
@@ -530,118 +488,3 @@ def _frame_text(frame: CanFrame) -> str:
     ident = f"{frame.arbitration_id:08X}" if frame.is_extended_id else f"{frame.arbitration_id:03X}"
     flags = "R" if frame.is_remote_frame else ("E" if frame.is_error_frame else "")
     return f"{ident}#{flags}{frame.data.hex().upper()}"
-
-
-# ----------------------------------------------------------------- helpers
-def alive_step(last: int | None, new: int, window: int) -> RejectReason | None:
-    """Judge an alive counter against the last accepted one (None = no reference yet).
-
-    Accepted iff ``(new - last) mod 4096`` is in ``1..window``: 0 is a repeat,
-    anything larger a stale or replayed frame (a backwards step shows up as a
-    large forward one). Returns None when acceptable, else the reason.
-    """
-    if last is None:
-        return None
-    step = (new - last) % ALIVE_MODULUS
-    if step == 0:
-        return RejectReason.REPEATED_COUNTER
-    return None if step <= window else RejectReason.STALE_COUNTER
-
-
-def unwrap_counts(prev_raw: int, raw: int, width: int) -> int:
-    """Signed delta from ``prev_raw`` to ``raw`` of a ``width``-bit wrapping counter.
-
-    The result lies in ``[-2^(width-1), 2^(width-1))``: correct as long as the
-    shaft moved less than half the counter range between two samples.
-    """
-    if not 1 <= width <= 64:
-        raise ValueError(f"counter width {width} outside 1..64")
-    modulus = 1 << width
-    delta = (raw - prev_raw) % modulus
-    return delta - modulus if delta >= modulus >> 1 else delta
-
-
-def sign_extend(raw: int, width: int) -> int:
-    """Interpret a raw ``width``-bit counter as two's complement (start value of an unwrapped count)."""
-    return raw - (1 << width) if raw >> (width - 1) & 1 else raw
-
-
-# ---------------------------------------------------------------- bus load
-def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
-    """Worst-case length in bits of one classical data frame, incl. stuffing and interframe space.
-
-    Davis et al. (2007): the 34 (standard) or 54 (extended) stuffable header
-    and CRC bits plus 8·dlc data bits can carry one stuff bit per 4 bits after
-    the first; 13 fixed-form bits follow (CRC delimiter, ACK, EOF, 3-bit IFS).
-    Standard id, 8 bytes: 135 bits; extended, 8 bytes: 160 bits.
-    """
-    if not 0 <= dlc <= 8:
-        raise ValueError(f"classical CAN DLC {dlc} outside 0..8")
-    stuffable = (54 if extended else 34) + 8 * dlc
-    return stuffable + (stuffable - 1) // 4 + 13
-
-
-@dataclass(frozen=True, slots=True)
-class BusLoad:
-    """Bus occupancy of the synchronous control exchange at one control rate and bitrate."""
-
-    bitrate_bps: int
-    control_rate_hz: float
-    bits_per_cycle: int  # n commands + SYNC + n feedbacks, worst case
-    heartbeat_bits_per_s: float
-    load: float  # fraction of the bitrate, 0..(>1 means it does not fit)
-    cycle_airtime_ns: int  # time the per-cycle frames occupy the wire
-
-    @property
-    def max_rate_hz_at_half_load(self) -> float:
-        return max_control_rate_hz(self.bitrate_bps, 0.5, self.bits_per_cycle, self.heartbeat_bits_per_s)
-
-
-def cycle_bits(n_drives: int = 2) -> int:
-    """Worst-case bits of one control cycle: n commands, one SYNC, n feedbacks."""
-    return n_drives * (frame_bits_worst_case(DLC_COMMAND) + frame_bits_worst_case(DLC_FEEDBACK)) + (
-        frame_bits_worst_case(DLC_SYNC)
-    )
-
-
-def next_session(session: int) -> int:
-    """The session a drive opens after accepting an addressed NMT frame in ``session``.
-
-    A step of one: no session value recurs until 65 536 NMT frames later, so a
-    recording can never match a later session of the same power-up.
-    """
-    return (session + 1) % SESSION_MODULUS
-
-
-def heartbeat_bits_per_s(n_drives: int = 2, heartbeat_period_ns: int = 100_000_000) -> float:
-    if heartbeat_period_ns <= 0:
-        raise ValueError(f"heartbeat_period_ns must be > 0, got {heartbeat_period_ns}")
-    return n_drives * frame_bits_worst_case(DLC_HEARTBEAT) * 1e9 / heartbeat_period_ns
-
-
-def max_control_rate_hz(bitrate_bps: int, load: float, bits_per_cycle: int, hb_bits_per_s: float) -> float:
-    """Highest control rate whose traffic (heartbeats included) stays within ``load`` of the bitrate."""
-    return max(0.0, (load * bitrate_bps - hb_bits_per_s) / bits_per_cycle)
-
-
-def bus_load(
-    control_rate_hz: float,
-    bitrate_bps: int,
-    n_drives: int = 2,
-    heartbeat_period_ns: int = 100_000_000,
-) -> BusLoad:
-    """Worst-case bus load of ``n_drives`` drives exchanging commands/SYNC/feedback every cycle."""
-    if not (math.isfinite(control_rate_hz) and control_rate_hz > 0):
-        raise ValueError(f"control_rate_hz must be a positive number, got {control_rate_hz}")
-    if bitrate_bps <= 0 or n_drives <= 0:
-        raise ValueError(f"bitrate_bps ({bitrate_bps}) and n_drives ({n_drives}) must be > 0")
-    bits = cycle_bits(n_drives)
-    hb = heartbeat_bits_per_s(n_drives, heartbeat_period_ns)
-    return BusLoad(
-        bitrate_bps=bitrate_bps,
-        control_rate_hz=control_rate_hz,
-        bits_per_cycle=bits,
-        heartbeat_bits_per_s=hb,
-        load=(bits * control_rate_hz + hb) / bitrate_bps,
-        cycle_airtime_ns=round(bits * 1e9 / bitrate_bps),
-    )

@@ -37,6 +37,7 @@ from typing import Final
 
 from spray_hil.frames import CanFrame
 
+from spray_hil.crc import _CRC8H2F, crc_after_id
 from spray_hil.protocol import (
     ALIVE_MODULUS,
     CURRENT_RAW_MAX,
@@ -55,9 +56,7 @@ from spray_hil.protocol import (
     VoltageCommand,
     _CMD_ENABLE,
     _CMD_RESERVED,
-    _CRC8H2F,
     _DRIVE_STATES,
-    crc_after_id,
     decode,
     encode_command,
     encode_feedback,

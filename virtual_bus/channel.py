@@ -8,7 +8,7 @@ Routing: a frame reaches every receiver on the bus except its sender -- a Linux 
 socket does not receive its own frames, so socketcand does not echo either.
 
 Bus model: each frame costs its worst-case stuffed length
-(:func:`spray_hil.protocol.frame_bits_worst_case`; a remote frame has no data field).  With
+(:func:`spray_hil.bus_load.frame_bits_worst_case`; a remote frame has no data field).  With
 ``emulate_bitrate`` the bus transmits one frame at a time for its bit time.  When the wire
 falls free, the pending frame with the lowest arbitration id wins it, as on CAN: base id
 first, and at equal base id a standard frame beats an extended one (SRR/IDE are recessive).
@@ -40,9 +40,9 @@ from typing import Any, Protocol
 
 from pydantic import Field
 
+from spray_hil.bus_load import frame_bits_worst_case
 from spray_hil.config import Frozen
 from spray_hil.frames import CanFrame, stamp_is_current
-from spray_hil.protocol import frame_bits_worst_case
 from spray_hil.virtual_bus import fastlink
 from spray_hil.virtual_bus.codec import NS_PER_S, format_error, format_frame
 from spray_hil.virtual_bus.faults import ERROR_CLASSES, FaultInjector, FaultScript

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from spray_hil.counters import sign_extend, unwrap_counts
 from spray_hil.drivers.base import CountUnwrapper
-from spray_hil.protocol import sign_extend, unwrap_counts
 
 
 @settings(max_examples=300)

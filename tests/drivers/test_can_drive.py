@@ -8,6 +8,7 @@ import can
 import pytest
 from drive_fakes import Rig, unique_channel
 
+from spray_hil.crc import frame_crc
 from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig, frame_to_message
@@ -25,7 +26,6 @@ from spray_hil.protocol import (
     ProtocolConfig,
     VoltageCommand,
     decode,
-    frame_crc,
 )
 
 TIMEOUT_NS = 2_000_000_000  # generous: a shared 2-core machine

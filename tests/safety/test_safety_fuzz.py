@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import frame_to_message
 from spray_hil.config import Config, load_config_file, resolve_config
+from spray_hil.crc import frame_crc
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -45,7 +46,6 @@ from spray_hil.protocol import (
     encode_feedback,
     encode_nmt,
     encode_sync,
-    frame_crc,
 )
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 

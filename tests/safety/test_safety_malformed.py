@@ -29,6 +29,7 @@ from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig, frame_to_message, open_bus
 from spray_hil.config import load_config_file
+from spray_hil.crc import frame_crc
 from spray_hil.drive_logic import DriveLogicConfig
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -39,7 +40,6 @@ from spray_hil.protocol import (
     RejectReason,
     VoltageCommand,
     encode_command,
-    frame_crc,
 )
 from spray_hil.virtual_bus.drive_sim import VirtualDrives
 

@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pytest
 
+from spray_hil.crc import frame_crc
 from spray_hil.drivers.base import WheelCommand
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import TransportConfig
 from spray_hil.frames import CanFrame
-from spray_hil.protocol import DriveState, FaultFlags, Sync, encode_sync, frame_crc
+from spray_hil.protocol import DriveState, FaultFlags, Sync, encode_sync
 
 from spray_hil.runtime.rig import Child, config_with_hil, last_json, relaxed_hil, start_drives, start_hub, wait_until
 

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from spray_hil.crc import frame_crc
 from spray_hil.drive_logic import DUE_NOW, DriveLogicConfig, DriveNode
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -22,7 +23,6 @@ from spray_hil.protocol import (
     Sync,
     VoltageCommand,
     encode,
-    frame_crc,
 )
 
 P = ProtocolConfig()

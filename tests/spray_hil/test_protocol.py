@@ -11,6 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from spray_hil.bus_load import bus_load, cycle_bits, frame_bits_worst_case
+from spray_hil.counters import alive_step, next_session, sign_extend, unwrap_counts
+from spray_hil.crc import crc8_autosar, frame_crc
 from spray_hil.errors import FrameError
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -27,18 +30,9 @@ from spray_hil.protocol import (
     RejectReason,
     Sync,
     VoltageCommand,
-    alive_step,
-    bus_load,
-    crc8_autosar,
-    cycle_bits,
     decode,
     describe_faults,
     encode,
-    frame_bits_worst_case,
-    frame_crc,
-    next_session,
-    sign_extend,
-    unwrap_counts,
 )
 
 CFG = ProtocolConfig()

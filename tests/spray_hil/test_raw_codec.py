@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from spray_hil.crc import frame_crc
 from spray_hil.drive_logic import DriveNode
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -27,7 +28,6 @@ from spray_hil.protocol import (
     encode_feedback,
     encode_nmt,
     encode_sync,
-    frame_crc,
 )
 from spray_hil.raw_codec import RawDriveCodec, RawMasterCodec
 

@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 
+from spray_hil.bus_load import frame_bits_worst_case
 from spray_hil.frames import CanFrame
-from spray_hil.protocol import frame_bits_worst_case
 from spray_hil.virtual_bus.channel import Channel, ChannelLimits, arbitration_key, wire_bits
 from spray_hil.virtual_bus.codec import parse_received
 from spray_hil.virtual_bus.faults import FaultScript

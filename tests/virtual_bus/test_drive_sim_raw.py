@@ -14,6 +14,8 @@ import can
 import pytest
 
 from spray_hil.config import Config, load_builtin_config
+from spray_hil.counters import next_session
+from spray_hil.crc import frame_crc
 from spray_hil.drivers.transport import supports_raw
 from spray_hil.frames import CanFrame
 from spray_hil.protocol import (
@@ -24,8 +26,6 @@ from spray_hil.protocol import (
     encode_command,
     encode_nmt,
     encode_sync,
-    frame_crc,
-    next_session,
 )
 from spray_hil.virtual_bus import drive_sim
 from spray_hil.virtual_bus.drive_sim import VirtualDrives

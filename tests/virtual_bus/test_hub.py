@@ -17,8 +17,8 @@ from pathlib import Path
 import can
 import pytest
 
+from spray_hil.bus_load import frame_bits_worst_case
 from spray_hil.errors import ConfigError
-from spray_hil.protocol import frame_bits_worst_case
 from spray_hil.virtual_bus.client import READY_PREFIX, parse_ready_line, query_stats
 from spray_hil.virtual_bus.hub import STATS_SCHEMA, SocketcandHub
 

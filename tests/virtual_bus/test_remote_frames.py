@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import can
 
+from spray_hil.bus_load import frame_bits_worst_case
 from spray_hil.frames import CanFrame
-from spray_hil.protocol import frame_bits_worst_case
 from spray_hil.virtual_bus.codec import extract_messages, format_send, parse_received
 
 MARKER = 0x7FF
