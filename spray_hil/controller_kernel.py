@@ -37,7 +37,7 @@ from spray_hil.pid import (
     IntegralFeedbackLaw, PidController, feedforward_of as model_feedforward_of, integral_law_voltage, integrator_advance,
     integrator_after_saturation, pid_feedback_of,
 )
-from spray_hil.plant import _fingerprint, jit_available
+from spray_hil.plant_kernel import _fingerprint, jit_available
 from spray_hil.sliding_mode import ConventionalSlidingMode, SmoothSlidingMode, discrete_equivalent_of, smc_voltage, ssmc_voltage
 from spray_hil.trajectories import (
     Circle, ComparisonCurve, GreenhouseRows, ReferenceSample, StraightLine, Trajectory, _smoothstep5, circle_sample,

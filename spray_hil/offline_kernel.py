@@ -7,7 +7,7 @@ loop in one numba call instead. It is not a second controller: its controller
 cycle is :func:`spray_hil.controller_kernel.controller_cycle`, which composes the
 same plain-float functions that :class:`~spray_hil.controller.TrackingController`
 calls every period (and which the HIL loop's compiled controller calls too), and
-its plant is the plant's own :func:`spray_hil.plant._advance`, in the
+its plant is the plant's own :func:`spray_hil.plant_kernel._advance`, in the
 order of the simulator's loop (docs/design.md §1). Compiled without fast-math
 or FMA contraction, with the libm transcendentals CPython calls, it gives the
 same bits as the Python loop, so a lockstep HIL run still equals the offline
@@ -49,7 +49,8 @@ from spray_hil.controller_kernel import (
 )
 # the state layout (tests read the baselines' slots) and supports() are also read from here
 from spray_hil.controller_kernel import _I_L, _I_R, _NONFINITE, _RATE_F_L, _RATE_F_R, N_PAR, N_STATE, supports  # noqa: F401
-from spray_hil.plant import _CMD_L, _CMD_R, _PTH, _PX, _PY, RobotPlant, _advance, _fingerprint, command_quantized
+from spray_hil.plant import RobotPlant, command_quantized
+from spray_hil.plant_kernel import _CMD_L, _CMD_R, _PTH, _PX, _PY, _advance, _fingerprint
 
 TRACE_COLUMNS = 16  # the layout of spray_hil.simulator.TraceRecorder: t, pose, ref, path, u, i, s, ω
 

@@ -26,7 +26,8 @@ from spray_hil.controller import TrackingController
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
 from spray_hil import offline_kernel
 from spray_hil.errors import ConfigError
-from spray_hil.plant import RobotPlant, jit_available
+from spray_hil.plant import RobotPlant
+from spray_hil.plant_kernel import jit_available
 from spray_hil.trace import TraceRecorder
 from spray_hil.trajectories import make_trajectory
 

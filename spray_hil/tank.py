@@ -10,7 +10,7 @@ liquid moves with the body (its mass is in :func:`spray_hil.motor.body_inertia_m
 
 The physics lives in two float-only functions, :func:`slosh_loads` and
 :func:`tank_step`, so that the plant's inner loop (plain floats, optionally
-compiled, see :mod:`spray_hil.plant`) and the :class:`TankState` API below run
+compiled, see :mod:`spray_hil.plant_kernel`) and the :class:`TankState` API below run
 the same arithmetic.
 """
 

@@ -20,7 +20,7 @@ figures.
 
 ``--observer-band`` tries a model change in the observer (the shipped one has none): the drive's
 power stage keeps its applied voltage within Ke·ω ± Ra·I_max of the back EMF (its current limit,
-``plant.power_stage_v``; ±3.45 V around it for the asr motor), which the controller's model of
+``plant_kernel.power_stage_v``; ±3.45 V around it for the asr motor), which the controller's model of
 eq. 17 does not know. ``u`` bounds the model's voltage input to that band around the estimated
 speed's EMF; ``u+d`` bounds the input plus the estimated input disturbance. Experiment only.
 """

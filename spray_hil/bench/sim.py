@@ -49,14 +49,12 @@ from spray_hil.kinematics import forward_kinematics, unicycle_rates
 from spray_hil.metrics import RunTrace
 from spray_hil.plant import (
     DriveConstants,
-    compiled_advance,
     drive_command_v,
     drive_train_matrices,
     mismatched_motor,
-    power_stage_v,
     rolling_resistance_n_m,
-    shaft_load_n_m,
 )
+from spray_hil.plant_kernel import compiled_advance, power_stage_v, shaft_load_n_m
 from spray_hil.simulator import cycles_for, simulate
 from spray_hil.trajectories import make_trajectory
 

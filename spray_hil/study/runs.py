@@ -29,7 +29,8 @@ from spray_hil.config import Config, ScenarioName
 from spray_hil.config_base import Frozen
 from spray_hil.controller import TrackingController
 from spray_hil.metrics import RunTrace, compute_metrics, path_errors
-from spray_hil.plant import RobotPlant, jit_available
+from spray_hil.plant import RobotPlant
+from spray_hil.plant_kernel import jit_available
 from spray_hil.simulator import cycles_for
 from spray_hil.study.sampling import Sample, sampled_plant
 from spray_hil.trajectories import make_trajectory

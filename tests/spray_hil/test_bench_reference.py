@@ -20,7 +20,8 @@ import pytest
 from spray_hil.config import Config, DisturbanceConfig, load_builtin_config, load_config_file, with_overrides
 from spray_hil.errors import ConfigError, SprayHilError
 from spray_hil.kinematics import Pose
-from spray_hil.plant import RobotPlant, jit_available
+from spray_hil.plant import RobotPlant
+from spray_hil.plant_kernel import jit_available
 from spray_hil.bench.sim import ContinuousPlant, comparison_config, reference_simulate, trajectory_difference
 from spray_hil.simulator import simulate
 

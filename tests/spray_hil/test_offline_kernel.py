@@ -10,7 +10,8 @@ from spray_hil.config import Config, ScenarioName, load_builtin_config
 from spray_hil.controller import TrackingController
 from spray_hil.errors import ConfigError
 from spray_hil.metrics import RunTrace
-from spray_hil.plant import RobotPlant, jit_available
+from spray_hil.plant import RobotPlant
+from spray_hil.plant_kernel import jit_available
 from spray_hil.simulator import cycles_for, simulate
 from spray_hil.trajectories import make_trajectory
 
