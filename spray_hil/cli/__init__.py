@@ -5,7 +5,7 @@ as one line on stderr and exit status 2 (argparse's own errors use 2 as well);
 a safety stop of the control loop exits 3; Ctrl-C exits 130.
 
 Command groups: :mod:`~spray_hil.cli.sim` (sim, compare, analyze), :mod:`~spray_hil.cli.bus`,
-:mod:`~spray_hil.cli.hil` (drive-sim, run, demo), :mod:`~spray_hil.cli.telemetry`,
+:mod:`~spray_hil.cli.drive_sim`, :mod:`~spray_hil.cli.hil` (run, demo), :mod:`~spray_hil.cli.telemetry`,
 :mod:`~spray_hil.cli.replay`, :mod:`~spray_hil.cli.bench`, :mod:`~spray_hil.cli.study` (montecarlo);
 what they share is in
 :mod:`~spray_hil.cli.common`.
@@ -28,6 +28,7 @@ __all__ = ["build_parser", "main"]
 _MODULES = (
     "spray_hil.cli.sim",
     "spray_hil.cli.bus",
+    "spray_hil.cli.drive_sim",
     "spray_hil.cli.hil",
     "spray_hil.cli.telemetry",
     "spray_hil.cli.replay",

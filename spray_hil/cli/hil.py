@@ -1,21 +1,21 @@
-"""``spray-hil drive-sim``, ``run`` and ``demo``: the HIL side of the CLI."""
+"""``spray-hil run`` and ``demo``: the controller's side of the HIL in the CLI.
+
+The drive side, ``drive-sim``, is :mod:`spray_hil.cli.drive_sim`; the bus and real-time
+options both take are in :mod:`spray_hil.cli.hil_common`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
-import logging
 import math
-import os
-import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
@@ -24,231 +24,24 @@ from spray_hil.cli.common import (
     CONTROLLERS,
     DEMO_DURATION_S,
     PORT,
-    RATE_HZ,
     RUN_DURATION_S,
     SCENARIOS,
     SEED,
-    SERVE_DURATION_S,
     TIME_MODES,
     bounded_help,
     command_unit,
     metrics_table,
 )
-from spray_hil.config import Config, resolve_config, with_overrides
-from spray_hil.errors import BusError, ConfigError, DriveFaultError, SprayHilError
+from spray_hil.cli.hil_common import (
+    add_bus_args, apply_hil_realtime, quiet_socketcand_logger, transport_overrides, with_rate,
+)
+from spray_hil.config import Config, resolve_config
+from spray_hil.errors import DriveFaultError, SprayHilError
 from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import SinkFanout
 
 DEMO_DEFAULT_S = 12.0
 FOXGLOVE_DEFAULT_PORT = 8765  # spray_hil.runtime.foxglove.DEFAULT_PORT, without importing the SDK
-
-
-def _transport_overrides(cfg: Config, args: argparse.Namespace) -> Config:
-    """The bus, loop and telemetry options over the config's ``hil:``, validated as a file is."""
-    options = ("interface", "host", "port", "channel")
-    hil: dict[str, Any] = {"transport": {n: getattr(args, n) for n in options if getattr(args, n, None) is not None}}
-    if getattr(args, "time_mode", None):
-        hil["loop"] = {"time_mode": args.time_mode}
-    tel: dict[str, Any] = {}
-    if getattr(args, "telemetry_port", None) is not None:
-        tel["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
-    if getattr(args, "no_telemetry", False):
-        tel["enabled"] = False
-    hil["telemetry"] = tel
-    labels = {f"hil.transport.{n}": f"--{n}" for n in options}
-    labels.update({"hil.loop.time_mode": "--time-mode", "hil.telemetry.listen": "--telemetry-port"})
-    return with_overrides(cfg, {"hil": hil}, "command line", labels)
-
-
-def _with_rate(cfg: Config, args: argparse.Namespace) -> Config:
-    if getattr(args, "rate", None) is None:
-        return cfg
-    return with_overrides(cfg, {"controller": {"rate_hz": args.rate}}, "command line", {"controller.rate_hz": "--rate"})
-
-
-def _add_bus_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rate", type=RATE_HZ, metavar="HZ", help=bounded_help("control rate (overrides the config)", RATE_HZ))
-    p.add_argument("--interface", choices=("sprayhub", "socketcand", "socketcan", "virtual"), help="python-can interface")
-    p.add_argument("--host", help="socketcand host (loopback unless the config allows remote)")
-    p.add_argument("--port", type=PORT, help=bounded_help("socketcand port", PORT))
-    p.add_argument("--channel", help="CAN channel (can0, vcan0, or the hub's bus name)")
-    p.add_argument("--time-mode", choices=TIME_MODES)
-
-
-def _apply_realtime(hil: HilConfig, command: str) -> dict[str, dict[str, str]]:
-    """``hil.realtime`` on this process; what the OS refused is said on stderr, and the run goes on."""
-    from spray_hil.runtime.realtime import apply_realtime
-
-    if hil.loop.time_mode == "lockstep":
-        # a lockstep run keeps no time, it runs flat out: SCHED_FIFO would only starve the machine
-        return {"applied": {"realtime": "off (lockstep)"}, "refused": {}}
-    report = apply_realtime(hil.realtime)
-    if report.refused:
-        print(f"spray-hil {command}: real-time settings not applied: "
-              + "; ".join(f"{k}: {v}" for k, v in report.refused.items()), file=sys.stderr, flush=True)
-    return report.as_dict()
-
-
-def _quiet_socketcand_logger() -> None:
-    # the stock client warns on every partial TCP read while a backlog drains
-    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-
-
-# ------------------------------------------------------------------- bus
-
-
-# ------------------------------------------------------------- drive-sim
-
-
-def cmd_drive_sim(args: argparse.Namespace) -> int:
-    from spray_hil.drivers.can_drive import drive_acceptance_filters
-    from spray_hil.drivers.transport import open_bus
-    from spray_hil.virtual_bus.drive_sim import VirtualDrives
-
-    _quiet_socketcand_logger()
-    cfg = _with_rate(resolve_config(args.config), args)
-    if args.seed is not None:
-        cfg = cfg.model_copy(update={"seed": args.seed})
-    cfg = _transport_overrides(cfg, args)
-    hil = cfg.hil
-    faults = None
-    if args.faults:
-        from spray_hil.virtual_bus.faults import load_fault_script
-
-        faults = load_fault_script(args.faults)
-    if hil.loop.driver == "cia402":
-        return _serve_cia402(cfg, args, faults)
-    if args.cia402_modes is not None or args.cia402_fault:
-        raise ConfigError("drive-sim: --cia402-modes/--cia402-fault need a config with hil.loop.driver: cia402")
-    if args.host_bus:
-        if args.reconnect:
-            raise ConfigError("drive-sim: --reconnect makes no sense with --host-bus (the bus lives in this process)")
-        return _serve_on_own_hub(cfg, args, faults)
-    if args.emulate_bitrate or args.tcp_only:
-        raise ConfigError("drive-sim: --emulate-bitrate and --tcp-only are settings of the bus: give them with "
-                          "--host-bus or to the hub")
-    bus = open_bus(hil.transport, drive_acceptance_filters(hil.protocol))
-    drives = VirtualDrives(bus, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: drives.stop())
-    realtime = _apply_realtime(hil, "drive-sim")
-    print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids}", flush=True)
-    if args.reconnect:
-        # a drive outlives its bus: short connect attempts so SIGTERM is honoured promptly
-        retry = hil.transport.model_copy(update={"connect_timeout_ns": 50_000_000})
-        return _serve_drives(drives, lambda: drives.serve_reconnecting(lambda: open_bus(retry), args.duration),
-                             realtime, args.json)
-    return _serve_drives(drives, lambda: drives.serve(args.duration), realtime, args.json)
-
-
-def _serve_on_own_hub(cfg: Config, args: argparse.Namespace, faults: Any) -> int:
-    """``drive-sim --host-bus``: the hub in this process, the drives attached to its bus (virtual_bus/attached.py).
-
-    Clients (the controller, sniffers, ``spray-hil bus`` tools) connect to this process as to
-    a hub (same handshake, same ready line); the drives skip the hub->drives hop and its
-    wake-up. The fault script applies to both, as when hub and drives run apart.
-    """
-    import threading
-
-    from spray_hil.drivers.can_drive import drive_acceptance_filters
-    from spray_hil.virtual_bus.attached import LocalPort
-    from spray_hil.virtual_bus.drive_sim import VirtualDrives
-    from spray_hil.virtual_bus.fastlink_bus import filter_words
-    from spray_hil.virtual_bus.hub import SocketcandHub
-
-    hil = cfg.hil
-    t = hil.transport
-    if t.interface not in ("sprayhub", "socketcand"):
-        raise ConfigError(f"drive-sim --host-bus serves the hub's protocols: --interface must be sprayhub or "
-                          f"socketcand, got {t.interface!r}")
-    port = LocalPort(t.channel, filters=filter_words(drive_acceptance_filters(hil.protocol)))
-    drives = VirtualDrives(port, cfg, args.scenario, hil.protocol, hil.drive_logic, hil.loop.time_mode, faults=faults)
-    # before the hub's thread starts: it inherits this thread's scheduling policy and priority
-    realtime = _apply_realtime(hil, "drive-sim")
-    listen = t.port if args.bus_port is None else args.bus_port
-    hub = SocketcandHub(t.host, listen, bitrate_bps=t.bitrate_bps,
-                        emulate_bitrate=args.emulate_bitrate, faults=faults, channels=[t.channel],
-                        local_socket=not args.tcp_only)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    code = 0
-    try:
-        hub.start()
-        hub.attach(port, drives)
-        print(hub.ready_line(), flush=True)
-        print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.protocol.node_ids} "
-              f"bus=attached", flush=True)
-        stop.wait(args.duration)
-    except BusError as exc:
-        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        hub.close()
-        drives.close()
-    if port.errors:
-        print(f"spray-hil drive-sim: {port.errors} failure(s) of the attached drives (logged above)", file=sys.stderr)
-        code = code or 1
-    if args.json:
-        print(json.dumps({**drives.summary(), "realtime": realtime, "hub": hub.stats()}), flush=True)
-    return code
-
-
-def _serve_drives(drives: Any, serve: Callable[[], None], realtime: dict[str, Any], as_json: bool) -> int:
-    """Serve until stopped or the bus dies (exit 1), close, and print the summary JSON if asked."""
-    code = 0
-    try:
-        serve()
-    except BusError as exc:
-        print(f"spray-hil drive-sim: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        drives.close()
-    if as_json:
-        print(json.dumps({**drives.summary(), "realtime": realtime}), flush=True)
-    return code
-
-
-def _serve_cia402(cfg: Config, args: argparse.Namespace, faults: Any) -> int:
-    """drive-sim for ``hil.loop.driver: cia402``: the virtual CiA 402 pair (spray_hil.virtual_bus.cia402_sim)."""
-    from spray_hil.drivers.transport import open_bus
-    from spray_hil.virtual_bus.cia402_sim import VirtualCia402Drives
-
-    hil = cfg.hil
-    if args.reconnect:
-        raise ConfigError("drive-sim: --reconnect is not available for the cia402 drive family")
-    bus = open_bus(hil.transport)
-    drives = VirtualCia402Drives(bus, cfg, args.scenario, hil.loop.time_mode, faults=faults,
-                                 supported_modes=args.cia402_modes, injected=args.cia402_fault or ())
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: drives.stop())
-    realtime = _apply_realtime(hil, "drive-sim")
-    print(f"drive-sim ready pid={os.getpid()} mode={hil.loop.time_mode} nodes={hil.cia402.node_ids} family=cia402",
-          flush=True)
-    return _serve_drives(drives, lambda: drives.serve(args.duration), realtime, args.json)
-
-
-def _modes_arg(text: str) -> int:
-    try:
-        value = int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (e.g. 0x200)") from None
-    if not 0 <= value <= 0xFFFFFFFF:
-        raise argparse.ArgumentTypeError(f"{text} is outside 0..0xFFFFFFFF")
-    return value
-
-
-def _fault_arg(text: str) -> Any:
-    from spray_hil.virtual_bus.cia402_sim import InjectedFault
-
-    try:
-        node, at_s, code = text.split(":")
-        fault = InjectedFault(int(node, 0), float(at_s), int(code, 0))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not NODE:SECONDS:CODE (e.g. 1:2.5:0x2310)") from None
-    if not (1 <= fault.node_id <= 127 and 0 <= fault.at_s <= 604800 and 0 < fault.code <= 0xFFFF):
-        raise argparse.ArgumentTypeError(f"{text}: node 1..127, seconds 0..604800, code 0x0001..0xFFFF")
-    return fault
 
 
 # ------------------------------------------------------------------- run
@@ -304,7 +97,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
     ``foxglove``: a :class:`~spray_hil.runtime.foxglove.FoxgloveSettings` to serve the live
     view (:mod:`spray_hil.runtime.foxglove`), or None.
     """
-    _quiet_socketcand_logger()
+    quiet_socketcand_logger()
     recorder = telemetry = watch = fox = None
     summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}
     # one start for the flight record and the live Foxglove view: a lockstep run's two clocks agree
@@ -338,7 +131,7 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
         watch = _watch_recorder(recorder, SinkFanout(telemetry, fox))
         # last, so that only this (the loop's) thread runs SCHED_FIFO: the recorder's and
         # telemetry's threads, started above, keep the normal scheduler (the policy is per thread)
-        summary["realtime"] = _apply_realtime(hil, "run")
+        summary["realtime"] = apply_hil_realtime(hil, "run")
         trace = None
         if supervise:
             from spray_hil.runtime.supervisor import Supervisor
@@ -408,10 +201,10 @@ def _stamp() -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = _with_rate(resolve_config(args.config).with_controller(args.controller), args)
+    cfg = with_rate(resolve_config(args.config).with_controller(args.controller), args)
     if args.seed is not None:
         cfg = cfg.model_copy(update={"seed": args.seed})
-    cfg = _transport_overrides(cfg, args)
+    cfg = transport_overrides(cfg, args)
     hil = cfg.hil
     log = Path(args.log) if args.log else (None if args.no_log else Path("out/run") / f"{cfg.robot.name}-{_stamp()}.mcap")
     # omitted or 0: until SIGINT/SIGTERM or the end of the trajectory (only rows ends)
@@ -547,32 +340,6 @@ def _add_layout_arg(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("drive-sim", help="the virtual 70 W / 33:1 drive pair on a CAN bus")
-    p.add_argument("--config", metavar="FILE")
-    p.add_argument("--scenario", choices=SCENARIOS, default="straight", help="sets the robot's initial pose and disturbances")
-    p.add_argument("--seed", type=SEED, help=bounded_help("disturbance seed (overrides the config)", SEED))
-    p.add_argument("--duration", type=SERVE_DURATION_S, metavar="S",
-                   help=bounded_help("serve this long in seconds (default: until SIGTERM)", SERVE_DURATION_S))
-    p.add_argument("--faults", metavar="FILE|NAME", help="fault script, a file or a built-in name (drive-level faults: silence, encoder glitches)")
-    p.add_argument("--reconnect", action="store_true", help="on a lost bus keep running (watchdog, physics) and reconnect")
-    p.add_argument("--host-bus", action="store_true",
-                   help="host the hub in this process and put the drives on its bus (one hop and one process "
-                        "wake-up less per cycle); listens on --host/--port, prints the hub's ready line too")
-    p.add_argument("--bus-port", type=PORT, metavar="PORT",
-                   help=bounded_help("with --host-bus: the port to listen on (0: the kernel picks; default --port)",
-                                     PORT))
-    p.add_argument("--emulate-bitrate", action="store_true",
-                   help="with --host-bus: serialise frames at the bus bit rate, lowest pending id first")
-    p.add_argument("--tcp-only", action="store_true",
-                   help="with --host-bus: no local socket beside the TCP port (clients on this machine then use TCP)")
-    p.add_argument("--json", action="store_true", help="print a JSON summary on exit")
-    p.add_argument("--cia402-modes", type=_modes_arg, metavar="BITS",
-                   help="cia402 family: supported drive modes 0x6502 to advertise (default: the EDS's, CST)")
-    p.add_argument("--cia402-fault", type=_fault_arg, action="append", metavar="NODE:S:CODE",
-                   help="cia402 family: drive fault with EMCY CODE at S seconds after the first frame (repeatable)")
-    _add_bus_args(p)
-    p.set_defaults(func=cmd_drive_sim)
-
     p = sub.add_parser("run", help="the real-time controller against the configured drives")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--scenario", choices=SCENARIOS, default="straight")
@@ -593,7 +360,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--supervise", action="store_true",
                    help="stay up after a safety stop or a lost bus: reconnect with backoff, keep the drives "
                         "disabled, resume only on SIGUSR1 (kill -USR1 PID); SIGTERM ends with the summary")
-    _add_bus_args(p)
+    add_bus_args(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("demo", help="hub + virtual drives + controller on loopback, then a summary")
