@@ -61,7 +61,7 @@ from pathlib import Path
 from typing import IO, Any, Final, Literal
 
 from spray_hil.errors import ConfigError, FrameError
-from spray_hil.frames import MAX_DLC, STD_ID_MAX, CanFrame, RawFrame
+from spray_hil.frames import CanFrame, RawFrame
 from spray_hil.runtime import record_wire as wire
 from spray_hil.runtime.recorder_proc import (  # noqa: F401 - re-exported: the file layout's names
     BASE_FRAME,
@@ -164,6 +164,7 @@ class FlightRecorder:
         self._batch: list[bytes | tuple[int, StateRow] | tuple[int, int, int, Sequence[RawFrame]]] = []
         # records, and states' rows and frames to pack (_packed)
         self._pack_state_row = wire.StatePacker().pack_row
+        self._deferred = False  # the batch holds rows or frames still to pack (_packed)
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
         if not 0 <= send_interval_s <= 1.0:
@@ -266,6 +267,7 @@ class FlightRecorder:
             raise FrameError(f"recorder: frame direction must be 'tx' or 'rx', got {direction!r}")
         batch = self._batch
         batch.append((self._stamp(), code, timestamp_ns or self._clock_ns(), frames))
+        self._deferred = True
         self._batch_counts[_FRAME] += len(frames)
         if len(batch) >= self._batch_limit:
             self._send()
@@ -284,6 +286,7 @@ class FlightRecorder:
             return
         # packed with the batch when it is sent (_packed): a few rows in a row stay in the caches
         self._batch.append((self._stamp(), row))
+        self._deferred = True
         self._batch_counts[_STATE] += 1
         if self._send_interval_ns:
             now = time.monotonic_ns()
@@ -342,8 +345,19 @@ class FlightRecorder:
             self._stopped = True  # the recorder process is gone; its status says why
 
     def _packed(self) -> bytes:
-        """The batch's records as bytes: the states' rows and the frames packed now (one that cannot be
-        is counted, not sent)."""
+        """The batch as bytes: one BATCH record where it holds states' rows or frames still to pack (the
+        recorder process packs them), else its records as they are."""
+        batch = self._batch
+        if self._deferred:
+            self._deferred = False
+            record = wire.pack_batch(batch)
+            if record is not None:
+                return record
+            return self._packed_here()
+        return b"".join(batch)  # type: ignore[arg-type]
+
+    def _packed_here(self) -> bytes:
+        """:meth:`_packed` in this process, for a batch msgpack cannot write: what cannot be packed is counted."""
         parts: list[bytes] = []
         pack = self._pack_state_row
         for item in self._batch:
@@ -355,24 +369,9 @@ class FlightRecorder:
                 except Exception:  # noqa: BLE001 - counted; the loop goes on
                     self._not_packed(_STATE)
             else:
-                self._pack_frames(parts, *item)  # type: ignore[misc]
+                for _ in range(wire.pack_raw_frames(parts, *item)):  # type: ignore[misc]
+                    self._not_packed(_FRAME)
         return b"".join(parts)
-
-    def _pack_frames(self, parts: list[bytes], stamp: int, code: int, ts: int, frames: Sequence[RawFrame]) -> None:
-        """:meth:`log_raw_frames`'s frames as FRAME records (the body of ``wire.pack_frame``, inlined)."""
-        frame_kind, size = wire.FRAME, _FRAME_BODY_SIZE
-        for raw in frames:
-            try:
-                id_word, dlc, _bus_ns, data = raw
-                if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC:  # a standard data frame: no flags
-                    parts.append(_pack_frame(frame_kind, size, stamp, code, ts, id_word, 0, dlc, data))
-                    continue
-                frame = CanFrame.from_raw(id_word, dlc, data, ts)
-                flags = (frame.is_extended_id and 1) | (frame.is_remote_frame and 2) | (frame.is_error_frame and 4)
-                parts.append(_pack_frame(frame_kind, size, stamp, code, ts, frame.arbitration_id, flags,
-                                         len(frame.data), frame.data))
-            except Exception:  # noqa: BLE001 - counted; the loop goes on
-                self._not_packed(_FRAME)
 
     def _not_packed(self, kind: int) -> None:
         """A deferred record that could not be packed: an encode error, no longer in the batch's counts."""

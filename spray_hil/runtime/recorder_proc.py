@@ -250,6 +250,7 @@ class McapRecordWriter:
         self._last_t = self._start_unix_ns
         # lockstep: records of the current cycle wait for its state, which carries the time
         self._pending: list[tuple[int, bytes]] = []
+        self._packer = wire.StatePacker()  # a BATCH's rows, packed here instead of in the loop's process
 
     def begin(self) -> None:
         w, s = self._writer, self._settings
@@ -319,6 +320,15 @@ class McapRecordWriter:
             self.loop_dropped, self.loop_encode_errors = wire.unpack_counts(body)
             return
         if kind == wire.HELLO:
+            return
+        if kind == wire.BATCH:
+            try:
+                records, failed = wire.unpack_batch(body, self._packer)
+            except ValueError:
+                self.encode_errors += 1
+                return
+            self.encode_errors += failed
+            self.records(bytearray(records))  # whole records only: nothing is left over
             return
         if kind == wire.STATE:
             self._state(log_time_ns, body)

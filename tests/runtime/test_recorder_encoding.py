@@ -173,3 +173,47 @@ def test_a_state_row_packs_to_the_same_bytes_and_reads_back_as_the_state(state) 
     assert wire.StatePacker().pack_row(7, row) == wire.pack_state(7, state)
     back = state_from_row(row)
     assert to_json_bytes(back) == to_json_bytes(state)  # NaN-safe equality of every field
+
+
+_raw_frames = st.lists(st.tuples(
+    st.one_of(st.integers(0, STD_ID_MAX), st.integers(0, 2**32 - 1)),  # flag bits and impossible ids too
+    st.integers(0, 15), st.integers(0, 2**63 - 1), st.binary(min_size=8, max_size=8)), max_size=4)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(
+    st.tuples(st.integers(-1, 2**62), states()),
+    st.tuples(st.integers(-1, 2**62), st.sampled_from([0, 1]), st.integers(0, 2**63 - 1), _raw_frames),
+    frames().map(lambda f: wire.pack_frame(7, "rx", f, f.timestamp_ns)),
+), max_size=8))
+def test_a_batch_unpacks_to_the_records_the_loop_would_have_packed(items) -> None:  # noqa: ANN001
+    """The recorder process packs a BATCH's rows and frames into exactly the loop's own records (its
+    packing in StatePacker.pack_row and pack_raw_frames), and counts the same frames as unpackable."""
+    loop_items: list[object] = [(item[0], row_of(item[1])) if len(item) == 2 else item for item in items]
+    expected: list[bytes] = []
+    expected_failed = 0
+    packer = wire.StatePacker()
+    for item in loop_items:
+        if type(item) is bytes:
+            expected.append(item)
+        elif len(item) == 2:  # type: ignore[arg-type]
+            expected.append(packer.pack_row(*item))  # type: ignore[misc]
+        else:
+            expected_failed += wire.pack_raw_frames(expected, *item)  # type: ignore[misc]
+    record = wire.pack_batch(loop_items)
+    assert record is not None
+    kind, length, _ = wire.HEADER.unpack_from(record)
+    assert kind == wire.BATCH and length == len(record) - wire.HEADER.size
+    assert wire.unpack_batch(_body(record), wire.StatePacker()) == (b"".join(expected), expected_failed)
+
+
+def test_a_batch_msgpack_cannot_write_is_refused_and_a_bad_body_is_an_error() -> None:
+    assert wire.pack_batch([(1, (object(),))]) is None  # the loop then packs it itself
+    assert wire.pack_batch([(1, (2**64,))]) is None
+    with pytest.raises(ValueError, match="msgpack"):
+        wire.unpack_batch(b"\xc1", wire.StatePacker())
+    with pytest.raises(ValueError, match="array"):
+        wire.unpack_batch(wire._batch_encoder.encode({"a": 1}), wire.StatePacker())
+    # items of no known shape, and rows that do not pack, are counted, not fatal
+    body = _body(wire.pack_batch([[1, 2, 3], [5, ["not", "a", "row"]], b"", [1, 0, 5, [[1, 2]]]]) or b"")
+    assert wire.unpack_batch(body, wire.StatePacker()) == (b"", 3)
