@@ -78,6 +78,13 @@ _U, _POSE, _POSE_ERR, _REF, _SATURATED, _NONFINITE_OUT = 0, 2, 5, 8, 18, 19
 _WHEEL_L, _WHEEL_R = 20, 31
 (_EST, _DESIRED, _ERR, _ERR_RATE, _ERR_ACCEL, _SLIDING, _SENT, _RAW) = (0, 4, 5, 6, 7, 8, 9, 10)
 N_OUT = 42
+#: the flat output's layout (:meth:`CompiledController.step_flat`, :func:`flat_output`), for its readers
+FLAT_U, FLAT_POSE, FLAT_POSE_ERR, FLAT_REF, FLAT_SATURATED, FLAT_NONFINITE = _U, _POSE, _POSE_ERR, _REF, _SATURATED, _NONFINITE_OUT
+FLAT_WHEEL_L, FLAT_WHEEL_R = _WHEEL_L, _WHEEL_R
+#: within a wheel's block: the estimate's angle, speed, accel, disturbance, then WheelInternals' floats
+(FLAT_ANGLE, FLAT_SPEED, FLAT_DESIRED, FLAT_ERR, FLAT_ERR_RATE, FLAT_ERR_ACCEL, FLAT_SLIDING, FLAT_SENT) = (
+    _EST, _EST + 1, _DESIRED, _ERR, _ERR_RATE, _ERR_ACCEL, _SLIDING, _SENT)
+FLAT_FAULT = "non-finite control output"  # the one fault a step reports (FLAT_NONFINITE set)
 
 _LAW_KINDS = {"ssmc": LAW_SSMC, "smc": LAW_SMC, "pid": LAW_PID, "fuzzy": LAW_FUZZY}
 
@@ -395,6 +402,12 @@ class CompiledController:
     def step(self, t_ns: int, counts: tuple[int, int] | None,
              drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> ControlOutput:
         """One cycle, as :meth:`TrackingController.step` (``counts=None``: the feedback was lost)."""
+        return output_of_flat(self.step_flat(t_ns, counts, drive_output))
+
+    def step_flat(self, t_ns: int, counts: tuple[int, int] | None,
+                  drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> list[float]:
+        """:meth:`step`'s output as its numbers (the ``FLAT_*`` layout), no objects: the real-time loop's
+        step, which reads a few of them and hands them all to the state row."""
         d_l, d_r = (OUT_LATCHED, OUT_LATCHED) if drive_output is None else drive_output
         if counts is not None:
             self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r)
@@ -403,14 +416,44 @@ class CompiledController:
             self._cycle(t_ns, 0, 0, False, d_l, d_r)
         else:
             raise ValueError("the first cycle needs encoder counts")
-        o = self._floats()
-        left = WheelInternals(WheelEstimate(o[20], o[21], o[22], o[23]), o[24], o[25], o[26], o[27], o[28], o[29], o[30])
-        right = WheelInternals(WheelEstimate(o[31], o[32], o[33], o[34]), o[35], o[36], o[37], o[38], o[39], o[40], o[41])
-        return ControlOutput(
-            (o[0], o[1]), Pose(o[2], o[3], o[4]), (o[5], o[6], o[7]),
-            ReferenceSample(o[8], o[9], o[10], o[11], o[12], o[13], o[14], o[15], o[16], o[17]),
-            left, right, o[18] != 0.0, "non-finite control output" if o[19] != 0.0 else "",
-        )
+        return self._floats()
+
+
+def output_of_flat(o: list[float]) -> ControlOutput:
+    """The ControlOutput whose numbers these are (the ``FLAT_*`` layout)."""
+    left = WheelInternals(WheelEstimate(o[20], o[21], o[22], o[23]), o[24], o[25], o[26], o[27], o[28], o[29], o[30])
+    right = WheelInternals(WheelEstimate(o[31], o[32], o[33], o[34]), o[35], o[36], o[37], o[38], o[39], o[40], o[41])
+    return ControlOutput(
+        (o[0], o[1]), Pose(o[2], o[3], o[4]), (o[5], o[6], o[7]),
+        ReferenceSample(o[8], o[9], o[10], o[11], o[12], o[13], o[14], o[15], o[16], o[17]),
+        left, right, o[18] != 0.0, FLAT_FAULT if o[19] != 0.0 else "",
+    )
+
+
+def flat_output(out: ControlOutput) -> list[float]:
+    """The numbers of ``out`` in the ``FLAT_*`` layout (:func:`output_of_flat`'s inverse): the Python
+    controller's output for the loop's flat step."""
+    r = out.reference
+    o = [*out.voltage_v, out.pose.x_m, out.pose.y_m, out.pose.theta_rad, *out.pose_error,
+         r.t_s, r.x_m, r.y_m, r.theta_rad, r.v_m_s, r.omega_rad_s, r.dv_m_s2, r.domega_rad_s2, r.ddv_m_s3, r.ddomega_rad_s3,
+         1.0 if out.saturated else 0.0, 1.0 if out.fault else 0.0]
+    for w in (out.left, out.right):
+        e = w.estimate
+        o += (e.angle_rad, e.speed_rad_s, e.accel_rad_s2, e.disturbance_v, w.desired_angle_rad, w.error_rad,
+              w.error_rate_rad_s, w.error_accel_rad_s2, w.sliding_s, w.voltage_v, w.unsaturated_v)
+    return o
+
+
+def flat_step(controller: AnyController) -> Callable[..., list[float]]:
+    """``controller``'s step with the flat output: the compiled one's own, the Python one's flattened."""
+    if isinstance(controller, CompiledController):
+        return controller.step_flat
+    step = controller.step
+
+    def stepped(t_ns: int, counts: tuple[int, int] | None,
+                drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> list[float]:
+        return flat_output(step(t_ns, counts, drive_output))
+    return stepped
 
 
 AnyController = TrackingController | CompiledController

@@ -16,7 +16,16 @@ import math
 from typing import Any
 
 from spray_hil.config import Config, ScenarioName
-from spray_hil.controller import ControlOutput
+from spray_hil.controller_kernel import (
+    FLAT_ANGLE,
+    FLAT_DESIRED,
+    FLAT_POSE,
+    FLAT_POSE_ERR,
+    FLAT_SENT,
+    FLAT_SPEED,
+    FLAT_WHEEL_L,
+    FLAT_WHEEL_R,
+)
 from spray_hil.drivers.base import WheelFeedback
 from spray_hil.protocol import DriveState
 from spray_hil.sinks import SinkFanout
@@ -40,6 +49,8 @@ _U_L, _U_R, _I_L, _I_R, _S_L, _S_R, _W_L, _W_R = (ROW_INDEX[n] for n in (
     "left.voltage_v", "right.voltage_v", "left.current_a", "right.current_a", "left.sliding_s", "right.sliding_s",
     "left.motor_speed_rad_s", "right.motor_speed_rad_s"))
 _JITTER, _LATENCY, _COMPUTE = ROW_INDEX["jitter_ns"], ROW_INDEX["latency_ns"], ROW_INDEX["compute_ns"]
+# where _row finds its numbers in the controller's flat output
+_X_M, _Y_M, _TH_RAD, _E, _L, _R = FLAT_POSE, FLAT_POSE + 1, FLAT_POSE + 2, FLAT_POSE_ERR, FLAT_WHEEL_L, FLAT_WHEEL_R
 
 
 class CycleBooks:
@@ -71,9 +82,10 @@ class CycleBooks:
         return (self.trace.nbytes + self.metrics.nbytes + self.jitter_ns.nbytes + self.latency_ns.nbytes
                 + self.compute_ns.nbytes)
 
-    def book(self, k: int, out: ControlOutput, fb: WheelFeedback, jitter_ns: int, latency_ns: int,
+    def book(self, k: int, out: list[float], fb: WheelFeedback, jitter_ns: int, latency_ns: int,
              compute_ns: int, overruns: int) -> None:
-        """Cycle ``k``'s row, to the sinks now and to the books with its batch; ``latency_ns`` −1: no feedback."""
+        """Cycle ``k``'s row, to the sinks now and to the books with its batch; ``out`` is the controller's
+        flat output (``controller_kernel.FLAT_*``); ``latency_ns`` −1: no feedback."""
         t_ns = k * self._period_ns
         row = self._row(k, t_ns, out, fb, jitter_ns, latency_ns, compute_ns, overruns)
         pending = self._pending
@@ -106,28 +118,27 @@ class CycleBooks:
         return {"jitter_us": self.jitter_ns.percentiles(), "latency_us": self.latency_ns.percentiles(),
                 "compute_us": self.compute_ns.percentiles()}
 
-    def _row(self, k: int, t_ns: int, out: ControlOutput, fb: WheelFeedback, jitter_ns: int, latency_ns: int,
+    def _row(self, k: int, t_ns: int, o: list[float], fb: WheelFeedback, jitter_ns: int, latency_ns: int,
              compute_ns: int, overruns: int) -> StateRow:
-        """The cycle's LoopState as its row (the one place the loop builds it; order: ROW_FIELDS).
+        """The cycle's LoopState as its row (the one place the loop builds it; order: ROW_FIELDS), from the
+        controller's flat output ``o`` (:mod:`spray_hil.controller_kernel`'s ``FLAT_*`` layout).
 
         One tuple instead of three frozen objects: the recorder packs it as it is, telemetry
         builds its JSON in its own thread for the samples it publishes.
         """
         ref = self._sample(t_ns * 1e-9)
-        p, lw, rw = out.pose, out.left, out.right
-        le, re_ = lw.estimate, rw.estimate
+        x, y = o[_X_M], o[_Y_M]
         g = self._wheel_per_motor
         current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
+        ang_l, spd_l, ang_r, spd_r = o[_L + FLAT_ANGLE], o[_L + FLAT_SPEED], o[_R + FLAT_ANGLE], o[_R + FLAT_SPEED]
         return (
             SCHEMA_VERSION, self._robot, t_ns, k, self._controller, self._scenario,
-            ref.x_m, ref.y_m, ref.theta_rad, p.x_m, p.y_m, p.theta_rad,
-            out.pose_error[0], out.pose_error[1], out.pose_error[2], math.hypot(ref.x_m - p.x_m, ref.y_m - p.y_m),
+            ref.x_m, ref.y_m, ref.theta_rad, x, y, o[_TH_RAD],
+            o[_E], o[_E + 1], o[_E + 2], math.hypot(ref.x_m - x, ref.y_m - y),
             # left, then right: WHEEL_FIELDS
-            le.angle_rad, le.angle_rad * g, le.speed_rad_s, le.speed_rad_s * g, lw.desired_angle_rad,
-            lw.error_rad, lw.error_rate_rad_s, lw.error_accel_rad_s2, lw.sliding_s, lw.voltage_v,
+            ang_l, ang_l * g, spd_l, spd_l * g, *o[_L + FLAT_DESIRED:_L + FLAT_SENT + 1],
             current[0], _STATE_NAMES[state[0]], int(flags[0]),
-            re_.angle_rad, re_.angle_rad * g, re_.speed_rad_s, re_.speed_rad_s * g, rw.desired_angle_rad,
-            rw.error_rad, rw.error_rate_rad_s, rw.error_accel_rad_s2, rw.sliding_s, rw.voltage_v,
+            ang_r, ang_r * g, spd_r, spd_r * g, *o[_R + FLAT_DESIRED:_R + FLAT_SENT + 1],
             current[1], _STATE_NAMES[state[1]], int(flags[1]),
             self._period_ns, jitter_ns, latency_ns, compute_ns, overruns, False, "",
         )

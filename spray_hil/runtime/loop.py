@@ -5,7 +5,7 @@ One cycle k is a sequence of named steps. In lockstep (as fast as the drives ans
     _exchange        drives.cycle(command from cycle k−1, k, timeout): command, SYNC k, both
                      answers; a missing feedback goes to _watch_feedback (coast or stop)
     _check_drives    a drive in FAULT, a silent heartbeat
-    _control         out = controller.step(k·T, counts): pure computation
+    _control         out = controller's step(k·T, counts): pure computation (its output as numbers)
     _record          timing accounts, trace row, LoopState to the sinks (never blocking)
 
 In real time (:meth:`ControlLoop._period`; SYNC k is due at t0 + k·T on the monotonic clock)
@@ -58,7 +58,7 @@ from typing import Any
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import ControlOutput, DriveOutput
-from spray_hil.controller_kernel import make_controller
+from spray_hil.controller_kernel import FLAT_FAULT, FLAT_NONFINITE, flat_step, make_controller, output_of_flat
 from spray_hil.errors import BusError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
 from spray_hil.protocol import DriveState
@@ -155,6 +155,9 @@ class ControlLoop(LoopSafety):
         # one compiled call per cycle where numba covers the law and trajectory (compiled or loaded
         # from numba's cache here, not in a period), else the Python TrackingController: same bits
         self.controller = make_controller(cfg, self.trajectory, self.trajectory.initial_pose)
+        # the step with its output as numbers (controller_kernel.FLAT_*): the loop reads four of them
+        # and the state row takes them all, so nothing builds the output's objects every cycle
+        self._step = flat_step(self.controller)
         self.period_ns = cfg.controller.period_ns
         self.lockstep = hil.loop.time_mode == "lockstep"
         self._stop_reason = ""
@@ -431,9 +434,9 @@ class ControlLoop(LoopSafety):
     def _coast(self, run: _Run, periods: int) -> None:
         """``periods`` cycles on the controller's model alone (no bus I/O); the last one's command is sent next."""
         for _ in range(periods):
-            coasted = self.controller.step(run.k * self.period_ns, None)
+            coasted = self._step(run.k * self.period_ns, None)
             run.k += 1
-        run.command = WheelCommand(coasted.voltage_v[0], coasted.voltage_v[1])
+        run.command = WheelCommand(coasted[0], coasted[1])
 
     def _sleep_until(self, deadline_ns: int) -> None:
         sleep_until(deadline_ns, self.hil.loop.spin_us * 1000)
@@ -444,7 +447,7 @@ class ControlLoop(LoopSafety):
             return True
         return self._feedback(run, start_ns, self.drives.cycle, run.command, run.k, run.timeout_ns)
 
-    def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> ControlOutput:
+    def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> list[float]:
         """The controller's step (on a lost feedback it coasts one period on its model).
 
         The feedback says what each drive did at this SYNC (``cmd_fresh``, its state): the
@@ -457,15 +460,15 @@ class ControlLoop(LoopSafety):
             applied = (_drive_output(fb.drive_state[0], fb.cmd_fresh[0]), _drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
             if run.k > run.k0 and DriveOutput.HELD in applied:
                 run.stale_commands += 1
-        out = self.controller.step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
-        if out.fault:
-            raise SafetyStop("controller", out.fault, start_ns)
+        out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
+        if out[FLAT_NONFINITE]:
+            raise SafetyStop("controller", FLAT_FAULT, start_ns)
         if got_feedback:
             self._check_estimate(run, out, start_ns)
-        run.command = WheelCommand(out.voltage_v[0], out.voltage_v[1])
+        run.command = WheelCommand(out[0], out[1])
         return out
 
-    def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: ControlOutput) -> None:
+    def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: list[float]) -> None:
         """Sample k's timing, its row to the books and the sinks (:class:`~spray_hil.runtime.cycle_books.CycleBooks`),
         history, ``on_cycle``.
 
@@ -479,10 +482,10 @@ class ControlLoop(LoopSafety):
         compute = done - (fb.received_ns if self.lockstep else start_ns)
         run.books.book(k, out, fb, jitter, latency, compute, run.overruns)
         if self.keep_history:
-            run.history_u.append(out.voltage_v)
+            run.history_u.append((out[0], out[1]))
             run.history_c.append(fb.counts)
         if self._on_cycle is not None:
-            self._on_cycle(k, out)
+            self._on_cycle(k, output_of_flat(out))
 
     # ---------------------------------------------------------------- result
 

@@ -15,12 +15,14 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from spray_hil.config import Config
-from spray_hil.controller import ControlOutput
+from spray_hil.controller_kernel import FLAT_SPEED, FLAT_WHEEL_L, FLAT_WHEEL_R
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
 from spray_hil.errors import BusError, DriveFaultError, SafetyStop, TimeoutError_
 from spray_hil.hil_config import HilConfig
 from spray_hil.protocol import DriveState, describe_faults
 from spray_hil.sinks import SinkFanout
+
+_SPEED_L, _SPEED_R = FLAT_WHEEL_L + FLAT_SPEED, FLAT_WHEEL_R + FLAT_SPEED  # the estimated motor speeds
 
 if TYPE_CHECKING:
     from spray_hil.controller_kernel import AnyController
@@ -103,13 +105,13 @@ class LoopSafety:
                         f"{', no feedback either' if silent else ''})", start_ns,
                     )
 
-    def _check_estimate(self, run: _Run, out: ControlOutput, start_ns: int) -> None:
+    def _check_estimate(self, run: _Run, out: list[float], start_ns: int) -> None:
         """A diverged observer: an estimated motor speed beyond any the motor can reach, cycle after cycle.
 
         Judged on cycles with a measurement only: while the loop coasts, the estimate is the model's
         open-loop prediction, and the missing-feedback limits are what stop a long coast.
         """
-        speed_l, speed_r, limit = out.left.estimate.speed_rad_s, out.right.estimate.speed_rad_s, self.speed_limit_rad_s
+        speed_l, speed_r, limit = out[_SPEED_L], out[_SPEED_R], self.speed_limit_rad_s
         if not (-limit < speed_l < limit and -limit < speed_r < limit):
             # a sample taken far off its time makes a spike of a cycle or three on a loaded machine; a
             # diverging observer stays beyond (its swings grow by a few per cent a cycle)

@@ -14,7 +14,7 @@ import pytest
 
 from spray_hil.config import Config, load_config_file
 from spray_hil.controller import ControlOutput
-from spray_hil.controller_kernel import make_controller
+from spray_hil.controller_kernel import flat_output, make_controller
 from spray_hil.drivers.base import WheelFeedback
 from spray_hil.metrics import compute_metrics
 from spray_hil.protocol import DriveState
@@ -51,6 +51,7 @@ def cfg(tmp_path: Path) -> Config:
 
 
 def _cycles(cfg: Config, n: int) -> list[tuple[ControlOutput, WheelFeedback]]:
+    """The controller's outputs (as objects: the books take them flat) and feedbacks of ``n`` cycles."""
     traj = make_trajectory("straight", cfg.scenario)
     ctrl = make_controller(cfg, traj, traj.initial_pose)
     out = []
@@ -70,10 +71,10 @@ def test_rows_reach_the_sink_at_once_and_the_books_by_the_batch(cfg: Config) -> 
     n = 2 * ACCOUNT_BATCH + 5
     cycles = _cycles(cfg, n)
     for k, (out, fb) in enumerate(cycles[:ACCOUNT_BATCH - 1]):
-        books.book(k, out, fb, 10 * k, -1 if k % 3 == 0 else 1000 + k, 500 + k, k // 4)
+        books.book(k, flat_output(out), fb, 10 * k, -1 if k % 3 == 0 else 1000 + k, 500 + k, k // 4)
     assert len(sink.rows) == ACCOUNT_BATCH - 1 and books.metrics.n == 0  # booked with the batch
     for k, (out, fb) in enumerate(cycles[ACCOUNT_BATCH - 1:], ACCOUNT_BATCH - 1):
-        books.book(k, out, fb, 10 * k, -1 if k % 3 == 0 else 1000 + k, 500 + k, k // 4)
+        books.book(k, flat_output(out), fb, 10 * k, -1 if k % 3 == 0 else 1000 + k, 500 + k, k // 4)
     assert books.metrics.n == 2 * ACCOUNT_BATCH
     books.flush()
     assert books.metrics.n == n and len(sink.rows) == n
@@ -114,7 +115,7 @@ def test_no_sink_still_books_every_cycle(cfg: Config) -> None:
     books = CycleBooks(cfg, "straight", make_trajectory("straight", cfg.scenario), 10, SinkFanout())
     held = books.nbytes
     for k, (out, fb) in enumerate(_cycles(cfg, 40)):
-        books.book(k, out, fb, 0, 100, 100, 0)
+        books.book(k, flat_output(out), fb, 0, 100, 100, 0)
     books.flush()
     assert books.metrics.n == 40 and books.trace.trace().t_s.size == 10  # the window keeps the last 10
     assert books.nbytes == held  # fixed buffers, whatever the cycle count

@@ -8,7 +8,6 @@ DISABLE on the bus after it.
 from __future__ import annotations
 
 import pickle
-from dataclasses import replace
 import threading
 import uuid
 from collections.abc import Iterator, Mapping
@@ -20,6 +19,7 @@ import numpy as np
 import pytest
 
 from spray_hil.config import Config, load_config_file
+from spray_hil.controller_kernel import FLAT_SPEED, FLAT_WHEEL_R
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.transport import frame_to_message, message_to_frame
 from spray_hil.errors import DriveFaultError, SafetyStop
@@ -218,16 +218,15 @@ def test_a_drive_fault_mid_run_stops_at_the_next_feedback(
 
 def _diverging_from(loop: ControlLoop, first: int, last: int) -> None:
     """From cycle ``first`` to ``last`` the controller reports an estimated speed just beyond the plausible."""
-    real_step = loop.controller.step
+    real_step = loop._step  # the loop's step, its output as numbers (controller_kernel.FLAT_*)
 
     def diverging(t_ns: int, counts: Any, drive_output: Any = None) -> Any:
-        out = real_step(t_ns, counts, drive_output)
+        out = list(real_step(t_ns, counts, drive_output))
         if first * loop.period_ns <= t_ns <= last * loop.period_ns:
-            estimate = replace(out.right.estimate, speed_rad_s=-1.01 * loop.speed_limit_rad_s)
-            out = replace(out, right=replace(out.right, estimate=estimate))
+            out[FLAT_WHEEL_R + FLAT_SPEED] = -1.01 * loop.speed_limit_rad_s
         return out
 
-    loop.controller.step = diverging  # type: ignore[method-assign]
+    loop._step = diverging  # type: ignore[method-assign]
 
 
 def test_a_diverged_observer_is_a_safety_stop_before_its_command_is_sent(
@@ -375,7 +374,7 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
-            real_send, real_step = pair.send_cycle, loop.controller.step
+            real_send, real_step = pair.send_cycle, loop._step
             preempted: list[int] = []
             handed: dict[int, bool] = {}
 
@@ -390,7 +389,7 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
                 return real_step(t_ns, counts, *args)
 
             pair.send_cycle = preempted_once  # type: ignore[method-assign]
-            loop.controller.step = step  # type: ignore[method-assign]
+            loop._step = step  # type: ignore[method-assign]
             result = loop.run()
     finally:
         sim.close()

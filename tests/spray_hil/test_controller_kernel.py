@@ -12,7 +12,16 @@ from hypothesis import strategies as st
 
 from spray_hil.config import Config, ScenarioName, load_builtin_config
 from spray_hil.controller import ControlOutput, DriveOutput, TrackingController
-from spray_hil.controller_kernel import CompiledController, compiled_controller_cycle, make_controller
+from spray_hil.controller_kernel import (
+    FLAT_FAULT,
+    FLAT_NONFINITE,
+    CompiledController,
+    compiled_controller_cycle,
+    flat_output,
+    flat_step,
+    make_controller,
+    output_of_flat,
+)
 from spray_hil.kinematics import Pose
 from spray_hil.trajectories import make_trajectory
 
@@ -131,6 +140,35 @@ def test_a_long_run_saturates_coasts_and_holds_like_the_python_controller(kind: 
     assert seen["reset"] == seen["hold_zero"] == 1
 
 
+def _bits(values: list[float]) -> list[bytes]:
+    assert all(type(v) is float for v in values)
+    return [struct.pack("<d", v) for v in values]
+
+
+@needs_numba
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_flat_step_is_the_step_as_numbers(kind: str) -> None:
+    """The loop's flat step (compiled: step_flat; Python: its step flattened) carries every number of the
+    ControlOutput, and output_of_flat builds that ControlOutput back, bit for bit; lost feedback and
+    HELD/OFF drives included."""
+    cfg = with_kind(load_builtin_config("asr"), kind)
+    traj = make_trajectory("curve", cfg.scenario)
+    ref, jit, py = (TrackingController(cfg, traj, traj.initial_pose), CompiledController(cfg, traj, traj.initial_pose),
+                    TrackingController(cfg, traj, traj.initial_pose))
+    jit_flat, py_flat = flat_step(jit), flat_step(py)
+    assert jit_flat == jit.step_flat  # the compiled one's own, no wrapper
+    for c in (ref, jit, py):
+        c.reset((100, -50))
+    for k in range(300):
+        counts = None if k % 13 == 7 else (100 + 31 * k, -50 + 27 * k)
+        drive = None if k % 4 else (DriveOutput.HELD, DriveOutput.LATCHED) if k % 8 else (DriveOutput.OFF, DriveOutput.LATCHED)
+        out = ref.step(k * cfg.controller.period_ns, counts, drive)
+        a, b = jit_flat(k * cfg.controller.period_ns, counts, drive), py_flat(k * cfg.controller.period_ns, counts, drive)
+        assert _bits(a) == _bits(b) == _bits(flat_output(out)), k
+        assert_same(output_of_flat(a), out, f"cycle {k}")
+        assert len(a) == 42 and a[FLAT_NONFINITE] == 0.0
+
+
 @needs_numba
 def test_a_non_finite_output_is_the_same_fault_and_zero_volts() -> None:
     cfg = load_builtin_config("asr")
@@ -140,7 +178,8 @@ def test_a_non_finite_output_is_the_same_fault_and_zero_volts() -> None:
     for c in (py, jit):
         c.reset((0, 0), nan_pose)
     a, b = py.step(0, (0, 0)), jit.step(0, (0, 0))
-    assert a.fault == b.fault == "non-finite control output"
+    assert a.fault == b.fault == FLAT_FAULT == "non-finite control output"
+    assert flat_output(a)[FLAT_NONFINITE] == 1.0 and output_of_flat(flat_output(a)).fault == FLAT_FAULT
     assert a.voltage_v == b.voltage_v == (0.0, 0.0)
     assert_same(a, b, "non-finite")
 
