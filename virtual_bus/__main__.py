@@ -2,6 +2,8 @@
 
 import sys
 
+from spray_hil.runtime.lifetime import watch_parent_from_env
 from spray_hil.virtual_bus.cli import main
 
+watch_parent_from_env()  # a rig's child ends with the rig
 sys.exit(main())

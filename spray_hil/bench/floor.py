@@ -157,4 +157,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from spray_hil.runtime.lifetime import watch_parent_from_env
+
+    watch_parent_from_env()  # a rig's child ends with the rig
     sys.exit(main())

@@ -3,5 +3,7 @@
 import sys
 
 from spray_hil.cli import main
+from spray_hil.runtime.lifetime import watch_parent_from_env
 
+watch_parent_from_env()  # a rig's child ends with the rig
 sys.exit(main())

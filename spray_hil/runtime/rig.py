@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 from spray_hil.errors import BusError, ConfigError, TimeoutError_
+from spray_hil.runtime.lifetime import parent_env
 
 if TYPE_CHECKING:
     from spray_hil.config import Config
@@ -180,8 +181,11 @@ class Child:
         self.name = name or Path(self.argv[2] if len(self.argv) > 2 else self.argv[0]).name
         self.ready_line = ""
         try:
-            self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                         cwd=cwd, env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"})
+            # the child ends with this process however it ends (runtime/lifetime.py); the kernel's watch
+            # follows the thread that forks, so only a child of the main thread is marked
+            lifetime = parent_env() if threading.current_thread() is threading.main_thread() else {}
+            self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
+                                         env={**os.environ, **(env or {}), **lifetime, "PYTHONUNBUFFERED": "1"})
         except OSError as exc:
             raise BusError(f"{self.name}: cannot start {self.argv[0]}: {exc}") from exc
         assert self.proc.stdout is not None and self.proc.stderr is not None
