@@ -12,6 +12,7 @@ configured: it would send traffic off the machine.
 
 from __future__ import annotations
 
+import logging
 import socket
 import time
 from contextlib import AbstractContextManager, nullcontext
@@ -229,3 +230,9 @@ class SupportsRawFrames(Protocol):
 def supports_raw(bus: can.BusABC | None) -> bool:
     """Whether ``bus`` offers the raw-frame fast path (answer kept per class)."""
     return bus is not None and _has(bus, SupportsRawFrames)
+
+
+def quiet_socketcand_logger() -> None:
+    """Silence python-can's socketcand client below errors: the stock client warns on every
+    partial TCP read while a backlog drains (a sniffer's stream, a reconnect)."""
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)

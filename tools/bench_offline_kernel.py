@@ -22,7 +22,7 @@ from spray_hil import offline_kernel
 from spray_hil.config import resolve_config
 from spray_hil.controller import TrackingController
 from spray_hil.plant import RobotPlant
-from spray_hil.runtime.bench_sim import BENCH_SCENARIO, bench_config
+from spray_hil.bench.sim import BENCH_SCENARIO, bench_config
 from spray_hil.simulator import cycles_for, simulate
 from spray_hil.trajectories import make_trajectory
 

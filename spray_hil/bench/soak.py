@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
 import sys
 import threading
@@ -454,8 +453,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.out is None:
         args.out = Path("out") / "soak" / time.strftime("%Y%m%dT%H%M%S")
-    # the stock client warns on every partial TCP read of the sniffer's stream
-    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+    from spray_hil.drivers.transport import quiet_socketcand_logger
+
+    quiet_socketcand_logger()  # the sniffer reads through python-can's socketcand client
     try:
         if args.strip_latency:
             args.faults = _without_latency(args.faults, args.out)

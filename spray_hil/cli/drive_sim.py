@@ -18,16 +18,14 @@ from collections.abc import Callable
 from typing import Any
 
 from spray_hil.cli.common import PORT, SCENARIOS, SEED, SERVE_DURATION_S, bounded_help
-from spray_hil.cli.hil_common import (
-    add_bus_args, apply_hil_realtime, quiet_socketcand_logger, transport_overrides, with_rate,
-)
+from spray_hil.cli.hil_common import add_bus_args, apply_hil_realtime, transport_overrides, with_rate
 from spray_hil.config import Config, resolve_config
 from spray_hil.errors import BusError, ConfigError
 
 
 def cmd_drive_sim(args: argparse.Namespace) -> int:
     from spray_hil.drivers.can_drive import drive_acceptance_filters
-    from spray_hil.drivers.transport import open_bus
+    from spray_hil.drivers.transport import open_bus, quiet_socketcand_logger
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
     quiet_socketcand_logger()

@@ -32,9 +32,7 @@ from spray_hil.cli.common import (
     command_unit,
     metrics_table,
 )
-from spray_hil.cli.hil_common import (
-    add_bus_args, apply_hil_realtime, quiet_socketcand_logger, transport_overrides, with_rate,
-)
+from spray_hil.cli.hil_common import add_bus_args, apply_hil_realtime, transport_overrides, with_rate
 from spray_hil.config import Config, resolve_config
 from spray_hil.errors import DriveFaultError, SprayHilError
 from spray_hil.hil_config import HilConfig
@@ -97,6 +95,8 @@ def run_hil(cfg: Config, hil: HilConfig, scenario: str, duration: float | None, 
     ``foxglove``: a :class:`~spray_hil.runtime.foxglove.FoxgloveSettings` to serve the live
     view (:mod:`spray_hil.runtime.foxglove`), or None.
     """
+    from spray_hil.drivers.transport import quiet_socketcand_logger  # python-can: not at import time
+
     quiet_socketcand_logger()
     recorder = telemetry = watch = fox = None
     summary: dict[str, Any] = {"scenario": scenario, "controller": cfg.controller.kind}

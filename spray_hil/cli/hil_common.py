@@ -9,7 +9,6 @@ the other.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from typing import Any
 
@@ -64,8 +63,3 @@ def apply_hil_realtime(hil: HilConfig, command: str) -> dict[str, dict[str, str]
         print(f"spray-hil {command}: real-time settings not applied: "
               + "; ".join(f"{k}: {v}" for k, v in report.refused.items()), file=sys.stderr, flush=True)
     return report.as_dict()
-
-
-def quiet_socketcand_logger() -> None:
-    # the stock client warns on every partial TCP read while a backlog drains
-    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
