@@ -95,14 +95,33 @@ def pack_raw_frames(parts: list[bytes], log_time_ns: int, direction: int, timest
             if id_word <= STD_ID_MAX and 0 <= dlc <= MAX_DLC:  # a standard data frame: no flags
                 parts.append(_FRAME_RECORD.pack(FRAME, _FRAME_BODY.size, log_time_ns, direction, timestamp_ns,
                                                 id_word, 0, dlc, data))
-                continue
-            frame = CanFrame.from_raw(id_word, dlc, data, timestamp_ns)
-            flags = (frame.is_extended_id and 1) | (frame.is_remote_frame and 2) | (frame.is_error_frame and 4)
-            parts.append(_FRAME_RECORD.pack(FRAME, _FRAME_BODY.size, log_time_ns, direction, timestamp_ns,
-                                            frame.arbitration_id, flags, len(frame.data), frame.data))
+            else:
+                parts.append(pack_frame(log_time_ns, _DIRECTION_NAME[direction],
+                                        CanFrame.from_raw(id_word, dlc, data, timestamp_ns), timestamp_ns))
         except Exception:  # noqa: BLE001 - counted by the caller
             failed += 1
     return failed
+
+
+def pack_items(items: Sequence[Any], packer: StatePacker) -> tuple[bytes, int, int, int]:
+    """The records of the loop's batch items (module docstring, BATCH): ready records as they are,
+    ``(log time, state row)`` and ``(log time, direction, timestamp_ns, raw frames)`` packed. Returns
+    the bytes and how many rows, frames and items of no known shape could not be packed."""
+    parts: list[bytes] = []
+    rows_failed = frames_failed = unknown = 0
+    for item in items:
+        if type(item) is bytes:
+            parts.append(item)
+        elif len(item) == 2:
+            try:
+                parts.append(packer.pack_row(*item))
+            except Exception:  # noqa: BLE001 - counted by the caller
+                rows_failed += 1
+        elif len(item) == 4 and isinstance(item[3], (list, tuple)):
+            frames_failed += pack_raw_frames(parts, *item)
+        else:
+            unknown += 1
+    return b"".join(parts), rows_failed, frames_failed, unknown
 
 
 _batch_encoder: Final = msgspec.msgpack.Encoder()
@@ -111,7 +130,7 @@ _batch_decoder: Final = msgspec.msgpack.Decoder()
 
 def pack_batch(items: Sequence[Any]) -> bytes | None:
     """One BATCH record of the loop's items (module docstring); None if one of them is not msgpack's
-    to write (the caller then packs the items itself, counting what cannot be packed)."""
+    to write (the caller then packs the items itself, :func:`pack_items`)."""
     try:
         body = _batch_encoder.encode(items)
     except (TypeError, ValueError, OverflowError):
@@ -128,21 +147,9 @@ def unpack_batch(body: bytes, packer: StatePacker) -> tuple[bytes, int]:
         raise ValueError(f"BATCH body is not msgpack: {exc}") from exc
     if type(items) is not list:
         raise ValueError("BATCH body is not an array")
-    parts: list[bytes] = []
-    failed = 0
-    for item in items:
-        if type(item) is bytes:
-            parts.append(item)
-        elif type(item) is list and len(item) == 2:
-            try:
-                parts.append(packer.pack_row(*item))
-            except Exception:  # noqa: BLE001 - counted, as the loop counts a row it cannot pack
-                failed += 1
-        elif type(item) is list and len(item) == 4 and type(item[3]) is list:
-            failed += pack_raw_frames(parts, *item)
-        else:
-            failed += 1
-    return b"".join(parts), failed
+    data, rows_failed, frames_failed, unknown = pack_items(
+        [item if type(item) in (bytes, list) else () for item in items], packer)
+    return data, rows_failed + frames_failed + unknown
 
 
 def pack_state(log_time_ns: int, state: LoopState) -> bytes:

@@ -163,7 +163,7 @@ class FlightRecorder:
         self._wait_when_full = on_full == "wait"
         self._batch: list[bytes | tuple[int, StateRow] | tuple[int, int, int, Sequence[RawFrame]]] = []
         # records, and states' rows and frames to pack (_packed)
-        self._pack_state_row = wire.StatePacker().pack_row
+        self._packer = wire.StatePacker()  # for a batch packed in this process (_packed_here)
         self._deferred = False  # the batch holds rows or frames still to pack (_packed)
         self._batch_counts = [0, 0, 0, 0]
         self._batch_limit = min(queue_size, _MAX_BATCH)
@@ -358,20 +358,11 @@ class FlightRecorder:
 
     def _packed_here(self) -> bytes:
         """:meth:`_packed` in this process, for a batch msgpack cannot write: what cannot be packed is counted."""
-        parts: list[bytes] = []
-        pack = self._pack_state_row
-        for item in self._batch:
-            if type(item) is bytes:
-                parts.append(item)
-            elif len(item) == 2:  # (log time, state row)
-                try:
-                    parts.append(pack(*item))  # type: ignore[misc]
-                except Exception:  # noqa: BLE001 - counted; the loop goes on
-                    self._not_packed(_STATE)
-            else:
-                for _ in range(wire.pack_raw_frames(parts, *item)):  # type: ignore[misc]
-                    self._not_packed(_FRAME)
-        return b"".join(parts)
+        data, rows_failed, frames_failed, _ = wire.pack_items(self._batch, self._packer)
+        for kind, failed in ((_STATE, rows_failed), (_FRAME, frames_failed)):
+            for _ in range(failed):
+                self._not_packed(kind)
+        return data
 
     def _not_packed(self, kind: int) -> None:
         """A deferred record that could not be packed: an encode error, no longer in the batch's counts."""

@@ -231,7 +231,7 @@ class TelemetryPublisher:
         # samples offered per wake-up of the publishing thread: each wake-up costs the controller's
         # process more CPU than the encoding and the put that follow it (≈ 100 µs a sample one at
         # a time here, ≈ 35 µs five in a row: tools/bench_telemetry_thread.py); never more than the queue holds
-        self._wake_every = max(1, min(int(cfg.max_delay_s * cfg.rate_hz + 1e-9), cfg.queue_size))
+        self._wake_every = max(1, min(int(cfg.max_delay_s * self._loop_rate_hz / self._every + 1e-9), cfg.queue_size))
         self._countdown = 1  # the first state goes out at once
         # (sample, wall-clock Unix ns when the loop handed it over): the Zenoh timestamp
         # a LoopState, or the row of one (spray_hil.state.ROW_FIELDS), built into one in this

@@ -20,12 +20,14 @@ from spray_hil.metrics import compute_metrics
 from spray_hil.protocol import DriveState
 from spray_hil.runtime.cycle_books import ACCOUNT_BATCH, CycleBooks
 from spray_hil.runtime.rig import config_with_hil
-from spray_hil.sinks import SinkFanout
+from spray_hil.sinks import NullSink, SinkFanout
 from spray_hil.state import ROW_FIELDS, ROW_INDEX, StateRow, state_from_row
 from spray_hil.trajectories import make_trajectory
 
 
-class RowSink:
+class RowSink(NullSink):
+    """A sink that takes rows (as the recorder and telemetry do) and keeps them."""
+
     def __init__(self) -> None:
         self.rows: list[StateRow] = []
 
@@ -34,15 +36,6 @@ class RowSink:
 
     def log_state(self, state: object) -> None:  # pragma: no cover - rows are taken
         raise AssertionError("a row taker is handed rows")
-
-    def log_fault(self, *_: object) -> None:
-        pass
-
-    def log_frame(self, *_: object) -> None:
-        pass
-
-    def log_event(self, *_: object) -> None:
-        pass
 
 
 @pytest.fixture
