@@ -139,12 +139,20 @@ class LoopSafety:
         answer: WheelFeedback | None = None
         # the zero command leaves at once; waiting up to 50 ms for the answer costs nothing here
         wait_ns = max(self.period_ns, 50_000_000)
-        for action in (lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, wait_ns), self.drives.disable):
+        failed: list[str] = []
+        for what, action in (
+            ("zero command", lambda: self.drives.cycle(WheelCommand(0.0, 0.0, enable=False), self._k + 1, wait_ns)),
+            ("disable", self.drives.disable),
+        ):
             try:
                 answer = action() or answer
-            except (BusError, TimeoutError_, DriveFaultError, ValueError):
-                pass
+            except (BusError, TimeoutError_, DriveFaultError, ValueError) as exc:
+                # a dead bus or a silent drive: the next step is tried all the same (the drives'
+                # watchdogs fall to 0 V without commands); what failed goes into the fault record
+                failed.append(f"{what}: {exc}")
         if self.fault_detail is not None:
+            if failed:
+                self.fault_detail["safe_stop_failed"] = failed
             # what the drives said in answer to the stop (e.g. FAULT after a watchdog trip)
             self.fault_detail["drive_states_at_stop"] = None if answer is None else [DriveState(s).name for s in answer.drive_state]
             self.fault_detail["drive_flags_at_stop"] = None if answer is None else list(answer.fault_flags)

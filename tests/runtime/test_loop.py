@@ -179,6 +179,8 @@ def test_no_drives_is_a_startup_safety_stop_recorded_once(
     assert [(s, c, r) for _, s, c, r in sink.faults] == [("controller", "startup", stop.reason)]
     assert loop.fault_detail is not None and loop.fault_detail["code"] == "startup"
     assert loop.fault_detail["drive_states_at_stop"] is None  # nobody answered the stop either
+    # and the record says which steps of the safe stop could not be done
+    assert [f.split(":")[0] for f in loop.fault_detail["safe_stop_failed"]] == ["zero command", "disable"]
     assert loop.last_result is not None and loop.last_result.cycles == 0 and loop.last_result.fault == stop.reason
     # no drive ever announced a session, so none can be addressed: nothing that could move one went out
     frames = _decoded(sniffer, hil)
