@@ -30,9 +30,29 @@ the two neighbours); the max is exact.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
+
+from spray_hil.streaming_kernel import (
+    BLOCK_SIZE,
+    FINAL_POS,
+    FULL,
+    H_COUNT,
+    H_MAX,
+    N,
+    OPEN_BLOCK,
+    PATH_SETTLING,
+    PEAK_I,
+    PEAK_U,
+    POS_SETTLING,
+    T_FIRST,
+    T_LAST,
+    TAIL,
+    TV,
+    kernels,
+    metrics_initial_state,
+)
 
 BLOCKS = 4096  # fallback "last half" blocks: exact up to this many cycles
 DEFAULT_RELATIVE_ERROR = 0.01
@@ -45,6 +65,7 @@ class LogHistogram:
 
     Bin 0 holds values below 1; bin i ≥ 1 holds (γ^(i−2), γ^(i−1)] with
     γ = (1 + α)/(1 − α), reported as 2γ^(i−1)/(γ + 1): within α of every value in it.
+    :meth:`add_many` books a batch in one call (:func:`~spray_hil.streaming_kernel.histogram_add_many`).
     """
 
     def __init__(self, relative_error: float = DEFAULT_RELATIVE_ERROR, max_value: float = DEFAULT_MAX_NS) -> None:
@@ -55,32 +76,46 @@ class LogHistogram:
         self._inv_log_gamma = 1.0 / math.log(self._gamma)
         # filled, not lazily mapped (np.zeros): resident from the start, like the trace window
         self._counts = np.full(int(math.ceil(math.log(max_value) * self._inv_log_gamma)) + 2, 0, dtype=np.int64)
-        self._last = self._counts.size - 1
-        self.count = 0
-        self.max: float = math.nan
+        self._state = np.array([0.0, math.nan])  # count, max
+        self._add_many = kernels()[1]
 
     @property
     def nbytes(self) -> int:
         return int(self._counts.nbytes)
 
+    @property
+    def count(self) -> int:
+        return int(self._state[H_COUNT])
+
+    @property
+    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The bin counts and (count, max): the state a batch kernel books into (:mod:`spray_hil.streaming_kernel`)."""
+        return self._counts, self._state
+
+    @property
+    def inv_log_gamma(self) -> float:
+        return self._inv_log_gamma
+
+    @property
+    def max(self) -> float:
+        return float(self._state[H_MAX])
+
     def add(self, value: float) -> None:
-        if value < 1.0:
-            i = 0
-        else:
-            i = min(int(math.ceil(math.log(value) * self._inv_log_gamma)) + 1, self._last)
-        self._counts[i] += 1
-        self.count += 1
-        if not value <= self.max:  # also the first value (max is NaN)
-            self.max = float(value)
+        self.add_many(np.array([value], dtype=np.float64))
+
+    def add_many(self, values: NDArray[np.float64]) -> None:
+        """Values in order (a contiguous float64 array), as :meth:`add` of each."""
+        self._add_many(self._counts, self._state, values, self._inv_log_gamma)
 
     def _value(self, i: int) -> float:
         return 0.0 if i == 0 else 2.0 * self._gamma ** (i - 1) / (self._gamma + 1.0)
 
     def quantile(self, q: float) -> float:
         """The q-quantile (0 ≤ q ≤ 1) as the order statistic of rank ⌊q·(n − 1)⌋; NaN if empty."""
-        if self.count == 0:
+        count = self.count
+        if count == 0:
             return math.nan
-        rank = int(math.floor(q * (self.count - 1)))
+        rank = int(math.floor(q * (count - 1)))
         i = int(np.searchsorted(np.cumsum(self._counts), rank, side="right"))
         return min(self._value(i), self.max)
 
@@ -89,154 +124,83 @@ class LogHistogram:
         return {"p50": self.quantile(0.50) * scale, "p99": self.quantile(0.99) * scale, "max": self.max * scale}
 
 
-@dataclass(slots=True)
-class _Tail:
-    """Sums over a stretch of cycles: position, path and heading error."""
-
-    count: int = 0
-    pos_sq: float = 0.0
-    pos_max: float = -math.inf
-    path_sq: float = 0.0
-    head_sq: float = 0.0
-
-    def add(self, pos: float, path: float, head: float) -> None:
-        self.count += 1
-        self.pos_sq += pos * pos
-        if pos > self.pos_max:
-            self.pos_max = pos
-        self.path_sq += path * path
-        self.head_sq += head * head
-
-    def reset(self) -> None:
-        self.count, self.pos_sq, self.pos_max, self.path_sq, self.head_sq = 0, 0.0, -math.inf, 0.0, 0.0
-
-    def rms(self) -> tuple[float, float, float, float]:
-        """(rms position, max position, rms path, rms heading); NaN if empty."""
-        if self.count == 0:
-            return math.nan, math.nan, math.nan, math.nan
-        n = self.count
-        return math.sqrt(self.pos_sq / n), self.pos_max, math.sqrt(self.path_sq / n), math.sqrt(self.head_sq / n)
-
-
-@dataclass(slots=True)
-class _Settling:
-    """The tail after the last sample at or above the tolerance, and when it began."""
-
-    tolerance: float
-    tail: _Tail = field(default_factory=_Tail)
-    pending: bool = True  # the latest sample was above (or none yet): the next one below starts the tail
-    since_s: float = math.nan
-
-    def add(self, error: float, t_s: float, pos: float, path: float, head: float) -> None:
-        if error >= self.tolerance:
-            self.tail.reset()
-            self.pending = True
-            return
-        if self.pending:
-            self.pending, self.since_s = False, t_s
-        self.tail.add(pos, path, head)
-
-    @property
-    def settled_s(self) -> float | None:
-        return None if self.pending else self.since_s
-
-
-class _Blocks:
-    """Per-block sums over the whole run in at most :data:`BLOCKS` blocks (pairs merge when full)."""
-
-    # columns: count, Σpos², max pos, Σpath², Σhead²
-    def __init__(self, blocks: int = BLOCKS) -> None:
-        self._a = np.full((blocks, 5), 0.0)
-        self._full = 0
-        self.size = 1  # cycles per block
-        self._open = _Tail()
-
-    @property
-    def nbytes(self) -> int:
-        return int(self._a.nbytes)
-
-    def add(self, pos: float, path: float, head: float) -> None:
-        o = self._open
-        o.add(pos, path, head)
-        if o.count < self.size:
-            return
-        if self._full == self._a.shape[0]:
-            self._merge()
-        self._a[self._full] = (o.count, o.pos_sq, o.pos_max, o.path_sq, o.head_sq)
-        self._full += 1
-        o.reset()
-
-    def _merge(self) -> None:
-        a = self._a
-        even, odd = a[0::2].copy(), a[1::2]
-        merged = np.column_stack([even[:, 0] + odd[:, 0], even[:, 1] + odd[:, 1], np.maximum(even[:, 2], odd[:, 2]),
-                                  even[:, 3] + odd[:, 3], even[:, 4] + odd[:, 4]])
-        half = a.shape[0] // 2
-        a[:half] = merged
-        a[half:] = 0.0
-        self._full = half
-        self.size *= 2
-
-    def since(self, start: int) -> _Tail:
-        """Sums from the block boundary nearest cycle ``start`` to the end."""
-        j = min(int(round(start / self.size)), self._full)
-        b = self._a[j:self._full]
-        o = self._open
-        out = _Tail(int(b[:, 0].sum()) + o.count, float(b[:, 1].sum()) + o.pos_sq,
-                    max(float(b[:, 2].max()) if b.size else -math.inf, o.pos_max),
-                    float(b[:, 3].sum()) + o.path_sq, float(b[:, 4].sum()) + o.head_sq)
-        return out
+def _rms(s: NDArray[np.float64], at: int) -> tuple[float, float, float, float]:
+    """(rms position, max position, rms path, rms heading) of the tail of sums at ``s[at:at + TAIL]``; NaN if empty."""
+    n = float(s[at])
+    if n == 0.0:
+        return math.nan, math.nan, math.nan, math.nan
+    return math.sqrt(s[at + 1] / n), float(s[at + 2]), math.sqrt(s[at + 3] / n), math.sqrt(s[at + 4] / n)
 
 
 class StreamingMetrics:
-    """:func:`~spray_hil.metrics.compute_metrics` one cycle at a time, in fixed memory."""
+    """:func:`~spray_hil.metrics.compute_metrics` one cycle at a time, in fixed memory.
+
+    The state is two arrays (:mod:`spray_hil.streaming_kernel`'s layout); :meth:`add_many` books a batch
+    of cycles in one call, :meth:`add` one.
+    """
 
     def __init__(self, tolerance_m: float, blocks: int = BLOCKS) -> None:
         self.tolerance_m = tolerance_m
-        self.n = 0
-        self._t_first = self._t_last = math.nan
-        self._final_pos = math.nan
-        self._u_prev: tuple[float, float] | None = None
-        self._tv = 0.0
-        self._peak_u = self._peak_i = -math.inf
-        self._pos = _Settling(tolerance_m)
-        self._path = _Settling(tolerance_m)
-        self._blocks = _Blocks(blocks)
+        self._s = metrics_initial_state()
+        # per-block sums over the whole run in at most ``blocks`` blocks (pairs merge when full)
+        self._blocks = np.full((blocks, TAIL), 0.0)
+        self._add_many = kernels()[0]
 
     @property
     def nbytes(self) -> int:
-        return self._blocks.nbytes
+        return int(self._blocks.nbytes + self._s.nbytes)
+
+    @property
+    def n(self) -> int:
+        return int(self._s[N])
+
+    @property
+    def arrays(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The state and the closed blocks: what a batch kernel books into (:mod:`spray_hil.streaming_kernel`)."""
+        return self._s, self._blocks
 
     def add(self, t_s: float, pos_err_m: float, path_err_m: float, heading_err_rad: float,
             voltage_v: tuple[float, float], current_a: tuple[float, float]) -> None:
         """One cycle: its errors (position, path, wrapped heading), voltages sent and currents measured."""
-        if self.n == 0:
-            self._t_first = t_s
-        self.n += 1
-        self._t_last, self._final_pos = t_s, pos_err_m
-        u0, u1 = voltage_v
-        if self._u_prev is not None:
-            self._tv += abs(u0 - self._u_prev[0]) + abs(u1 - self._u_prev[1])
-        self._u_prev = (u0, u1)
-        self._peak_u = max(self._peak_u, abs(u0), abs(u1))
-        self._peak_i = max(self._peak_i, abs(current_a[0]), abs(current_a[1]))
-        self._pos.add(pos_err_m, t_s, pos_err_m, path_err_m, heading_err_rad)
-        self._path.add(path_err_m, t_s, pos_err_m, path_err_m, heading_err_rad)
-        self._blocks.add(pos_err_m, path_err_m, heading_err_rad)
+        one = [np.array([v], dtype=np.float64) for v in (t_s, pos_err_m, path_err_m, heading_err_rad, *voltage_v, *current_a)]
+        self.add_many(*one)
+
+    def add_many(self, t_s: NDArray[np.float64], pos_err_m: NDArray[np.float64], path_err_m: NDArray[np.float64],
+                 heading_err_rad: NDArray[np.float64], u_left_v: NDArray[np.float64], u_right_v: NDArray[np.float64],
+                 i_left_a: NDArray[np.float64], i_right_a: NDArray[np.float64]) -> None:
+        """Cycles in order (contiguous float64 arrays of one length), as :meth:`add` of each."""
+        self._add_many(self._s, self._blocks, self.tolerance_m, t_s, pos_err_m, path_err_m, heading_err_rad,
+                       u_left_v, u_right_v, i_left_a, i_right_a)
+
+    def _settled_s(self, at: int) -> float | None:
+        s = self._s
+        return None if s[at + TAIL] != 0.0 else float(s[at + TAIL + 1])
+
+    def _since(self, start: int) -> tuple[float, float, float, float]:
+        """The fallback's sums from the block boundary nearest cycle ``start`` to the end, as :func:`_rms`."""
+        s = self._s
+        size, full = float(s[BLOCK_SIZE]), int(s[FULL])
+        j = min(int(round(start / size)), full)
+        b = self._blocks[j:full]
+        o = OPEN_BLOCK
+        tail = np.array([float(b[:, 0].sum()) + s[o], float(b[:, 1].sum()) + s[o + 1],
+                         max(float(b[:, 2].max()) if b.size else -math.inf, float(s[o + 2])),
+                         float(b[:, 3].sum()) + s[o + 3], float(b[:, 4].sum()) + s[o + 4]])
+        return _rms(tail, 0)
 
     def result(self) -> dict[str, float | None]:
         """The keys of :func:`~spray_hil.metrics.compute_metrics`; {} before two cycles."""
+        s = self._s
         if self.n < 2:
             return {}
-        pos_settled, path_settled = self._pos.settled_s, self._path.settled_s
+        pos_settled, path_settled = self._settled_s(POS_SETTLING), self._settled_s(PATH_SETTLING)
         if pos_settled is not None:
-            tail = self._pos.tail
+            rms_pos, max_pos, rms_path, rms_head = _rms(s, POS_SETTLING)
         elif path_settled is not None:
-            tail = self._path.tail
+            rms_pos, max_pos, rms_path, rms_head = _rms(s, PATH_SETTLING)
         else:
-            tail = self._blocks.since(self.n // 2)
-        rms_pos, max_pos, rms_path, rms_head = tail.rms()
-        duration = self._t_last - self._t_first
+            rms_pos, max_pos, rms_path, rms_head = self._since(self.n // 2)
+        duration = float(s[T_LAST] - s[T_FIRST])
         return {
             "settling_time_s": pos_settled,
             "path_settling_time_s": path_settled,
@@ -244,10 +208,10 @@ class StreamingMetrics:
             "max_position_error_m": max_pos,
             "rms_path_error_m": rms_path,
             "rms_heading_error_rad": rms_head,
-            "final_position_error_m": self._final_pos,
-            "control_total_variation_v_per_s": self._tv / duration,
-            "peak_voltage_v": self._peak_u,
-            "peak_current_a": self._peak_i,
+            "final_position_error_m": float(s[FINAL_POS]),
+            "control_total_variation_v_per_s": float(s[TV]) / duration,
+            "peak_voltage_v": float(s[PEAK_U]),
+            "peak_current_a": float(s[PEAK_I]),
             "tolerance_m": self.tolerance_m,
         }
 

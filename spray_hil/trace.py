@@ -15,6 +15,7 @@ full record, the metrics are streamed by :mod:`spray_hil.streaming`).
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from spray_hil.metrics import RunTrace
 
@@ -71,12 +72,29 @@ class TraceWindow:
     def nbytes(self) -> int:
         return int(self._buf.nbytes)
 
+    @property
+    def ring(self) -> NDArray[np.float64]:
+        """The ring itself: row ``n % capacity`` is the next written (a batch kernel writes it, then sets ``n``)."""
+        return self._buf
+
     def add(
         self, t_s: float, pose: tuple[float, float, float], ref: tuple[float, float, float], path_m: float,
         u: tuple[float, float], i: tuple[float, float], s: tuple[float, float], w: tuple[float, float],
     ) -> None:
         self._buf[self.n % self._buf.shape[0]] = (t_s, *pose, *ref, path_m, *u, *i, *s, *w)
         self.n += 1
+
+    def add_many(self, rows: NDArray[np.float64]) -> None:
+        """Rows of :data:`COLUMNS` values in :meth:`add`'s order (time, pose, reference, …), oldest first."""
+        cap, count = self._buf.shape[0], rows.shape[0]
+        if count > cap:  # only the last ``capacity`` are kept anyway
+            self.n += count - cap
+            rows, count = rows[count - cap:], cap
+        start = self.n % cap
+        first = min(count, cap - start)
+        self._buf[start:start + first] = rows[:first]
+        self._buf[:count - first] = rows[first:]
+        self.n += count
 
     def trace(self) -> RunTrace:
         cap = self._buf.shape[0]

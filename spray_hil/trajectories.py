@@ -23,9 +23,10 @@ rows      a greenhouse row path: ``rows_count`` parallel rows of ``rows_length_m
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -235,20 +236,30 @@ class ComparisonCurve:
         return ReferenceSample(*curve_sample(t_s, self.time_scale))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
-        # the curve is a graph over x: minimise over a bracket around u = x − 2 (golden section)
-        def dist2(u: float) -> float:
-            px, py = self._xy(u)
-            return (px - x_m) ** 2 + (py - y_m) ** 2
+        return curve_path_distance(x_m, y_m)
 
-        lo, hi = x_m - 2.0 - 1.5, x_m - 2.0 + 1.5
-        g = (math.sqrt(5.0) - 1.0) / 2.0
-        for _ in range(40):
-            m1, m2 = hi - g * (hi - lo), lo + g * (hi - lo)
-            if dist2(m1) < dist2(m2):
-                hi = m2
-            else:
-                lo = m1
-        return math.sqrt(dist2(0.5 * (lo + hi)))
+    def path_distances(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`path_distance` of many points at once (compiled where numba is installed: same operations)."""
+        return _many(_path_kernels()[0], x_m, y_m, curve_path_distance)
+
+
+def _curve_dist2(u: float, x_m: float, y_m: float) -> float:
+    dx, dy = 2.0 + u - x_m, -(2.0 * u + 2.5 * math.sin(0.5 * math.pi * u)) - y_m
+    return dx * dx + dy * dy  # products, not ** 2: Python's pow and compiled code agree on them to the bit
+
+
+def curve_path_distance(x_m: float, y_m: float) -> float:
+    """Distance from (x, y) to the comparison curve's path (plain floats, numba-compilable)."""
+    # the curve is a graph over x: minimise over a bracket around u = x − 2 (golden section)
+    lo, hi = x_m - 2.0 - 1.5, x_m - 2.0 + 1.5
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(40):
+        m1, m2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        if _curve_dist2(m1, x_m, y_m) < _curve_dist2(m2, x_m, y_m):
+            hi = m2
+        else:
+            lo = m1
+    return math.sqrt(_curve_dist2(0.5 * (lo + hi), x_m, y_m))
 
 
 def _smoothstep5(tau: float) -> tuple[float, float, float, float]:
@@ -291,6 +302,7 @@ class GreenhouseRows:
         self._radius_m = radius
         self.duration_s = t
         self._table = self.segments
+        self._table_array = np.array(self._table, dtype=np.float64)  # for the compiled path distances
 
     def _add(self, t0: float, start: Pose, length: float, kappa: float, vmax: float) -> tuple[float, Pose]:
         duration = 1.875 * length / vmax  # peak of the quintic step's speed is 1.875·L/T
@@ -313,22 +325,80 @@ class GreenhouseRows:
         return ReferenceSample(*rows_sample(t_s, self._table))
 
     def path_distance(self, x_m: float, y_m: float) -> float:
-        best = math.inf
-        for seg in self._segments:
-            if seg.curvature_per_m == 0.0:
-                c, s = math.cos(seg.start.theta_rad), math.sin(seg.start.theta_rad)
-                along = min(max((x_m - seg.start.x_m) * c + (y_m - seg.start.y_m) * s, 0.0), seg.length_m)
-                px, py = seg.start.x_m + along * c, seg.start.y_m + along * s
-                best = min(best, math.hypot(x_m - px, y_m - py))
-            else:
-                r = 1.0 / abs(seg.curvature_per_m)
-                centre_dir = seg.start.theta_rad + math.copysign(math.pi / 2, seg.curvature_per_m)
-                cx, cy = seg.start.x_m + r * math.cos(centre_dir), seg.start.y_m + r * math.sin(centre_dir)
-                # the semicircle is the half of its circle ahead of the row's end
-                ax, ay = x_m - cx, y_m - cy
-                if math.cos(seg.start.theta_rad) * ax + math.sin(seg.start.theta_rad) * ay >= 0.0:
-                    best = min(best, abs(math.hypot(ax, ay) - r))
-        return best
+        return rows_path_distance(x_m, y_m, self._table)
+
+    def path_distances(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`path_distance` of many points at once (compiled where numba is installed: same operations)."""
+        return _many(_path_kernels()[1], x_m, y_m, lambda x, y: rows_path_distance(x, y, self._table),
+                     self._table_array)
+
+
+def rows_path_distance(x_m: float, y_m: float, segments: Sequence[float]) -> float:
+    """Distance from (x, y) to the rows' path, from the flat segment table (plain floats, numba-compilable).
+
+    Square roots of sums of products, not math.hypot: compiled code computes those to the same bits.
+    """
+    best = math.inf
+    for base in range(0, len(segments), SEGMENT_FIELDS):
+        length, kappa = segments[base + 2], segments[base + 3]
+        sx, sy, sth = segments[base + 4], segments[base + 5], segments[base + 6]
+        if kappa == 0.0:
+            c, s = math.cos(sth), math.sin(sth)
+            along = min(max((x_m - sx) * c + (y_m - sy) * s, 0.0), length)
+            dx, dy = x_m - (sx + along * c), y_m - (sy + along * s)
+            best = min(best, math.sqrt(dx * dx + dy * dy))
+        else:
+            r = 1.0 / abs(kappa)
+            centre_dir = sth + math.copysign(math.pi / 2, kappa)
+            cx, cy = sx + r * math.cos(centre_dir), sy + r * math.sin(centre_dir)
+            # the semicircle is the half of its circle ahead of the row's end
+            ax, ay = x_m - cx, y_m - cy
+            if math.cos(sth) * ax + math.sin(sth) * ay >= 0.0:
+                best = min(best, abs(math.sqrt(ax * ax + ay * ay) - r))
+    return best
+
+
+def _curve_many(x_m: NDArray[np.float64], y_m: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    for k in range(x_m.shape[0]):
+        out[k] = curve_path_distance(x_m[k], y_m[k])
+
+
+def _rows_many(x_m: NDArray[np.float64], y_m: NDArray[np.float64], out: NDArray[np.float64],
+               segments: NDArray[np.float64]) -> None:
+    for k in range(x_m.shape[0]):
+        out[k] = rows_path_distance(x_m[k], y_m[k], segments)
+
+
+def _many(kernel: Callable[..., None] | None, x_m: NDArray[np.float64], y_m: NDArray[np.float64],
+          one: Callable[[float, float], float], *extra: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = np.empty(x_m.shape[0], dtype=np.float64)
+    if kernel is None:
+        for k in range(out.shape[0]):
+            out[k] = one(float(x_m[k]), float(y_m[k]))
+    else:
+        kernel(x_m, y_m, out, *extra)
+    return out
+
+
+@functools.cache
+def _path_kernels() -> tuple[Callable[..., None] | None, Callable[..., None] | None]:
+    """numba builds of the curve's and the rows' many-point path distances (the same operations), or Nones.
+
+    The real-time loop's books call them 16 cycles at a time: in Python the curve's golden section
+    costs ≈ 20 µs a cycle at 1 kHz.
+    """
+    try:
+        import numba  # type: ignore[import-not-found,import-untyped,unused-ignore]
+        from numba.extending import register_jitable  # type: ignore[import-not-found,import-untyped,unused-ignore]
+    except ImportError:
+        return None, None
+    for helper in (_curve_dist2, curve_path_distance, rows_path_distance):
+        register_jitable(helper)
+    vec, out = numba.float64[:], numba.float64[::1]
+    options = {"cache": True, "fastmath": False, "error_model": "python"}
+    curve = numba.njit(numba.void(vec, vec, out), **options)(_curve_many)
+    rows = numba.njit(numba.void(vec, vec, out, numba.float64[::1]), **options)(_rows_many)
+    return curve, rows
 
 
 def end_time_s(trajectory: object) -> float | None:

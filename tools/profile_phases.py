@@ -7,7 +7,7 @@ wrapper costs well under a microsecond, so the figures are close to the unprofil
 ``_sleep_until``'s CPU is the wake-up's. ``tools/profile_cycle.py`` ranks functions (cProfile)
 instead; ``spray-hil bench hil`` is the unwrapped process total.
 
-    python tools/profile_phases.py [--rate 1000] [--duration 20]
+    python tools/profile_phases.py [--rate 1000] [--duration 20] [--scenario straight]
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="asr")
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--scenario", default="straight", choices=("straight", "circle", "curve", "rows"))
     args = ap.parse_args(argv)
 
     from spray_hil.cli import main as cli_main
@@ -54,8 +55,8 @@ def main(argv: list[str] | None = None) -> int:
         setattr(ControlLoop, name, _timed(getattr(ControlLoop, name), totals[name]))
     out = Path(tempfile.mkdtemp(prefix="spray-hil-phases-"))
     common = ["--config", args.config, "--rate", str(args.rate)]
-    with rig.hub_and_drives("realtime", common, attached=True) as (_hub, _drives, port):
-        run_argv = ["run", "--json", *common, "--duration", str(args.duration), "--log", str(out / "p.mcap"),
+    with rig.hub_and_drives("realtime", ["--scenario", args.scenario, *common], attached=True) as (_hub, _drives, port):
+        run_argv = ["run", "--json", "--scenario", args.scenario, *common, "--duration", str(args.duration), "--log", str(out / "p.mcap"),
                     "--telemetry-port", str(rig.free_port()), *rig.bus_args(port, "realtime")]
         buf = io.StringIO()
         with redirect_stdout(buf), contextlib.suppress(SystemExit):  # the CLI exits with the run's code

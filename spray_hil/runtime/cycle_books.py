@@ -12,8 +12,13 @@ histograms read theirs from it, :data:`ACCOUNT_BATCH` cycles at a time.
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller_kernel import (
@@ -30,7 +35,8 @@ from spray_hil.drivers.base import WheelFeedback
 from spray_hil.protocol import DriveState
 from spray_hil.sinks import SinkFanout
 from spray_hil.state import ROW_INDEX, SCHEMA_VERSION, StateRow
-from spray_hil.streaming import LogHistogram, StreamingMetrics, wrap_angle
+from spray_hil.streaming import LogHistogram, StreamingMetrics
+from spray_hil.streaming_kernel import BOOK_COLUMNS, kernels
 from spray_hil.trace import TraceWindow
 from spray_hil.trajectories import Trajectory
 
@@ -42,13 +48,10 @@ ACCOUNT_BATCH = 16
 
 _STATE_NAMES = {int(s): s.name for s in DriveState}  # DriveState(code).name costs an enum call per wheel and cycle
 
-# where flush finds its numbers in a row
-_T, _REF_X, _REF_Y, _REF_TH, _X, _Y, _TH = (ROW_INDEX[n] for n in (
-    "t_ns", "ref_x_m", "ref_y_m", "ref_theta_rad", "x_m", "y_m", "theta_rad"))
-_U_L, _U_R, _I_L, _I_R, _S_L, _S_R, _W_L, _W_R = (ROW_INDEX[n] for n in (
-    "left.voltage_v", "right.voltage_v", "left.current_a", "right.current_a", "left.sliding_s", "right.sliding_s",
-    "left.motor_speed_rad_s", "right.motor_speed_rad_s"))
-_JITTER, _LATENCY, _COMPUTE = ROW_INDEX["jitter_ns"], ROW_INDEX["latency_ns"], ROW_INDEX["compute_ns"]
+# the numbers flush takes from a row (one C call a row), in book_rows' columns
+_NUMBERS = operator.itemgetter(*(ROW_INDEX[n] for n in BOOK_COLUMNS))
+_WIDTH = len(BOOK_COLUMNS)
+_chain = itertools.chain.from_iterable
 # where _row finds its numbers in the controller's flat output
 _X_M, _Y_M, _TH_RAD, _E, _L, _R = FLAT_POSE, FLAT_POSE + 1, FLAT_POSE + 2, FLAT_POSE_ERR, FLAT_WHEEL_L, FLAT_WHEEL_R
 
@@ -60,7 +63,7 @@ class CycleBooks:
     """
 
     __slots__ = ("metrics", "trace", "jitter_ns", "latency_ns", "compute_ns", "_pending", "_sink", "_sample",
-                 "_path_distance", "_robot", "_controller", "_scenario", "_wheel_per_motor", "_period_ns")
+                 "_path_distance", "_path_distances_of", "_book", "_inv_log_gamma", "_robot", "_controller", "_scenario", "_wheel_per_motor", "_period_ns")
 
     def __init__(self, cfg: Config, scenario: ScenarioName, trajectory: Trajectory, window: int,
                  sink: SinkFanout) -> None:
@@ -69,9 +72,13 @@ class CycleBooks:
         self.jitter_ns = LogHistogram()  # |start − deadline|
         self.latency_ns = LogHistogram()  # SYNC → feedback, cycles with feedback only
         self.compute_ns = LogHistogram()  # the cycle's work (see ControlLoop._record)
+        self._inv_log_gamma = self.jitter_ns.inv_log_gamma  # the three histograms' bins are alike
+        self._book = kernels()[2]  # compiled, or loaded from numba's cache, here: not in a period
         self._pending: list[StateRow] = []  # cycles not yet in the metrics, trace and histograms
         self._sink = sink
         self._sample, self._path_distance = trajectory.sample, trajectory.path_distance
+        self._path_distances_of = getattr(trajectory, "path_distances", None)
+        self._path_distances(np.zeros(1), np.zeros(1))  # a compiled one is built or loaded now, not in a period
         self._robot, self._controller, self._scenario = cfg.robot.name, cfg.controller.kind, scenario
         self._wheel_per_motor = 1.0 / cfg.drive.gear_ratio
         self._period_ns = cfg.controller.period_ns
@@ -96,22 +103,31 @@ class CycleBooks:
             self._sink.log_state_row(row)
 
     def flush(self) -> None:
-        """The pending cycles into the metrics, the trace window and the timing histograms, in order."""
-        metrics, trace, path_distance = self.metrics, self.trace, self._path_distance
-        jitter_ns, latency_ns, compute_ns = self.jitter_ns, self.latency_ns, self.compute_ns
-        for r in self._pending:
-            jitter_ns.add(abs(r[_JITTER]))
-            latency = r[_LATENCY]
-            if latency >= 0:
-                latency_ns.add(latency)
-            compute_ns.add(r[_COMPUTE])
-            t_s, x, y, ref_x, ref_y, ref_th = r[_T] * 1e-9, r[_X], r[_Y], r[_REF_X], r[_REF_Y], r[_REF_TH]
-            path_m = path_distance(x, y)
-            voltage_v, current_a = (r[_U_L], r[_U_R]), (r[_I_L], r[_I_R])
-            metrics.add(t_s, math.hypot(x - ref_x, y - ref_y), path_m, wrap_angle(ref_th - r[_TH]), voltage_v, current_a)
-            trace.add(t_s, (x, y, r[_TH]), (ref_x, ref_y, ref_th), path_m, voltage_v, current_a, (r[_S_L], r[_S_R]),
-                      (r[_W_L], r[_W_R]))
-        self._pending.clear()
+        """The pending cycles into the metrics, the trace window and the timing histograms, in order.
+
+        One array of the rows' numbers, then one compiled call (:func:`~spray_hil.streaming_kernel.book_rows`):
+        16 cycles' bookkeeping costs less than one cycle's did in Python (≈ 8 µs a cycle hot).
+        """
+        pending = self._pending
+        if not pending:
+            return
+        n = len(pending)
+        rows = np.fromiter(_chain(map(_NUMBERS, pending)), dtype=np.float64, count=n * _WIDTH).reshape(n, _WIDTH)
+        path_m = self._path_distances(rows[:, 1], rows[:, 2])
+        metrics_state, blocks = self.metrics.arrays
+        trace = self.trace
+        trace.n = self._book(rows, path_m, metrics_state, blocks, self.metrics.tolerance_m, trace.ring, trace.n,
+                             *self.jitter_ns.arrays, *self.latency_ns.arrays, *self.compute_ns.arrays,
+                             self._inv_log_gamma)
+        pending.clear()
+
+    def _path_distances(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Distance to the reference path of each (x, y): the trajectory's vectorised form where it has one."""
+        many = self._path_distances_of
+        if many is not None:
+            return np.ascontiguousarray(many(x, y), dtype=np.float64)
+        one = self._path_distance
+        return np.array([one(float(xi), float(yi)) for xi, yi in zip(x, y)], dtype=np.float64)
 
     def timing(self) -> dict[str, Any]:
         """The histograms' percentiles (µs) under the loop summary's keys; call :meth:`flush` first."""

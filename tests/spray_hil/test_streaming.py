@@ -148,3 +148,66 @@ def test_empty_histogram_reports_nan_and_bad_parameters_are_refused() -> None:
     assert all(math.isnan(v) for v in p.values())
     with pytest.raises(ValueError):
         LogHistogram(relative_error=0.0)
+
+
+# ------------------------------------------------------------ batches (spray_hil.streaming_kernel)
+
+_FINITE = st.floats(-50.0, 50.0, allow_nan=False)
+_CYCLES = st.lists(st.tuples(st.floats(0.0, 0.05), st.floats(0.0, 0.05), _FINITE, _FINITE, _FINITE, _FINITE, _FINITE),
+                   min_size=1, max_size=200)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_CYCLES, st.integers(1, 40), st.sampled_from([2, 4, 4096]))
+def test_a_batch_is_booked_as_its_cycles_one_by_one_bit_for_bit(cycles: list[tuple[float, ...]], cut: int,
+                                                                  blocks: int) -> None:
+    """add_many of a batch (in pieces of any length) leaves the state add leaves, cycle by cycle; also with merges."""
+    one, many = StreamingMetrics(0.02, blocks), StreamingMetrics(0.02, blocks)
+    cols = [np.array(c, dtype=np.float64) for c in zip(*cycles)]
+    t = np.arange(len(cycles)) * 1e-3
+    for k, (pos, path, head, u0, u1, i0, i1) in enumerate(cycles):
+        one.add(float(t[k]), pos, path, head, (u0, u1), (i0, i1))
+    for start in range(0, len(cycles), cut):
+        piece = slice(start, start + cut)
+        many.add_many(np.ascontiguousarray(t[piece]), *(np.ascontiguousarray(c[piece]) for c in cols))
+    for a, b in zip(one.arrays, many.arrays):
+        assert np.array_equal(a, b, equal_nan=True)
+    assert one.result() == many.result() or all(
+        x == y or (x != x and y != y) for x, y in zip(one.result().values(), many.result().values()))
+
+
+@settings(max_examples=40, deadline=None)
+@given(_CYCLES)
+def test_the_compiled_batch_is_the_python_one_bit_for_bit(cycles: list[tuple[float, ...]]) -> None:
+    from spray_hil import streaming_kernel as sk
+
+    compiled_metrics, compiled_histogram, _ = sk.kernels()
+    cols = [np.array(c, dtype=np.float64) for c in zip(*cycles)]
+    t = np.arange(len(cycles)) * 1e-3
+    states = []
+    for metrics in (compiled_metrics, sk.metrics_add_many):
+        s, blocks = sk.metrics_initial_state(), np.zeros((4, sk.TAIL))
+        metrics(s, blocks, 0.02, t, *cols)
+        states.append((s, blocks))
+    for a, b in zip(*states):
+        assert np.array_equal(a, b, equal_nan=True)
+    values = np.abs(cols[2]) * 1e6
+    hists = []
+    for histogram in (compiled_histogram, sk.histogram_add_many):
+        h = LogHistogram()
+        counts, state = h.arrays
+        histogram(counts, state, values, h.inv_log_gamma)
+        hists.append((counts.copy(), state.copy()))
+    assert np.array_equal(hists[0][0], hists[1][0]) and np.array_equal(hists[0][1], hists[1][1], equal_nan=True)
+
+
+def test_histogram_batches_count_as_single_values() -> None:
+    rng = np.random.default_rng(5)
+    values = np.round(rng.lognormal(math.log(300_000), 1.0, 3000))
+    one, many = LogHistogram(), LogHistogram()
+    for v in values:
+        one.add(float(v))
+    for start in range(0, values.size, 16):
+        many.add_many(np.ascontiguousarray(values[start:start + 16]))
+    assert np.array_equal(one.arrays[0], many.arrays[0]) and one.count == many.count == values.size
+    assert one.max == many.max == values.max()

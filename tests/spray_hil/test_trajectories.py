@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from spray_hil.config import ScenarioConfig
 from spray_hil.trajectories import ReferenceSample, make_trajectory
@@ -57,3 +60,18 @@ def test_rows_stop_at_row_ends_and_cover_the_rows() -> None:
     assert end.y_m == pytest.approx(1.6) and end.x_m == pytest.approx(4.0)
     assert rows.path_distance(2.0, 0.8) == pytest.approx(0.0, abs=1e-12)
     assert rows.path_distance(4.4, 0.4) == pytest.approx(0.0, abs=1e-9)  # on the headland turn
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.sampled_from(["straight", "curve", "rows"]),
+       st.lists(st.tuples(st.floats(-3.0, 6.0), st.floats(-4.0, 4.0)), min_size=1, max_size=40))
+def test_the_many_point_path_distance_is_the_one_point_one_bit_for_bit(scenario: str,
+                                                                      points: list[tuple[float, float]]) -> None:
+    """What the loop's books and the compiled simulator use many points at a time (compiled where numba is
+    installed) is path_distance of each point, to the bit: the offline traces depend on it."""
+    traj = make_trajectory(scenario, ScenarioConfig())
+    x = np.array([p[0] for p in points])
+    y = np.array([p[1] for p in points])
+    many = traj.path_distances(x, y)
+    assert many.shape == x.shape and many.dtype == np.float64
+    assert many.tolist() == [traj.path_distance(px, py) for px, py in points]
