@@ -64,6 +64,13 @@ class SinkFanout:
             getattr(s, "log_state_row", None) for s in self.sinks)
 
     @property
+    def row_takers(self) -> tuple[Callable[[StateRow], None], ...] | None:
+        """Every sink's ``log_state_row`` when they all take rows (the loop then calls them itself), else None."""
+        if any(take is None for take in self._row_takers):
+            return None
+        return tuple(take for take in self._row_takers if take is not None)
+
+    @property
     def empty(self) -> bool:
         """No sink at all: the loop then need not even build the records."""
         return not self.sinks

@@ -201,6 +201,10 @@ class StraightLine:
     def sample(self, t_s: float) -> ReferenceSample:
         return ReferenceSample(*straight_sample(t_s, self.x0_m, self.y_m, self.speed_m_s))
 
+    def sample_fields(self, t_s: float) -> Sample:
+        """:meth:`sample`'s fields as a plain tuple (no object: the real-time loop's state row reads three)."""
+        return straight_sample(t_s, self.x0_m, self.y_m, self.speed_m_s)
+
     def path_distance(self, x_m: float, y_m: float) -> float:
         return abs(y_m - self.y_m)
 
@@ -219,6 +223,9 @@ class Circle:
     def sample(self, t_s: float) -> ReferenceSample:
         return ReferenceSample(*circle_sample(t_s, self.radius_m, self.speed_m_s))
 
+    def sample_fields(self, t_s: float) -> Sample:
+        return circle_sample(t_s, self.radius_m, self.speed_m_s)
+
     def path_distance(self, x_m: float, y_m: float) -> float:
         return abs(math.hypot(x_m, y_m) - self.radius_m)
 
@@ -234,6 +241,9 @@ class ComparisonCurve:
 
     def sample(self, t_s: float) -> ReferenceSample:
         return ReferenceSample(*curve_sample(t_s, self.time_scale))
+
+    def sample_fields(self, t_s: float) -> Sample:
+        return curve_sample(t_s, self.time_scale)
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         return curve_path_distance(x_m, y_m)
@@ -323,6 +333,9 @@ class GreenhouseRows:
 
     def sample(self, t_s: float) -> ReferenceSample:
         return ReferenceSample(*rows_sample(t_s, self._table))
+
+    def sample_fields(self, t_s: float) -> Sample:
+        return rows_sample(t_s, self._table)
 
     def path_distance(self, x_m: float, y_m: float) -> float:
         return rows_path_distance(x_m, y_m, self._table)

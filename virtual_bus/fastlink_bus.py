@@ -210,8 +210,14 @@ class SprayHubBus(can.BusABC):
         return chunk
 
     def _write(self, payload: bytes) -> None:
-        view = memoryview(payload)
         try:
+            try:
+                sent = self._sock.send(payload)  # a cycle's 72 bytes nearly always go in one call
+            except BlockingIOError:
+                sent = 0
+            if sent == len(payload):
+                return
+            view = memoryview(payload)[sent:]
             while view:
                 try:
                     sent = self._sock.send(view)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import math
 import operator
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,7 @@ from spray_hil.state import ROW_INDEX, SCHEMA_VERSION, StateRow
 from spray_hil.streaming import LogHistogram, StreamingMetrics
 from spray_hil.streaming_kernel import BOOK_COLUMNS, kernels
 from spray_hil.trace import TraceWindow
-from spray_hil.trajectories import Trajectory
+from spray_hil.trajectories import ReferenceSample, Trajectory
 
 #: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
 #: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
@@ -56,13 +57,18 @@ _chain = itertools.chain.from_iterable
 _X_M, _Y_M, _TH_RAD, _E, _L, _R = FLAT_POSE, FLAT_POSE + 1, FLAT_POSE + 2, FLAT_POSE_ERR, FLAT_WHEEL_L, FLAT_WHEEL_R
 
 
+def _pose_fields(ref: ReferenceSample) -> tuple[float, float, float, float]:
+    """A reference sample's time and pose, as ``sample_fields`` begins."""
+    return ref.t_s, ref.x_m, ref.y_m, ref.theta_rad
+
+
 class CycleBooks:
     """One run's books: ``book`` each cycle, ``flush`` before reading them (``metrics``, ``trace``, the histograms).
 
     ``window`` is the trace window's length in cycles; ``sink`` gets every cycle's row.
     """
 
-    __slots__ = ("metrics", "trace", "jitter_ns", "latency_ns", "compute_ns", "_pending", "_sink", "_sample",
+    __slots__ = ("metrics", "trace", "jitter_ns", "latency_ns", "compute_ns", "_pending", "_sink", "_takers", "_sample",
                  "_path_distance", "_path_distances_of", "_book", "_inv_log_gamma", "_robot", "_controller", "_scenario", "_wheel_per_motor", "_period_ns")
 
     def __init__(self, cfg: Config, scenario: ScenarioName, trajectory: Trajectory, window: int,
@@ -76,7 +82,12 @@ class CycleBooks:
         self._book = kernels()[2]  # compiled, or loaded from numba's cache, here: not in a period
         self._pending: list[StateRow] = []  # cycles not yet in the metrics, trace and histograms
         self._sink = sink
-        self._sample, self._path_distance = trajectory.sample, trajectory.path_distance
+        self._takers = sink.row_takers
+        self._path_distance = trajectory.path_distance
+        # the reference's fields as a tuple where the trajectory gives them so (no object per cycle)
+        fields = getattr(trajectory, "sample_fields", None)
+        self._sample: Callable[[float], Sequence[float]] = fields if fields is not None else (
+            lambda t_s: _pose_fields(trajectory.sample(t_s)))
         self._path_distances_of = getattr(trajectory, "path_distances", None)
         self._path_distances(np.zeros(1), np.zeros(1))  # a compiled one is built or loaded now, not in a period
         self._robot, self._controller, self._scenario = cfg.robot.name, cfg.controller.kind, scenario
@@ -99,8 +110,12 @@ class CycleBooks:
         pending.append(row)
         if len(pending) >= ACCOUNT_BATCH:
             self.flush()
-        if not self._sink.empty:
+        takers = self._takers
+        if takers is None:
             self._sink.log_state_row(row)
+        else:
+            for take in takers:  # the recorder's and telemetry's log_state_row, without the fan-out's call
+                take(row)
 
     def flush(self) -> None:
         """The pending cycles into the metrics, the trace window and the timing histograms, in order.
@@ -142,15 +157,15 @@ class CycleBooks:
         One tuple instead of three frozen objects: the recorder packs it as it is, telemetry
         builds its JSON in its own thread for the samples it publishes.
         """
-        ref = self._sample(t_ns * 1e-9)
+        _, ref_x, ref_y, ref_th = self._sample(t_ns * 1e-9)[:4]
         x, y = o[_X_M], o[_Y_M]
         g = self._wheel_per_motor
         current, state, flags = fb.current_a, fb.drive_state, fb.fault_flags
         ang_l, spd_l, ang_r, spd_r = o[_L + FLAT_ANGLE], o[_L + FLAT_SPEED], o[_R + FLAT_ANGLE], o[_R + FLAT_SPEED]
         return (
             SCHEMA_VERSION, self._robot, t_ns, k, self._controller, self._scenario,
-            ref.x_m, ref.y_m, ref.theta_rad, x, y, o[_TH_RAD],
-            o[_E], o[_E + 1], o[_E + 2], math.hypot(ref.x_m - x, ref.y_m - y),
+            ref_x, ref_y, ref_th, x, y, o[_TH_RAD],
+            o[_E], o[_E + 1], o[_E + 2], math.hypot(ref_x - x, ref_y - y),
             # left, then right: WHEEL_FIELDS
             ang_l, ang_l * g, spd_l, spd_l * g, *o[_L + FLAT_DESIRED:_L + FLAT_SENT + 1],
             current[0], _STATE_NAMES[state[0]], int(flags[0]),

@@ -63,3 +63,18 @@ def test_null_sink_takes_every_record() -> None:
     fan = SinkFanout(sink)
     assert not fan.empty  # an explicit null sink is a sink: the loop builds its records
     _feed(fan)
+
+
+class RowTaker(ListSink):
+    def log_state_row(self, row: tuple[Any, ...]) -> None:
+        self.log.append((self.name, "row", row[3]))
+
+
+def test_row_takers_are_handed_out_only_when_every_sink_takes_rows() -> None:
+    """The loop's books call the sinks' log_state_row themselves only if no sink needs a LoopState built."""
+    log: list[tuple[Any, ...]] = []
+    a, b = RowTaker("a", log), RowTaker("b", log)
+    takers = SinkFanout(a, None, b).row_takers
+    assert takers is not None and [t.__self__ for t in takers] == [a, b]  # type: ignore[attr-defined]
+    assert SinkFanout().row_takers == ()
+    assert SinkFanout(a, ListSink("c", log)).row_takers is None
