@@ -211,3 +211,33 @@ def test_histogram_batches_count_as_single_values() -> None:
         many.add_many(np.ascontiguousarray(values[start:start + 16]))
     assert np.array_equal(one.arrays[0], many.arrays[0]) and one.count == many.count == values.size
     assert one.max == many.max == values.max()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(*(st.floats(-5.0, 5.0) for _ in range(15)), st.integers(-10**6, 10**6),
+                          st.integers(-1, 10**7), st.integers(0, 10**7)), min_size=1, max_size=40),
+       st.integers(1, 50))
+def test_the_books_batch_compiled_is_the_python_one_bit_for_bit(rows: list[tuple[float, ...]], capacity: int) -> None:
+    """book_rows (the loop's books, 16 cycles a call): numba's build leaves the state the Python one leaves,
+    the trace ring wrapping or not."""
+    from spray_hil import streaming_kernel as sk
+
+    a = np.array(rows, dtype=np.float64)
+    a[:, 0] = np.arange(len(rows)) * 1e6  # t_ns
+    path = np.abs(a[:, 2] - 1.0)
+    results = []
+    for book in (sk.kernels()[2], sk.book_rows):
+        s, blocks, trace = sk.metrics_initial_state(), np.zeros((8, sk.TAIL)), np.full((capacity, 16), np.nan)
+        hists = [LogHistogram() for _ in range(3)]
+        n = book(a, path, s, blocks, 0.5, trace, 3, *(x for h in hists for x in h.arrays), hists[0].inv_log_gamma)
+        results.append((n, s, blocks, trace, [h.arrays[0].copy() for h in hists], [h.arrays[1].copy() for h in hists]))
+    (n1, *got), (n2, *want) = results
+    assert n1 == n2 == 3 + len(rows)
+    for g, w in zip(got[:3], want[:3]):
+        assert np.array_equal(g, w, equal_nan=True)
+    for g, w in zip(got[3] + got[4], want[3] + want[4]):
+        assert np.array_equal(g, w, equal_nan=True)
+    kept = min(len(rows), capacity)  # the newest rows, where the ring put them
+    for j in range(len(rows) - kept, len(rows)):
+        row = got[2][(3 + j) % capacity]
+        assert row[0] == a[j, 0] * 1e-9 and row[7] == path[j] and np.array_equal(row[8:], a[j, 7:15])
