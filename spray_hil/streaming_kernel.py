@@ -73,6 +73,16 @@ def _tail_reset(s: NDArray[np.float64], at: int) -> None:
     s[at + 4] = 0.0
 
 
+def _peak_add(s: NDArray[np.float64], at: int, a: float, b: float) -> None:
+    """``s[at]`` = max(s[at], |a|, |b|), as Python's max takes them (the first of equals)."""
+    peak = s[at]
+    if abs(a) > peak:
+        peak = abs(a)
+    if abs(b) > peak:
+        peak = abs(b)
+    s[at] = peak
+
+
 def _settling_add(s: NDArray[np.float64], at: int, tolerance: float, error: float, t_s: float, pos: float,
                   path: float, head: float) -> None:
     """The tail after the last sample at or above the tolerance (:class:`~spray_hil.streaming.StreamingMetrics`)."""
@@ -111,18 +121,8 @@ def metrics_add(s: NDArray[np.float64], blocks: NDArray[np.float64], tolerance: 
     if s[HAS_U] != 0.0:
         s[TV] += abs(a - s[U0]) + abs(b - s[U1])
     s[HAS_U], s[U0], s[U1] = 1.0, a, b
-    peak = s[PEAK_U]
-    if abs(a) > peak:
-        peak = abs(a)
-    if abs(b) > peak:
-        peak = abs(b)
-    s[PEAK_U] = peak
-    peak = s[PEAK_I]
-    if abs(i0) > peak:
-        peak = abs(i0)
-    if abs(i1) > peak:
-        peak = abs(i1)
-    s[PEAK_I] = peak
+    _peak_add(s, PEAK_U, a, b)
+    _peak_add(s, PEAK_I, i0, i1)
     _settling_add(s, POS_SETTLING, tolerance, pos, t, pos, path, head)
     _settling_add(s, PATH_SETTLING, tolerance, path, t, pos, path, head)
     _tail_add(s, OPEN_BLOCK, pos, path, head)
@@ -213,7 +213,7 @@ def book_rows(rows: NDArray[np.float64], path_m: NDArray[np.float64], s: NDArray
     return trace_n
 
 
-_HELPERS = (_tail_add, _tail_reset, _settling_add, _merge_blocks, metrics_add, histogram_add)
+_HELPERS = (_tail_add, _tail_reset, _peak_add, _settling_add, _merge_blocks, metrics_add, histogram_add)
 
 
 @functools.cache
