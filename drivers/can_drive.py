@@ -32,7 +32,7 @@ from spray_hil.drivers.base import (
 from spray_hil.drivers.can_bus_io import CanBusIO, FrameTap, RawFramesTap
 from spray_hil.drivers.transport import TransportConfig, clock_pair, open_bus, supports_raw
 from spray_hil.errors import BusError, TimeoutError_
-from spray_hil.frames import MAX_DLC, MAX_STAMP_AGE_NS, STD_ID_MAX, CanFrame
+from spray_hil.frames import MAX_DLC, STD_ID_MAX, CanFrame, bus_arrival_ns
 from spray_hil.raw_codec import FeedbackFields, RawMasterCodec
 from spray_hil.protocol import (
     ALIVE_MODULUS,
@@ -360,7 +360,6 @@ class CanDrivePair(CanBusIO, DrivePair):
                 received_ns = max(self._arrival_ns, received_ns)
         late_reads = 0
         decode, earliest_ns, take = self._codec.feedback_raw, sent_ns - _STAMP_TOLERANCE_NS, self._take_feedback
-        read_ns = self._read_ns
         while len(got) < len(self._nodes):
             remaining_ns = deadline_ns - self._clock()
             if remaining_ns <= 0:
@@ -380,13 +379,7 @@ class CanDrivePair(CanBusIO, DrivePair):
             plain = True
             for id_word, dlc, ts, data in batch:
                 fields = decode(id_word, dlc, data)
-                # bus_arrival_ns, inlined: two feedbacks a cycle
-                if not wall:
-                    arrival = now
-                elif ts > 0 and 0 <= wall - ts <= MAX_STAMP_AGE_NS:
-                    arrival = mono - (wall - ts)
-                else:
-                    arrival = mono
+                arrival = bus_arrival_ns(ts, mono, wall) if wall else now
                 if fields is None:
                     if id_word > STD_ID_MAX or not 0 <= dlc <= MAX_DLC:
                         plain = False
@@ -397,14 +390,7 @@ class CanDrivePair(CanBusIO, DrivePair):
                     if self._absorb(frame, echo, got, sent_ns):
                         received_ns = max(arrival, received_ns)
                     continue
-                node = fields[0]
-                if fields[1] == echo and arrival >= earliest_ns and node not in got:
-                    # _take_feedback's booking, inlined for the answer expected (anything else takes it below)
-                    got[node] = fields
-                    read_ns[node] = now
-                    if arrival > received_ns:
-                        received_ns = arrival
-                elif take(fields, echo, got, arrival, earliest_ns, now) and arrival > received_ns:
+                if take(fields, echo, got, arrival, earliest_ns, now) and arrival > received_ns:
                     received_ns = arrival
             self._tap_rx(batch, now, plain)
         return received_ns

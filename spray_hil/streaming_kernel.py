@@ -194,7 +194,10 @@ def book_rows(rows: NDArray[np.float64], path_m: NDArray[np.float64], s: NDArray
     for k in range(rows.shape[0]):
         t = rows[k, 0] * 1e-9
         x, y, th, ref_x, ref_y, ref_th = rows[k, 1], rows[k, 2], rows[k, 3], rows[k, 4], rows[k, 5], rows[k, 6]
-        pos = math.hypot(x - ref_x, y - ref_y)
+        # np.hypot, not math.hypot: CPython's math.hypot is its own and rounds differently in the last bit
+        # from the C library's, which numba and numpy call (and compute_metrics takes) — the Python
+        # build must be the compiled one to the bit
+        pos = np.hypot(x - ref_x, y - ref_y)
         head = (ref_th - th + math.pi) % _TWO_PI - math.pi
         path = path_m[k]
         metrics_add(s, blocks, tolerance, t, pos, path, head, rows[k, 7], rows[k, 8], rows[k, 9], rows[k, 10])

@@ -84,18 +84,6 @@ class TraceWindow:
         self._buf[self.n % self._buf.shape[0]] = (t_s, *pose, *ref, path_m, *u, *i, *s, *w)
         self.n += 1
 
-    def add_many(self, rows: NDArray[np.float64]) -> None:
-        """Rows of :data:`COLUMNS` values in :meth:`add`'s order (time, pose, reference, …), oldest first."""
-        cap, count = self._buf.shape[0], rows.shape[0]
-        if count > cap:  # only the last ``capacity`` are kept anyway
-            self.n += count - cap
-            rows, count = rows[count - cap:], cap
-        start = self.n % cap
-        first = min(count, cap - start)
-        self._buf[start:start + first] = rows[:first]
-        self._buf[:count - first] = rows[first:]
-        self.n += count
-
     def trace(self) -> RunTrace:
         cap = self._buf.shape[0]
         if self.n <= cap:

@@ -87,6 +87,10 @@ class Trajectory(Protocol):
 
     def sample(self, t_s: float) -> ReferenceSample: ...
 
+    def sample_fields(self, t_s: float) -> Sample:
+        """:meth:`sample`'s fields as a plain tuple (the real-time loop's state row reads three of them)."""
+        ...
+
     def path_distance(self, x_m: float, y_m: float) -> float:
         """Distance from (x, y) to the reference PATH (not the moving point)."""
         ...
@@ -199,10 +203,9 @@ class StraightLine:
     initial_pose: Pose = Pose(0.0, 0.0, math.pi / 3)
 
     def sample(self, t_s: float) -> ReferenceSample:
-        return ReferenceSample(*straight_sample(t_s, self.x0_m, self.y_m, self.speed_m_s))
+        return ReferenceSample(*self.sample_fields(t_s))
 
     def sample_fields(self, t_s: float) -> Sample:
-        """:meth:`sample`'s fields as a plain tuple (no object: the real-time loop's state row reads three)."""
         return straight_sample(t_s, self.x0_m, self.y_m, self.speed_m_s)
 
     def path_distance(self, x_m: float, y_m: float) -> float:
@@ -221,7 +224,7 @@ class Circle:
     initial_pose: Pose = Pose(0.5, 0.0, math.pi / 12)
 
     def sample(self, t_s: float) -> ReferenceSample:
-        return ReferenceSample(*circle_sample(t_s, self.radius_m, self.speed_m_s))
+        return ReferenceSample(*self.sample_fields(t_s))
 
     def sample_fields(self, t_s: float) -> Sample:
         return circle_sample(t_s, self.radius_m, self.speed_m_s)
@@ -240,7 +243,7 @@ class ComparisonCurve:
         return 2.0 + u, -(2.0 * u + 2.5 * math.sin(0.5 * math.pi * u))
 
     def sample(self, t_s: float) -> ReferenceSample:
-        return ReferenceSample(*curve_sample(t_s, self.time_scale))
+        return ReferenceSample(*self.sample_fields(t_s))
 
     def sample_fields(self, t_s: float) -> Sample:
         return curve_sample(t_s, self.time_scale)
@@ -332,7 +335,7 @@ class GreenhouseRows:
         )
 
     def sample(self, t_s: float) -> ReferenceSample:
-        return ReferenceSample(*rows_sample(t_s, self._table))
+        return ReferenceSample(*self.sample_fields(t_s))
 
     def sample_fields(self, t_s: float) -> Sample:
         return rows_sample(t_s, self._table)

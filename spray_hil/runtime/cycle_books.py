@@ -15,7 +15,6 @@ from __future__ import annotations
 import itertools
 import math
 import operator
-from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -39,7 +38,7 @@ from spray_hil.state import ROW_INDEX, SCHEMA_VERSION, StateRow
 from spray_hil.streaming import LogHistogram, StreamingMetrics
 from spray_hil.streaming_kernel import BOOK_COLUMNS, kernels
 from spray_hil.trace import TraceWindow
-from spray_hil.trajectories import ReferenceSample, Trajectory
+from spray_hil.trajectories import Trajectory
 
 #: cycles booked into the metrics, trace and histograms together: in a row the bookkeeping's code
 #: and data stay in the caches, where one cycle at a time it comes back to a cold core every period
@@ -55,11 +54,6 @@ _WIDTH = len(BOOK_COLUMNS)
 _chain = itertools.chain.from_iterable
 # where _row finds its numbers in the controller's flat output
 _X_M, _Y_M, _TH_RAD, _E, _L, _R = FLAT_POSE, FLAT_POSE + 1, FLAT_POSE + 2, FLAT_POSE_ERR, FLAT_WHEEL_L, FLAT_WHEEL_R
-
-
-def _pose_fields(ref: ReferenceSample) -> tuple[float, float, float, float]:
-    """A reference sample's time and pose, as ``sample_fields`` begins."""
-    return ref.t_s, ref.x_m, ref.y_m, ref.theta_rad
 
 
 class CycleBooks:
@@ -84,10 +78,7 @@ class CycleBooks:
         self._sink = sink
         self._takers = sink.row_takers
         self._path_distance = trajectory.path_distance
-        # the reference's fields as a tuple where the trajectory gives them so (no object per cycle)
-        fields = getattr(trajectory, "sample_fields", None)
-        self._sample: Callable[[float], Sequence[float]] = fields if fields is not None else (
-            lambda t_s: _pose_fields(trajectory.sample(t_s)))
+        self._sample = trajectory.sample_fields  # the reference as a tuple: no object per cycle
         self._path_distances_of = getattr(trajectory, "path_distances", None)
         self._path_distances(np.zeros(1), np.zeros(1))  # a compiled one is built or loaded now, not in a period
         self._robot, self._controller, self._scenario = cfg.robot.name, cfg.controller.kind, scenario
