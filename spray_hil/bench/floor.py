@@ -2,7 +2,7 @@
 and the bare round trip to another process.
 
 The loop wakes exactly as :class:`~spray_hil.runtime.loop.ControlLoop` does
-(:func:`~spray_hil.runtime.loop.sleep_until`), under the same ``hil.realtime`` settings, and does
+(:func:`~spray_hil.runtime.loop_run.sleep_until`), under the same ``hil.realtime`` settings, and does
 nothing else: its lateness and CPU per cycle are what any loop at that rate pays on this machine
 at this moment. ``spray-hil bench hil`` runs it in the same invocation as the rig and reports
 the rig beside it. :func:`round_trip` is the other floor of a HIL cycle: at each deadline a
@@ -26,7 +26,7 @@ import numpy as np
 from spray_hil.bench.procfs import machine_percent, machine_ticks
 from spray_hil.config import resolve_config
 from spray_hil.errors import SprayHilError
-from spray_hil.runtime.loop import sleep_until
+from spray_hil.runtime.loop_run import sleep_until
 from spray_hil.runtime.realtime import apply_realtime
 
 

@@ -28,7 +28,7 @@ from spray_hil.bench.flood import FLOOD_ID, Flooder
 from spray_hil.bench.procfs import cpu_s
 from spray_hil.frames import RawFrame
 from spray_hil.runtime import rig
-from spray_hil.runtime.loop import sleep_until
+from spray_hil.runtime.loop_run import sleep_until
 from spray_hil.virtual_bus.fastlink import RECORD, RECORD_SIZE
 
 SYNC_ID, COMMAND_IDS, FEEDBACK_IDS = 0x080, (0x201, 0x202), (0x181, 0x182)

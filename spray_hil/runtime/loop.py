@@ -52,7 +52,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
@@ -61,73 +60,14 @@ from spray_hil.controller import ControlOutput, DriveOutput
 from spray_hil.controller_kernel import FLAT_FAULT, FLAT_NONFINITE, flat_step, make_controller, output_of_flat
 from spray_hil.errors import BusError, SafetyStop, TimeoutError_
 from spray_hil.kinematics import Pose
-from spray_hil.protocol import DriveState
 from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.runtime.cycle_books import CycleBooks
+from spray_hil.runtime.loop_run import UNTIL_STOPPED, LoopResult, LoopRun, drive_output, sleep_until  # noqa: F401 - UNTIL_STOPPED: part of this module's surface
 from spray_hil.runtime.loop_safety import LoopSafety
 from spray_hil.trajectories import end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
-UNTIL_STOPPED = math.inf  # ``duration_s``: until a stop request, a signal or the end of the trajectory
-
-
-@dataclass
-class LoopResult:
-    cycles: int
-    metrics: dict[str, Any]
-    timing: dict[str, Any]
-    fault: str = ""
-    stopped_by_signal: str = ""
-    trace: Any = None
-    commands: list[tuple[float, float]] = field(default_factory=list)
-    counts: list[tuple[int, int]] = field(default_factory=list)
-
-
-def _drive_output(state: int, cmd_fresh: bool) -> DriveOutput:
-    if state != DriveState.ENABLED:
-        return DriveOutput.OFF
-    return DriveOutput.LATCHED if cmd_fresh else DriveOutput.HELD
-
-
-def sleep_until(deadline_ns: int, spin_ns: int = 0) -> None:
-    """Sleep to ``deadline_ns`` on the monotonic clock, busy-waiting its last ``spin_ns``.
-
-    The loop and the benchmark's floor (:mod:`spray_hil.bench.floor`) wake the same way.
-    """
-    while True:
-        left = deadline_ns - time.monotonic_ns()
-        if left <= 0:
-            return
-        if left > spin_ns:
-            time.sleep((left - spin_ns) / 1e9)
-
-
-@dataclass(slots=True, eq=False)
-class _Run:
-    """The bookkeeping of one :meth:`ControlLoop.run`: fixed-size buffers taken up front, counters, the last exchange."""
-
-    n: int  # the cycle the scenario ends at (exclusive; sys.maxsize: until stopped)
-    k0: int
-    k: int
-    timeout_ns: int  # how long one exchange waits for feedback
-    books: CycleBooks  # the state rows, metrics, trace window and timing histograms
-    cpu0_ns: int
-    t0_ns: int = 0  # the clock at cycle 0: cycle k is due at t0 + k·T
-    fb: WheelFeedback = field(init=False)  # the latest feedback (stale while coasting)
-    command: WheelCommand | None = None  # what the next exchange sends
-    history_u: list[tuple[float, float]] = field(default_factory=list)
-    history_c: list[tuple[int, int]] = field(default_factory=list)
-    overruns: int = 0  # periods coasted through after stalls of ours
-    missed: int = 0  # consecutive exchanges without feedback
-    total_missed: int = 0
-    miss_start_ns: int = 0  # from when the drives' current silence is counted
-    stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
-    late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
-    late_samples: int = 0  # cycles whose SYNC left half a period or more late: their sample coasted
-    implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
-    sent_k: int = -1  # real time: the cycle whose SYNC was sent last
-    unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent
 
 
 class ControlLoop(LoopSafety):
@@ -170,7 +110,7 @@ class ControlLoop(LoopSafety):
             raise ValueError(f"start_cycle must be >= 0, got {start_cycle}")
         self._k0, self._start_pose = start_cycle, start_pose
         self._k = start_cycle
-        self._run: _Run | None = None
+        self._run: LoopRun | None = None
         # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
         # missed cycles the loop tolerates otherwise
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
@@ -246,7 +186,7 @@ class ControlLoop(LoopSafety):
         # the cycle at the trajectory's end is the last one run
         return sys.maxsize if end_s is None else int(math.ceil(end_s * 1e9 / self.period_ns)) + 1
 
-    def _begin(self) -> _Run:
+    def _begin(self) -> LoopRun:
         n = self._end_cycle()
         k0 = self._k0
         # the window is never longer than the run; TraceWindow and the histograms fill their
@@ -257,12 +197,12 @@ class ControlLoop(LoopSafety):
         )
         self._k = k0
         books = CycleBooks(self.cfg, self.scenario, self.trajectory, window, self._sink)
-        self._run = _Run(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, books=books, cpu0_ns=time.process_time_ns())
+        self._run = LoopRun(n=n, k0=k0, k=k0, timeout_ns=timeout_ns, books=books, cpu0_ns=time.process_time_ns())
         return self._run
 
     # ----------------------------------------------------------------- steps
 
-    def _start(self, run: _Run) -> None:
+    def _start(self, run: LoopRun) -> None:
         """Warm-up: clear faults, the first SYNC (its feedback is cycle k0's), reset, enable."""
         try:
             run.fb = self._startup()
@@ -303,7 +243,7 @@ class ControlLoop(LoopSafety):
         probe.step(0, (0, 0))
         probe.step(self.period_ns, (0, 0))
 
-    def _cycle(self, run: _Run) -> None:
+    def _cycle(self, run: LoopRun) -> None:
         """Control period k (module docstring): lockstep's exchange, or real time's :meth:`_period`; advances ``run.k``."""
         if not self.lockstep:
             self._period(run)
@@ -317,7 +257,7 @@ class ControlLoop(LoopSafety):
         self._record(run, run.k, 0, start_ns, got_feedback, out)
         run.k += 1
 
-    def _period(self, run: _Run) -> None:
+    def _period(self, run: LoopRun) -> None:
         """Real time: sample k's control, then SYNC k+1 at its deadline; one wake-up a period.
 
         SYNC k went out a period ago and its answers are in by now: wake at the deadline of
@@ -353,7 +293,7 @@ class ControlLoop(LoopSafety):
             self._send(run)
         self._record(run, k, deadline_ns, start_ns, got_feedback, out)
 
-    def _catch_up_to_send(self, run: _Run) -> None:
+    def _catch_up_to_send(self, run: LoopRun) -> None:
         """Before SYNC ``run.k`` leaves: if its deadline is half a period or more behind, coast the periods
         instead (stall: :meth:`_catch_up`; a late wake-up: one period, then sleep to the next)."""
         deadline_ns = run.t0_ns + run.k * self.period_ns
@@ -376,7 +316,7 @@ class ControlLoop(LoopSafety):
             self._k = run.k
             self._sleep_until(deadline_ns)
 
-    def _send(self, run: _Run) -> None:
+    def _send(self, run: LoopRun) -> None:
         """The command and SYNC ``run.k`` (real time); a heartbeat still unheard leaves it unsent (its sample is missing)."""
         if run.k >= run.n:
             return
@@ -389,7 +329,7 @@ class ControlLoop(LoopSafety):
         except BusError as exc:
             raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
 
-    def _collect(self, run: _Run, start_ns: int) -> bool:
+    def _collect(self, run: LoopRun, start_ns: int) -> bool:
         """Sample ``run.k``'s answers, sent a period ago (real time); False if one is missing (coast)."""
         if run.sent_k != run.k:
             exc, run.unsent = run.unsent or TimeoutError_(f"cycle {run.k}: no SYNC was sent"), None
@@ -399,7 +339,7 @@ class ControlLoop(LoopSafety):
         wait_ns = run.t0_ns + run.k * self.period_ns + run.timeout_ns - start_ns
         return self._feedback(run, start_ns, self.drives.collect, run.k, wait_ns if wait_ns > 0 else 1)
 
-    def _feedback(self, run: _Run, start_ns: int, fetch: Callable[..., WheelFeedback], *args: int | WheelCommand | None) -> bool:
+    def _feedback(self, run: LoopRun, start_ns: int, fetch: Callable[..., WheelFeedback], *args: int | WheelCommand | None) -> bool:
         """``run.fb = fetch(*args)``; False if a feedback is missing (to _watch_feedback: coast or stop)."""
         try:
             run.fb = fetch(*args)
@@ -412,7 +352,7 @@ class ControlLoop(LoopSafety):
         run.missed = 0
         return True
 
-    def _catch_up(self, run: _Run, deadline_ns: int) -> int:
+    def _catch_up(self, run: LoopRun, deadline_ns: int) -> int:
         """After a stall of this process: coast through the lost periods; returns the new deadline.
 
         The drives' physics ran on without us. The controller coasts through the
@@ -431,7 +371,7 @@ class ControlLoop(LoopSafety):
         run.overruns += int(behind)
         return run.t0_ns + run.k * self.period_ns
 
-    def _coast(self, run: _Run, periods: int) -> None:
+    def _coast(self, run: LoopRun, periods: int) -> None:
         """``periods`` cycles on the controller's model alone (no bus I/O); the last one's command is sent next."""
         for _ in range(periods):
             coasted = self._step(run.k * self.period_ns, None)
@@ -441,13 +381,13 @@ class ControlLoop(LoopSafety):
     def _sleep_until(self, deadline_ns: int) -> None:
         sleep_until(deadline_ns, self.hil.loop.spin_us * 1000)
 
-    def _exchange(self, run: _Run, start_ns: int) -> bool:
+    def _exchange(self, run: LoopRun, start_ns: int) -> bool:
         """Cycle k−1's command out, SYNC k, both feedbacks in (lockstep); False if feedback is missing (coast)."""
         if run.k <= run.k0:  # the first cycle's feedback came with the startup SYNC
             return True
         return self._feedback(run, start_ns, self.drives.cycle, run.command, run.k, run.timeout_ns)
 
-    def _control(self, run: _Run, got_feedback: bool, start_ns: int) -> list[float]:
+    def _control(self, run: LoopRun, got_feedback: bool, start_ns: int) -> list[float]:
         """The controller's step (on a lost feedback it coasts one period on its model).
 
         The feedback says what each drive did at this SYNC (``cmd_fresh``, its state): the
@@ -457,7 +397,7 @@ class ControlLoop(LoopSafety):
         applied = None
         if got_feedback:
             fb = run.fb
-            applied = (_drive_output(fb.drive_state[0], fb.cmd_fresh[0]), _drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
+            applied = (drive_output(fb.drive_state[0], fb.cmd_fresh[0]), drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
             if run.k > run.k0 and DriveOutput.HELD in applied:
                 run.stale_commands += 1
         out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
@@ -468,7 +408,7 @@ class ControlLoop(LoopSafety):
         run.command = WheelCommand(out[0], out[1])
         return out
 
-    def _record(self, run: _Run, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: list[float]) -> None:
+    def _record(self, run: LoopRun, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: list[float]) -> None:
         """Sample k's timing, its row to the books and the sinks (:class:`~spray_hil.runtime.cycle_books.CycleBooks`),
         history, ``on_cycle``.
 
@@ -489,7 +429,7 @@ class ControlLoop(LoopSafety):
 
     # ---------------------------------------------------------------- result
 
-    def _result(self, run: _Run, stop: SafetyStop | None) -> LoopResult:
+    def _result(self, run: LoopRun, stop: SafetyStop | None) -> LoopResult:
         """The summary from the streamed metrics and histograms; the trace is the last window."""
         books = run.books
         books.flush()

@@ -26,7 +26,7 @@ _SPEED_L, _SPEED_R = FLAT_WHEEL_L + FLAT_SPEED, FLAT_WHEEL_R + FLAT_SPEED  # the
 
 if TYPE_CHECKING:
     from spray_hil.controller_kernel import AnyController
-    from spray_hil.runtime.loop import _Run
+    from spray_hil.runtime.loop_run import LoopRun
 
 
 class LoopSafety:
@@ -56,7 +56,7 @@ class LoopSafety:
                 time.monotonic_ns(),
             )
 
-    def _watch_feedback(self, run: _Run, start_ns: int, exc: TimeoutError_) -> None:
+    def _watch_feedback(self, run: LoopRun, start_ns: int, exc: TimeoutError_) -> None:
         """A missing feedback: coast one period, or stop if too many cycles or too long without."""
         run.missed += 1
         run.total_missed += 1
@@ -105,7 +105,7 @@ class LoopSafety:
                         f"{', no feedback either' if silent else ''})", start_ns,
                     )
 
-    def _check_estimate(self, run: _Run, out: list[float], start_ns: int) -> None:
+    def _check_estimate(self, run: LoopRun, out: list[float], start_ns: int) -> None:
         """A diverged observer: an estimated motor speed beyond any the motor can reach, cycle after cycle.
 
         Judged on cycles with a measurement only: while the loop coasts, the estimate is the model's
