@@ -47,7 +47,7 @@ import pydantic
 from spray_hil.errors import ConfigError
 from spray_hil.frames import CanFrame
 from spray_hil.runtime.handoff import drain_until_closed
-from spray_hil.runtime.recorder_proc import TOPICS, pose_json, recorder_schemas, transform_json
+from spray_hil.runtime.record_messages import TOPICS, pose_json, recorder_schemas, transform_json
 from spray_hil.state import FaultEvent, LoopState, dumps_compact, fault_to_json_dict, to_json_bytes
 
 if TYPE_CHECKING:

@@ -63,18 +63,17 @@ from typing import IO, Any, Final, Literal
 from spray_hil.errors import ConfigError, FrameError
 from spray_hil.frames import CanFrame, RawFrame
 from spray_hil.runtime import record_wire as wire
-from spray_hil.runtime.recorder_proc import (  # noqa: F401 - re-exported: the file layout's names
+from spray_hil.runtime.record_messages import (  # noqa: F401 - re-exported: the file layout's names
     BASE_FRAME,
-    COMPRESSION,
     ODOM_FRAME,
     TOPICS,
     can_frame_json,
     foxglove_schemas,
     pose_json,
     recorder_schemas,
-    serve,
     transform_json,
 )
+from spray_hil.runtime.recorder_proc import COMPRESSION, serve
 from spray_hil.state import LoopState, StateRow, dumps_compact, row_of
 
 KINDS: Final = wire.KINDS

@@ -24,7 +24,7 @@ from spray_hil.errors import ConfigError  # noqa: E402
 from spray_hil.runtime.foxglove import LIVE_TOPICS, FoxgloveSettings, FoxgloveSink  # noqa: E402
 from spray_hil.runtime.foxglove_layout import REFERENCE_PATH, ROBOT_PATH, layout_json  # noqa: E402
 from spray_hil.runtime.recorder import FlightRecorder  # noqa: E402
-from spray_hil.runtime.recorder_proc import TOPICS, recorder_schemas  # noqa: E402
+from spray_hil.runtime.record_messages import TOPICS, recorder_schemas  # noqa: E402
 from spray_hil.state import example_state, to_json_bytes  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]

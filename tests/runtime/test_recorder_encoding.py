@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 from spray_hil.frames import EXT_ID_MAX, STD_ID_MAX, CanFrame
 from spray_hil.runtime import record_wire as wire
 from spray_hil.runtime.mcap_writer import FastWriter
-from spray_hil.runtime.recorder_proc import can_frame_json, frame_record_json, state_values_json
+from spray_hil.runtime.record_messages import can_frame_json, frame_record_json, state_values_json
 from spray_hil.state import LOOP_FIELDS, ROW_FIELDS, WHEEL_FIELDS, example_state, row_of, state_from_row, to_json_bytes
 
 
@@ -153,7 +153,7 @@ def test_fast_writer_at_another_zstd_level_reads_back_the_same() -> None:
 @given(st.integers(0, 2**63 - 1), _any_float, _any_float, _any_float)
 def test_pose_and_transform_json_carry_the_values_and_leave_non_finite_out(t_ns: int, x: float, y: float,
                                                                             yaw: float) -> None:
-    from spray_hil.runtime.recorder_proc import pose_json, transform_json
+    from spray_hil.runtime.record_messages import pose_json, transform_json
 
     pose, tf = json.loads(pose_json(t_ns, x, y, yaw)), json.loads(transform_json(t_ns, x, y, yaw))
     assert pose["timestamp"] == tf["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
