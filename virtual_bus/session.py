@@ -45,7 +45,8 @@ from pydantic import Field
 from spray_hil.config import Frozen
 from spray_hil.errors import FrameError
 from spray_hil.virtual_bus import codec, fastlink
-from spray_hil.virtual_bus.channel import Channel, fast_record
+from spray_hil.virtual_bus.channel import Channel
+from spray_hil.virtual_bus.frame_bits import fast_record
 
 __all__ = ["CLIENT_KEYS", "ClientSession", "SessionHost", "SessionLimits"]
 
