@@ -230,7 +230,12 @@ class Circle:
         return circle_sample(t_s, self.radius_m, self.speed_m_s)
 
     def path_distance(self, x_m: float, y_m: float) -> float:
-        return abs(math.hypot(x_m, y_m) - self.radius_m)
+        # the square root of a sum of products, not math.hypot: numpy computes it to the same bits
+        return abs(math.sqrt(x_m * x_m + y_m * y_m) - self.radius_m)
+
+    def path_distances(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`path_distance` of many points at once (the same float operations)."""
+        return np.abs(np.sqrt(x_m * x_m + y_m * y_m) - self.radius_m)
 
 
 @dataclass(frozen=True, slots=True)

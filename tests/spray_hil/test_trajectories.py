@@ -63,7 +63,7 @@ def test_rows_stop_at_row_ends_and_cover_the_rows() -> None:
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.sampled_from(["straight", "curve", "rows"]),
+@given(st.sampled_from(["straight", "circle", "curve", "rows"]),
        st.lists(st.tuples(st.floats(-3.0, 6.0), st.floats(-4.0, 4.0)), min_size=1, max_size=40))
 def test_the_many_point_path_distance_is_the_one_point_one_bit_for_bit(scenario: str,
                                                                       points: list[tuple[float, float]]) -> None:
