@@ -4,7 +4,7 @@ The config model (:class:`~spray_hil.hil_config.TransportConfig`) is pure and li
 core; it is re-exported here for the callers that open a bus.
 
 Only four interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
-CAN support), ``sprayhub`` (the project's hub over its binary link, the
+CAN support; python-can's bus with the raw-frame path, :mod:`spray_hil.drivers.socketcan_raw`), ``sprayhub`` (the project's hub over its binary link, the
 default), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub or a
 real daemon) and ``virtual`` (in-process). UDP multicast cannot be
 configured: it would send traffic off the machine.
@@ -86,6 +86,12 @@ def open_bus(cfg: TransportConfig, can_filters: list[dict[str, Any]] | None = No
     if can_filters:
         kwargs["can_filters"] = can_filters
     try:
+        if cfg.interface == "socketcan":
+            # python-can's SocketCAN bus with the raw-frame fast path (drivers/socketcan_raw.py);
+            # imported here: python-can's SocketCAN module needs Linux
+            from spray_hil.drivers.socketcan_raw import SocketcanRawBus
+
+            return SocketcanRawBus(channel=cfg.channel, **kwargs)
         return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
     except (can.CanError, OSError, ValueError, TimeoutError) as exc:
         raise BusError(f"cannot open {where}: {exc}") from exc
