@@ -247,6 +247,24 @@ def _viewer_hint(cfg: Config, args: argparse.Namespace) -> str:
     return hint
 
 
+_LOOPBACK_TCP_PREFIX = "tcp/127.0.0.1:"
+
+
+def _demo_telemetry_port(cfg: Config, args: argparse.Namespace) -> int | None:
+    """A free port for the demo's telemetry when its config's loopback port is taken (another demo
+    running), else None: the config's own. A port given with ``--telemetry-port`` is kept as it is
+    (taken, it fails with Zenoh's message), as is any endpoint other than one ``tcp/127.0.0.1:PORT``."""
+    from spray_hil.runtime import rig
+
+    tel = cfg.hil.telemetry
+    if args.telemetry_port is not None or not tel.enabled or len(tel.listen) != 1:
+        return None
+    endpoint = tel.listen[0]
+    if not endpoint.startswith(_LOOPBACK_TCP_PREFIX) or not endpoint[len(_LOOPBACK_TCP_PREFIX):].isdigit():
+        return None
+    return rig.free_port() if rig.port_in_use(int(endpoint[len(_LOOPBACK_TCP_PREFIX):])) else None
+
+
 def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run") -> None:
     console = Console()
     if "rms_position_error_m" in summary:
@@ -291,6 +309,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
         log = out_dir / "demo.mcap"
         run_args = ["--scenario", args.scenario, "--controller", args.controller, "--duration", str(args.duration),
                     "--log", str(log), "--out", str(out_dir), *common]
+        fallback = _demo_telemetry_port(cfg, args)
+        if fallback is not None:
+            if not args.json:
+                console.print(f"spray-hil demo: telemetry's port {cfg.hil.telemetry.listen[0]} is taken (another demo "
+                              f"running?); this one listens on tcp/127.0.0.1:{fallback}")
+            args.telemetry_port = fallback
         if args.telemetry_port is not None:
             run_args += ["--telemetry-port", str(args.telemetry_port)]
         if args.foxglove is not None:

@@ -101,6 +101,17 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def port_in_use(port: int) -> bool:
+    """Whether something listens on 127.0.0.1:``port`` now (a socket left in TIME_WAIT does not count)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((LOOPBACK, port))
+        except OSError:
+            return True
+    return False
+
+
 def hub_argv(*extra: str, port: int = 0) -> list[str]:
     """The hub child's command line (``--stats-json``: it prints its statistics on exit)."""
     return [sys.executable, *HUB_MODULE, "--port", str(port), "--stats-json", *extra]
