@@ -59,6 +59,7 @@ def _config(tmp: Path, time_mode: str, rate_hz: float) -> Any:
 
 def _drives(sock: socket.socket, tmp: str, time_mode: str, rate_hz: float) -> None:
     from spray_hil.drivers.socketcan_raw import SocketcanRawBus
+    from spray_hil.errors import BusError
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
 
     _stand_in(sock)
@@ -67,8 +68,8 @@ def _drives(sock: socket.socket, tmp: str, time_mode: str, rate_hz: float) -> No
                            time_mode)
     try:
         drives.serve()
-    except Exception:  # noqa: BLE001 - the controller's end closing ends the child
-        pass
+    except BusError:
+        return  # the controller's end closed the stand-in socket: the run is over
 
 
 def run_once(path: str, cycles: int, tmp: Path, time_mode: str = "lockstep", rate_hz: float = 1000.0) -> float:

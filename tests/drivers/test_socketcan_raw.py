@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from spray_hil.config import load_config_file
 from spray_hil.drivers.can_drive import CanDrivePair
-from spray_hil.drivers.socketcan_raw import BATCH_MAX, CAN_MTU, SocketcanRawBus, pack_can_frame, unpack_can_frame
+from spray_hil.drivers.socketcan_raw import BATCH_MAX, SocketcanRawBus, pack_can_frame, unpack_can_frame
 from spray_hil.drivers.transport import supports_raw
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.runtime.rig import config_with_hil
@@ -154,7 +154,6 @@ def test_a_closed_link_and_a_full_queue_raise_can_errors_naming_the_channel(
         peer.close()
         with pytest.raises(can.CanOperationError, match="vcan0"):
             bus.recv_raw(0.1)
-    assert CAN_MTU == 16
 
 
 def test_the_controller_runs_unchanged_over_socketcans_raw_path(
