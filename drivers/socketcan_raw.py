@@ -33,7 +33,7 @@ from typing import Final
 
 import can
 from can.interfaces.socketcan import constants
-from can.interfaces.socketcan.socketcan import RECEIVED_ANCILLARY_BUFFER_SIZE, SocketcanBus
+from can.interfaces.socketcan.socketcan import RECEIVED_ANCILLARY_BUFFER_SIZE, RECEIVED_TIMESTAMP_STRUCT, SocketcanBus
 
 from spray_hil.frames import RawFrame
 
@@ -43,7 +43,6 @@ __all__ = ["BATCH_MAX", "CAN_FRAME", "CAN_MTU", "SocketcanRawBus", "pack_can_fra
 #: len8_dlc written as python-can writes it (the length again; the kernel reads it only for dlc 9..15)
 CAN_FRAME: Final = struct.Struct("=IB2xB8s")
 CAN_MTU: Final = CAN_FRAME.size  # 16
-_TIMESPEC: Final = struct.Struct("@ll")
 #: frames one :meth:`SocketcanRawBus.recv_raw` takes at most (the driver calls again for more)
 BATCH_MAX: Final = 64
 
@@ -67,8 +66,8 @@ def unpack_can_frame(buffer: bytes, stamp_ns: int) -> RawFrame | None:
 def _stamp_ns(ancillary: list[tuple[int, int, bytes]]) -> int:
     """The kernel's receive stamp (CLOCK_REALTIME ns) from ``recvmsg``'s ancillary data; 0 without one."""
     for level, kind, data in ancillary:
-        if level == socket.SOL_SOCKET and kind == constants.SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+        if level == socket.SOL_SOCKET and kind == constants.SO_TIMESTAMPNS and len(data) >= RECEIVED_TIMESTAMP_STRUCT.size:
+            seconds, nanoseconds = RECEIVED_TIMESTAMP_STRUCT.unpack_from(data)
             return seconds * 1_000_000_000 + nanoseconds
     return 0
 
@@ -85,11 +84,10 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
         Raises ``can.CanOperationError`` when the kernel refuses one (a full transmit queue, the
         interface down); the frames before it have left.
         """
-        send, pack = self.socket.send, CAN_FRAME.pack
+        send = self.socket.send
         for can_id, data in frames:
-            n = len(data)
             try:
-                sent = send(pack(can_id, n, n, data), socket.MSG_DONTWAIT)
+                sent = send(pack_can_frame(can_id, data), socket.MSG_DONTWAIT)
             except BlockingIOError as exc:
                 raise can.CanOperationError(f"{self.channel_info}: transmit buffer full", exc.errno) from exc
             except OSError as exc:

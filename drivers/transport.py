@@ -4,8 +4,9 @@ The config model (:class:`~spray_hil.hil_config.TransportConfig`) is pure and li
 core; it is re-exported here for the callers that open a bus.
 
 Only four interfaces are possible: ``socketcan`` (vcan0/can0 on Linux with
-CAN support; python-can's bus with the raw-frame path, :mod:`spray_hil.drivers.socketcan_raw`), ``sprayhub`` (the project's hub over its binary link, the
-default), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub or a
+CAN support; python-can's bus with the raw-frame path,
+:mod:`spray_hil.drivers.socketcan_raw`), ``sprayhub`` (the project's hub over
+its binary link, the default), ``socketcand`` (the ASCII-over-TCP protocol; the project's hub or a
 real daemon) and ``virtual`` (in-process). UDP multicast cannot be
 configured: it would send traffic off the machine.
 """

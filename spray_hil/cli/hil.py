@@ -230,11 +230,14 @@ def _foxglove_settings(args: argparse.Namespace) -> Any:
     return FoxgloveSettings(host=args.foxglove_host, port=args.foxglove)
 
 
+_LOOPBACK_TCP_PREFIX = "tcp/127.0.0.1:"
+
+
 def _viewer_hint(cfg: Config, args: argparse.Namespace) -> str:
     """The exact commands to watch the demo live: its Zenoh endpoint, and Foxglove if served."""
     tel = cfg.hil.telemetry
     if args.telemetry_port is not None:
-        endpoint: str | None = f"tcp/127.0.0.1:{args.telemetry_port}"
+        endpoint: str | None = f"{_LOOPBACK_TCP_PREFIX}{args.telemetry_port}"
     else:
         endpoint = tel.listen[0] if tel.enabled and tel.listen else None
     if endpoint is not None:
@@ -247,9 +250,6 @@ def _viewer_hint(cfg: Config, args: argparse.Namespace) -> str:
     return hint
 
 
-_LOOPBACK_TCP_PREFIX = "tcp/127.0.0.1:"
-
-
 def _demo_telemetry_port(cfg: Config, args: argparse.Namespace) -> int | None:
     """A free port for the demo's telemetry when its config's loopback port is taken (another demo
     running), else None: the config's own. A port given with ``--telemetry-port`` is kept as it is
@@ -259,10 +259,10 @@ def _demo_telemetry_port(cfg: Config, args: argparse.Namespace) -> int | None:
     tel = cfg.hil.telemetry
     if args.telemetry_port is not None or not tel.enabled or len(tel.listen) != 1:
         return None
-    endpoint = tel.listen[0]
-    if not endpoint.startswith(_LOOPBACK_TCP_PREFIX) or not endpoint[len(_LOOPBACK_TCP_PREFIX):].isdigit():
+    port = tel.listen[0].removeprefix(_LOOPBACK_TCP_PREFIX)
+    if port == tel.listen[0] or not port.isdigit():
         return None
-    return rig.free_port() if rig.port_in_use(int(endpoint[len(_LOOPBACK_TCP_PREFIX):])) else None
+    return rig.free_port() if rig.port_in_use(int(port)) else None
 
 
 def _print_summary(summary: dict[str, Any], cfg: Config, title: str = "HIL run") -> None:
@@ -313,7 +313,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if fallback is not None:
             if not args.json:
                 console.print(f"spray-hil demo: telemetry's port {cfg.hil.telemetry.listen[0]} is taken (another demo "
-                              f"running?); this one listens on tcp/127.0.0.1:{fallback}")
+                              f"running?); this one listens on {_LOOPBACK_TCP_PREFIX}{fallback}")
             args.telemetry_port = fallback
         if args.telemetry_port is not None:
             run_args += ["--telemetry-port", str(args.telemetry_port)]
