@@ -212,3 +212,83 @@ def test_a_sync_whose_write_was_delayed_more_than_a_period_keeps_the_plant_on_th
     for k in range(11, 20):
         clock.on_sync(t + k * T, k)
         assert len(steps) == k
+
+
+# ---------------------------------------------------------------- stepping ahead (SyncClock.step_ahead)
+
+def _ahead_pair() -> tuple[tuple[SyncClock, _Plant], tuple[SyncClock, _Plant]]:
+    """Two clocks on two plants, one stepping ahead after every SYNC, the other not; counter-paced."""
+    pair = []
+    for _ in range(2):
+        plant = _Plant()
+        pair.append((SyncClock(T, plant.step, save=plant.save, restore=plant.restore, counter_modulus=256,
+                               inputs=lambda plant=plant: plant.voltage), plant))
+    return pair[0], pair[1]
+
+
+# one event between two SYNCs: (gap to the SYNC in tenths of a period, counter advance, a free_run
+# call at this many tenths of a period after the last SYNC (0: none), the voltage before the
+# free_run call and after it (None: unchanged))
+_VOLTAGE = st.one_of(st.none(), st.sampled_from([0.0, 1.0, 2.0, -3.0]))
+_EVENTS = st.lists(st.tuples(st.integers(3, 40), st.integers(1, 4), st.integers(0, 40), _VOLTAGE, _VOLTAGE),
+                   min_size=1, max_size=80)
+
+
+@given(_EVENTS, st.booleans())
+def test_stepping_ahead_never_changes_what_a_sync_samples(
+        events: list[tuple[int, int, int, float | None, float | None]], paced: bool) -> None:
+    """Whatever the SYNCs' timing, the free-run calls between them and a voltage changing between
+    them (a watchdog, an NMT frame), each SYNC samples the very plant it samples without the step
+    taken ahead: the same periods on the same voltages."""
+    (ahead, plant_a), (plain, plant_p) = _ahead_pair()
+    t, counter = 1_000_000_000, 0
+    for clock in (ahead, plain):
+        clock.on_sync(t, counter if paced else None)
+    ahead.step_ahead()
+    for gap_tenths, advance, free_at, before, voltage in events:
+        if before is not None:
+            plant_a.voltage = plant_p.voltage = before
+        if free_at and free_at < gap_tenths:
+            for clock in (ahead, plain):
+                clock.free_run(t + free_at * T // 10)
+            if free_at > 15:  # past the first free-run step's time: the step taken ahead has fallen due
+                assert plant_a.periods == plant_p.periods
+            else:  # not yet: it is the one period more
+                assert plant_a.periods[:-1] == plant_p.periods
+        if voltage is not None:
+            plant_a.voltage = plant_p.voltage = voltage
+        t += gap_tenths * T // 10
+        counter = (counter + advance) % 256
+        for clock in (ahead, plain):
+            clock.on_sync(t, counter if paced else None)
+        assert plant_a.periods == plant_p.periods
+        ahead.step_ahead()
+    assert ahead.ahead_steps == len(events) + 1
+
+
+def test_a_step_taken_ahead_is_taken_again_when_its_voltage_changed_before_it_fell_due() -> None:
+    (clock, plant), _ = _ahead_pair()
+    t = 1_000_000_000
+    clock.on_sync(t, 0)
+    clock.step_ahead()
+    assert plant.periods == [1.0]  # taken at once, on the voltage latched at the SYNC
+    plant.voltage = 0.0  # an e-stop before the next SYNC: the period is the voltage's at that SYNC
+    clock.on_sync(t + T, 1)
+    assert plant.periods == [0.0] and clock.ahead_retaken == 1
+    clock.step_ahead()
+    clock.on_sync(t + 2 * T, 2)  # nothing changed: kept
+    assert plant.periods == [0.0, 0.0] and clock.ahead_retaken == 1
+
+
+def test_a_step_taken_ahead_falls_due_where_the_first_free_run_step_would() -> None:
+    (clock, plant), (plain, _) = _ahead_pair()
+    t = 1_000_000_000
+    for c in (clock, plain):
+        c.on_sync(t, 0)
+    clock.step_ahead()
+    # the drive's serving loop wakes for it then: a voltage changed meanwhile takes it again there
+    assert clock.next_due_ns() == plain.next_due_ns() == t + 3 * T // 2 + 1
+    plant.voltage = 5.0
+    clock.free_run(t + 3 * T // 2 + 1)
+    assert plant.periods == [5.0] and clock.ahead_retaken == 1
+    assert clock.next_due_ns() == t + 5 * T // 2 + 1
