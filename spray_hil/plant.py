@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -75,9 +75,13 @@ class PlantSnapshot:
     liquid_l: float
 
 
-@dataclass(frozen=True, slots=True)
-class PlantState:
-    """A copy of the plant's evolving state (:meth:`RobotPlant.save`), for :meth:`RobotPlant.restore`."""
+class PlantState(NamedTuple):
+    """A copy of the plant's evolving state (:meth:`RobotPlant.save`), for :meth:`RobotPlant.restore`.
+
+    A tuple, not a frozen dataclass: a real-time drive saves one every period (the step it takes
+    ahead, :meth:`spray_hil.virtual_bus.serving.SyncClock.step_ahead`), and a frozen dataclass's
+    ``__init__`` costs as much as the two array copies in it.
+    """
 
     x: Any
     aux: Any

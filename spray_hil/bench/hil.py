@@ -146,7 +146,7 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
     if not summary:
         raise SprayHilError(f"bench hil: the controller printed no summary (exit {run.returncode}): "
                             f"{run.stderr.strip()[-600:]}")
-    stats, _ = rig.bus_summary(hub, drives, attached)
+    stats, drive_summary = rig.bus_summary(hub, drives, attached)
     ch = (stats.get("channels") or {}).get("can0", {})
     timing = summary.get("timing", {})
     # the steady part: after start-up (imports, Zenoh, the first SYNC) and before the summary
@@ -180,8 +180,15 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "telemetry": {k: (summary.get("telemetry") or {}).get(k) for k in ("offered", "published", "dropped")},
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
         "flood": flooder.summary() if flooder is not None else None,
+        # the virtual drives' physics: SYNCs taken, periods computed (one taken ahead after each
+        # answer), SYNCs handled late, free-run periods undone, steps ahead taken again (their
+        # voltage had changed)
+        "drives": {k: drive_summary.get(k) for k in _DRIVE_KEYS},
         "machine": sampler.machine_percent(started + warm, loop_end),
     }
+
+
+_DRIVE_KEYS = ("syncs", "physics_steps", "late_syncs", "free_run_undone", "ahead_steps", "ahead_retaken")
 
 
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool, *,
