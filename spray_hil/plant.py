@@ -78,9 +78,9 @@ class PlantSnapshot:
 class PlantState(NamedTuple):
     """A copy of the plant's evolving state (:meth:`RobotPlant.save`), for :meth:`RobotPlant.restore`.
 
-    A tuple, not a frozen dataclass: a real-time drive saves one every period (the step it takes
-    ahead, :meth:`spray_hil.virtual_bus.serving.SyncClock.step_ahead`), and a frozen dataclass's
-    ``__init__`` costs as much as the two array copies in it.
+    A tuple, not a frozen dataclass: a real-time drive saves one before every free-run period
+    (:class:`spray_hil.virtual_bus.serving.SyncClock`), and a frozen dataclass's ``__init__``
+    costs as much as the two array copies in it.
     """
 
     x: Any

@@ -86,8 +86,7 @@ class DriveSimStats:
     frames_rx: int = 0
     frames_tx: int = 0
     syncs: int = 0
-    physics_steps: int = 0  # plant periods computed (real time: one taken ahead after each SYNC's answer included)
-    sample_t_s: float = 0.0  # the plant's time at the last SYNC's sample (the encoders latched there)
+    physics_steps: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     faults: list[str] = field(default_factory=list)
     tx_offline: int = 0  # frames the firmware produced while the bus was gone
@@ -135,8 +134,7 @@ class VirtualDrives:
         self.stats = DriveSimStats()
         self._first_sync = True
         self._sync_clock = SyncClock(self.period_ns, self._physics_step,  # real time only
-                                     save=self.plant.save, restore=self.plant.restore, counter_modulus=SYNC_MODULUS,
-                                     inputs=self._voltages)
+                                     save=self.plant.save, restore=self.plant.restore, counter_modulus=SYNC_MODULUS)
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         self._last_state = [n.state for n in self.nodes]
@@ -247,20 +245,15 @@ class VirtualDrives:
                 self.stats.late_syncs += 1
             self._sync_clock.on_sync(at_ns, msg.counter)
         self._first_sync = False
-        self.stats.sample_t_s = self.plant.t_s
         counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
         self._apply_glitches(now_ns)
         if self._raw:  # the outbox is the batch; it leaves below, before anything else is done
             self._answer_sync(msg.counter, counts, currents, now_ns)
             self._flush()
-        else:
-            with batched(self._bus):  # both feedbacks in one write where the bus allows it
-                self._answer_sync(msg.counter, counts, currents, now_ns)
-        if self._time_mode != "lockstep":
-            # the period that starts at this SYNC, on the voltages just latched, before the next SYNC
-            # comes: that SYNC's answer then waits for no physics (SyncClock.step_ahead)
-            self._sync_clock.step_ahead()
+            return
+        with batched(self._bus):  # both feedbacks in one write where the bus allows it
+            self._answer_sync(msg.counter, counts, currents, now_ns)
 
     def _answer_sync(self, counter: int, counts: tuple[int, int], currents: tuple[float, float], now_ns: int) -> None:
         for i, node in enumerate(self.nodes):
@@ -486,8 +479,6 @@ class VirtualDrives:
             "physics_steps": self.stats.physics_steps,
             "late_syncs": self.stats.late_syncs,
             "free_run_undone": self._sync_clock.undone,
-            "ahead_steps": self._sync_clock.ahead_steps,
-            "ahead_retaken": self._sync_clock.ahead_retaken,
             "undecodable": self.stats.rejected.get("undecodable", 0),
             "states": [n.state.name for n in self.nodes],
             "faults": self.stats.faults,

@@ -12,7 +12,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Final
+from typing import Any
 
 import can
 
@@ -102,9 +102,6 @@ def _serve_raw(bus: can.BusABC, *, who: str, stop: threading.Event, clock: Calla
         housekeeping(now)
 
 
-_NOT_AHEAD: Final = object()  # SyncClock: no step taken ahead is pending
-
-
 class SyncClock:
     """Real-time physics paced by SYNC: one plant period per SYNC, free-running between them.
 
@@ -149,13 +146,9 @@ class SyncClock:
 
     def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None,
                  save: Callable[[], Any] | None = None, restore: Callable[[Any], None] | None = None,
-                 counter_modulus: int | None = None, inputs: Callable[[], object] | None = None) -> None:
+                 counter_modulus: int | None = None) -> None:
         self.period_ns, self._step, self._after_free = period_ns, step, after_free_step
         self._save, self._restore = save, restore
-        self._inputs = inputs  # what a step depends on besides the state (the drives' voltages): step_ahead
-        self._ahead: object = _NOT_AHEAD  # the inputs of a step taken ahead and not yet due (step_ahead)
-        self.ahead_steps = 0  # steps taken ahead
-        self.ahead_retaken = 0  # of them, taken again: their inputs had changed when the step fell due
         self._modulus = counter_modulus
         self._counter: int | None = None  # the last SYNC's counter
         self.t0_ns: int | None = None  # when the last SYNC came
@@ -166,42 +159,9 @@ class SyncClock:
         self._syncs = 0
         self._saved: deque[Any] = deque(maxlen=self.MAX_UNDO)  # the state before each free-run period
 
-    def step_ahead(self) -> None:
-        """Take the coming period's step now, right after a SYNC's answers left, off the next answer's path.
-
-        A drive latches its encoders at the SYNC: the plant must be brought to the SYNC's time before
-        the answer goes out, and that step is most of a simulated drive's time between a SYNC and its
-        answer. Its inputs (the voltages the drives latched at this SYNC) are known now, so it is
-        taken now, as a free-run step taken early. When it falls due — at the next SYNC, or where
-        :meth:`free_run` would have taken it — it is kept if it is the step taken there and its inputs
-        are still the drives' (a watchdog or an NMT frame may have changed them meanwhile);
-        otherwise it is undone and the plant steps as it would have without it. So the plant's
-        states are the same bits as without stepping ahead; only their time of computing differs.
-        Needs ``save``, ``restore`` and ``inputs``, and no ``after_free_step`` (else it does nothing).
-        """
-        if (self.t0_ns is None or self.free_steps or self._ahead is not _NOT_AHEAD or self._save is None
-                or self._restore is None or self._inputs is None or self._after_free is not None):
-            return
-        self._saved.append(self._save())
-        self._ahead = self._inputs()
-        self._step()
-        self.free_steps += 1
-        self.steps += 1
-        self.ahead_steps += 1
-
-    def _take_back_ahead(self) -> tuple[Any, object] | None:
-        """The books without a pending step taken ahead: (the state before it, its inputs); None if none."""
-        if self._ahead is _NOT_AHEAD:
-            return None
-        inputs, self._ahead = self._ahead, _NOT_AHEAD
-        self.free_steps -= 1
-        self.steps -= 1
-        return self._saved.pop(), inputs
-
     def on_sync(self, now_ns: int, counter: int | None = None) -> None:
         """A SYNC that was on the bus at ``now_ns``, carrying ``counter`` (None: none): step the plant to it."""
         last_counter, self._counter = self._counter, counter
-        ahead = self._take_back_ahead()  # decided below as if it had not been taken
         if self.t0_ns is None:  # the first SYNC is t_0
             self.t0_ns = self._phase_ns = now_ns
             return
@@ -229,14 +189,6 @@ class SyncClock:
             # reached. (A paced SYNC needs no such bound: the controller's grid is never ahead of the wall
             # clock, and the phase, which the warm-up's SYNCs set, is not on the controller's grid.)
             wanted = min(wanted, max(math.ceil((now_ns - self._phase_ns) / period - 0.5) - self.steps, 0))
-        if ahead is not None:
-            before, inputs = ahead
-            if wanted >= 1 and self._inputs() == inputs:  # type: ignore[misc]
-                wanted -= 1  # the first of these steps, already taken
-                self.steps += 1
-            else:
-                self._restore(before)  # type: ignore[misc]
-                self.ahead_retaken += 1
         for _ in range(wanted):
             self._step()
             self.steps += 1
@@ -249,23 +201,13 @@ class SyncClock:
         """The first time :meth:`free_run` would step (None before the first SYNC)."""
         if self.t0_ns is None:
             return None
-        # a step taken ahead falls due where free_run would have taken it: the first free step
-        free_steps = 0 if self._ahead is not _NOT_AHEAD else self.free_steps
         # the smallest integer time t with t − t0 > (free_steps + 1.5)·period, as free_run compares
-        return self.t0_ns + math.floor((free_steps + 1.5) * self.period_ns) + 1
+        return self.t0_ns + math.floor((self.free_steps + 1.5) * self.period_ns) + 1
 
     def free_run(self, now_ns: int) -> None:
         """Between SYNCs: advance while more than 1.5 periods have gone by without one."""
         if self.t0_ns is None:
             return
-        if self._ahead is not _NOT_AHEAD and now_ns - self.t0_ns > 1.5 * self.period_ns:
-            # the step taken ahead is this first free step: kept on the same inputs, else taken again now
-            before, inputs = self._saved[-1], self._ahead
-            self._ahead = _NOT_AHEAD
-            if self._inputs() != inputs:  # type: ignore[misc]
-                self._restore(before)  # type: ignore[misc]
-                self._step()
-                self.ahead_retaken += 1
         while now_ns - self.t0_ns > (self.free_steps + 1.5) * self.period_ns:
             if self._save is not None:
                 self._saved.append(self._save())

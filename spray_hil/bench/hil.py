@@ -180,15 +180,14 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "telemetry": {k: (summary.get("telemetry") or {}).get(k) for k in ("offered", "published", "dropped")},
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
         "flood": flooder.summary() if flooder is not None else None,
-        # the virtual drives' physics: SYNCs taken, periods computed (one taken ahead after each
-        # answer), SYNCs handled late, free-run periods undone, steps ahead taken again (their
-        # voltage had changed)
+        # the virtual drives' physics: SYNCs taken, plant periods computed, SYNCs handled half a
+        # period or more after they were on the bus, free-run periods undone for a SYNC learnt late
         "drives": {k: drive_summary.get(k) for k in _DRIVE_KEYS},
         "machine": sampler.machine_percent(started + warm, loop_end),
     }
 
 
-_DRIVE_KEYS = ("syncs", "physics_steps", "late_syncs", "free_run_undone", "ahead_steps", "ahead_retaken")
+_DRIVE_KEYS = ("syncs", "physics_steps", "late_syncs", "free_run_undone")
 
 
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool, *,

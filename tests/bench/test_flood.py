@@ -44,3 +44,8 @@ def test_bench_hil_with_a_flood_reports_the_flood_beside_the_loop(tmp_path) -> N
     assert 0 <= out["late_skips"] <= out["overruns"] and out["stale_commands"] >= 0 and out["late_samples"] >= 0
     assert out["safety_stop"] is None, out["safety_stop"]
     assert out["frames_routed"] > flood["frames_sent"] // 2  # the wire carried the flood too
+    # the drives' physics beside the loop: a SYNC per cycle at least (the warm-up's too); the plant
+    # keeps to the wall clock (free-running between late SYNCs), so about a period per cycle
+    drives = out["drives"]
+    assert drives["syncs"] >= out["cycles"] and drives["physics_steps"] >= 0.9 * out["cycles"]
+    assert drives["late_syncs"] >= 0 and drives["free_run_undone"] >= 0

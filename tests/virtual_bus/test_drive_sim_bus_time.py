@@ -57,14 +57,11 @@ def test_a_sync_handled_late_samples_the_period_it_was_sent_in(drives: tuple[Vir
     period = d.period_ns
     for k in range(10):
         _sync(d, clock, k, T0 + k * period, T0 + k * period)
-    # 9 periods sampled, and the period after SYNC 9 taken ahead (SyncClock.step_ahead)
-    assert d.stats.physics_steps == 10 and d.stats.late_syncs == 0
-    assert d.stats.sample_t_s == pytest.approx(9 * period * 1e-9)
+    assert d.stats.physics_steps == 9 and d.stats.late_syncs == 0
     # SYNC 10 was on the bus on time; the drive's process got to it 0.7 periods later
     _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, T0 + 10 * period)
-    assert d.stats.physics_steps == 11 and d.stats.late_syncs == 1
-    assert d.stats.sample_t_s == pytest.approx(10 * period * 1e-9)
-    assert d.plant.t_s == pytest.approx(11 * period * 1e-9)  # the next period, already taken
+    assert d.stats.physics_steps == 10 and d.stats.late_syncs == 1
+    assert d.plant.t_s == pytest.approx(10 * period * 1e-9)
 
 
 def test_without_a_stamp_the_counter_keeps_a_sync_handled_late_in_its_period(
@@ -76,8 +73,7 @@ def test_without_a_stamp_the_counter_keeps_a_sync_handled_late_in_its_period(
     for k in range(10):
         _sync(d, clock, k, T0 + k * period, None)
     _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, None)
-    assert d.stats.sample_t_s == pytest.approx(10 * period * 1e-9)
-    assert d.stats.physics_steps == 11  # the period after SYNC 10 taken ahead
+    assert d.stats.physics_steps == 10
 
 
 def test_free_run_past_a_sync_not_yet_read_is_undone(drives: tuple[VirtualDrives, _Clock]) -> None:
@@ -88,11 +84,10 @@ def test_free_run_past_a_sync_not_yet_read_is_undone(drives: tuple[VirtualDrives
     late = T0 + 9 * period + 26 * period // 10  # 2.6 periods after SYNC 9, SYNC 10 not yet read
     clock.t = late
     d.housekeeping_if_due(late)
-    # it free-ran two periods, as with a silent controller (the first: the one taken ahead, kept)
-    assert d.stats.physics_steps == 11 and d.summary()["ahead_retaken"] == 0
+    assert d.stats.physics_steps == 11  # it free-ran two periods, as with a silent controller
     _sync(d, clock, 10, late, T0 + 10 * period)
     assert d.summary()["free_run_undone"] == 1
-    assert d.stats.sample_t_s == pytest.approx(10 * period * 1e-9)  # the sample is SYNC 10's period's
+    assert d.plant.t_s == pytest.approx(10 * period * 1e-9)  # the sample is SYNC 10's period's
 
 
 def test_bus_time_maps_a_wall_clock_stamp_onto_the_callers_clock() -> None:
