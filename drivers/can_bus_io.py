@@ -32,6 +32,7 @@ class CanBusIO:
 
     _bus: can.BusABC
     _raw: bool  # the bus has the raw-frame fast path (send_raw / recv_raw)
+    _bounded: bool  # ... and reads that stop after a number of frames (recv_raw_upto)
     _tap: FrameTap | None
     _raw_tap: RawFramesTap | None
     _clock: Callable[[], int]
@@ -44,11 +45,19 @@ class CanBusIO:
     _bus_stamps: bool
     _arrival_ns: int
 
-    def _read_batch(self, timeout_ns: int) -> list[RawFrame]:
-        """One ``recv_raw`` of up to ``timeout_ns`` (bounded by the poll slice); [] on a timeout."""
+    def _read_batch(self, timeout_ns: int, wanted: int = 0) -> list[RawFrame]:
+        """One ``recv_raw`` of up to ``timeout_ns`` (bounded by the poll slice); [] on a timeout.
+
+        ``wanted``: the frames the caller still waits for; a bus that reads a frame per system call
+        stops after that many (:class:`~spray_hil.drivers.transport.SupportsBoundedRead`), 0: all queued.
+        """
         self._raise_if_link_down()
+        timeout_s = min(timeout_ns, self._poll_slice_ns) / 1e9
         try:
-            batch: list[RawFrame] = self._bus.recv_raw(min(timeout_ns, self._poll_slice_ns) / 1e9)  # type: ignore[attr-defined]
+            if wanted and self._bounded:
+                batch: list[RawFrame] = self._bus.recv_raw_upto(timeout_s, wanted)  # type: ignore[attr-defined]
+            else:
+                batch = self._bus.recv_raw(timeout_s)  # type: ignore[attr-defined]
         except (can.CanError, OSError) as exc:
             self._mark_down(f"receive failed: {exc}")
             raise BusError(f"receiving on {self._bus.channel_info}: {exc}") from exc

@@ -30,7 +30,7 @@ from spray_hil.drivers.base import (
     WheelCommand,
 )
 from spray_hil.drivers.can_bus_io import CanBusIO, FrameTap, RawFramesTap
-from spray_hil.drivers.transport import TransportConfig, clock_pair, open_bus, supports_raw
+from spray_hil.drivers.transport import TransportConfig, clock_pair, open_bus, supports_bounded_read, supports_raw
 from spray_hil.errors import BusError, TimeoutError_
 from spray_hil.frames import MAX_DLC, STD_ID_MAX, CanFrame, bus_arrival_ns
 from spray_hil.raw_codec import FeedbackFields, RawMasterCodec
@@ -150,6 +150,7 @@ class CanDrivePair(CanBusIO, DrivePair):
         # buses with the raw-frame fast path (the hub's sprayhub link) skip python-can's
         # per-frame Message; a batch read at once is handed out frame by frame from here
         self._raw = supports_raw(bus)
+        self._bounded = self._raw and supports_bounded_read(bus)
         self._rx: deque[tuple[CanFrame, int]] = deque()  # with each frame's arrival (see _arrival_ns)
         # the bus's own receive stamps (wall clock) mean something on the driver's clock only
         # when that is the machine's monotonic clock (a test's fake clock: read times instead)
@@ -367,7 +368,8 @@ class CanDrivePair(CanBusIO, DrivePair):
                 if late_reads >= _LATE_READS:
                     break
                 remaining_ns = 1
-            batch = self._read_batch(remaining_ns)
+            # as many frames as answers are missing (where the bus reads a frame per system call)
+            batch = self._read_batch(remaining_ns, len(self._nodes) - len(got))
             if not batch:
                 if remaining_ns == 1:
                     break

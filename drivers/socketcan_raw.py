@@ -13,7 +13,8 @@ the two methods of :class:`~spray_hil.drivers.transport.SupportsRawFrames` on th
   default timeout of 0.
 * :meth:`~SocketcanRawBus.recv_raw`: every frame already queued (``recvmsg`` until the socket has
   no more, at most :data:`BATCH_MAX` a call, so a flood cannot hold the caller), waiting in
-  ``select`` only when none is. Each frame keeps the kernel's receive stamp (``SO_TIMESTAMPNS``,
+  ``select`` only when none is; :meth:`~SocketcanRawBus.recv_raw_upto` stops after as many frames
+  as the caller still waits for (:class:`~spray_hil.drivers.transport.SupportsBoundedRead`). Each frame keeps the kernel's receive stamp (``SO_TIMESTAMPNS``,
   CLOCK_REALTIME), the stamp the hub's binary link carries too.
 
 Frames are :data:`~spray_hil.frames.RawFrame` tuples, SocketCAN's ``struct can_frame`` fields in
@@ -100,11 +101,22 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
 
         ``[]`` on a timeout. Raises ``can.CanOperationError`` when the socket fails or is closed.
         """
+        return self.recv_raw_upto(timeout, BATCH_MAX)
+
+    def recv_raw_upto(self, timeout: float | None, max_frames: int) -> list[RawFrame]:
+        """:meth:`recv_raw`, stopping after ``max_frames`` frames (1 to :data:`BATCH_MAX`); the rest stay queued.
+
+        Why: SocketCAN hands over one frame per ``recvmsg``, so reading "everything queued" ends with
+        a call that finds the socket empty — a system call and a Python exception, every cycle, for
+        nothing. The driver knows how many answers it still waits for and asks for that many; a
+        frame that came after them (a heartbeat) is read first in the next cycle.
+        """
+        max_frames = min(max(int(max_frames), 1), BATCH_MAX)
         sock = self.socket
         recvmsg = sock.recvmsg
         out: list[RawFrame] = []
         waited = False
-        while len(out) < BATCH_MAX:
+        while len(out) < max_frames:
             try:
                 buffer, ancillary, _flags, _addr = recvmsg(constants.CANFD_MTU, RECEIVED_ANCILLARY_BUFFER_SIZE,
                                                            socket.MSG_DONTWAIT)

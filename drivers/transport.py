@@ -239,6 +239,24 @@ def supports_raw(bus: can.BusABC | None) -> bool:
     return bus is not None and _has(bus, SupportsRawFrames)
 
 
+@runtime_checkable
+class SupportsBoundedRead(Protocol):
+    """A raw-frame bus that reads one frame per system call (SocketCAN) and can stop early.
+
+    ``recv_raw_upto(timeout, max_frames)`` is ``recv_raw`` that returns after ``max_frames`` frames,
+    leaving the rest queued: a driver that waits for two answers then makes two reads, not a third
+    that finds the socket empty. A bus that reads everything queued in one call (the hub's link)
+    has nothing to gain and does not offer it.
+    """
+
+    def recv_raw_upto(self, timeout: float | None, max_frames: int) -> list[RawFrame]: ...
+
+
+def supports_bounded_read(bus: can.BusABC | None) -> bool:
+    """Whether ``bus`` offers :class:`SupportsBoundedRead` (answer kept per class)."""
+    return bus is not None and _has(bus, SupportsBoundedRead)
+
+
 def quiet_socketcand_logger() -> None:
     """Silence python-can's socketcand client below errors: the stock client warns on every
     partial TCP read while a backlog drains (a sniffer's stream, a reconnect)."""

@@ -27,7 +27,8 @@ from hypothesis import strategies as st
 from spray_hil.config import load_config_file
 from spray_hil.drivers.can_drive import CanDrivePair
 from spray_hil.drivers.socketcan_raw import BATCH_MAX, SocketcanRawBus, pack_can_frame, unpack_can_frame
-from spray_hil.drivers.transport import supports_raw
+from spray_hil.drivers.transport import supports_bounded_read, supports_raw
+from spray_hil.protocol import DriveState, FaultFlags, Feedback, Heartbeat, encode_feedback, encode_heartbeat
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.runtime.rig import config_with_hil
 from spray_hil.simulator import simulate
@@ -132,6 +133,60 @@ def test_recv_raw_bounds_its_batch_so_a_flood_cannot_hold_the_caller(stand_in_so
         first, second = bus.recv_raw(0.0), bus.recv_raw(0.0)
     assert len(first) == BATCH_MAX and len(second) == 6
     assert [d[0] for *_, d in first + second] == [k % 256 for k in range(BATCH_MAX + 6)]
+
+
+def test_recv_raw_upto_stops_after_the_frames_asked_for_and_leaves_the_rest_queued(
+    stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]],
+) -> None:
+    bus, peer = _bus(stand_in_sockets)
+    with bus:
+        assert supports_bounded_read(bus)
+        for k in range(3):
+            peer.send(pack_can_frame(0x181 + k, bytes([k])))
+        assert [w for w, *_ in bus.recv_raw_upto(0.0, 2)] == [0x181, 0x182]
+        assert [w for w, *_ in bus.recv_raw(0.0)] == [0x183]  # still queued, in order
+        assert bus.recv_raw_upto(0.02, 2) == []  # a timeout, as recv_raw's
+
+
+class _CountingSocket:
+    """The bus's socket, counting ``recvmsg`` calls (the system calls of a read)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock, self.recvmsg_calls = sock, 0
+
+    def recvmsg(self, *args: int) -> tuple[bytes, list[tuple[int, int, bytes]], int, object]:
+        self.recvmsg_calls += 1
+        return self._sock.recvmsg(*args)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._sock, name)
+
+
+def test_the_driver_reads_a_cycles_two_answers_in_two_calls_and_leaves_a_later_heartbeat_queued(
+    stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]],
+) -> None:
+    """No third ``recvmsg`` that finds the socket empty; the heartbeat behind the answers is the next read's."""
+    protocol = load_config_file(config_with_hil("asr", hil={})).hil.protocol
+    bus, peer = _bus(stand_in_sockets)
+    counting = _CountingSocket(bus.socket)
+    bus.socket = counting  # type: ignore[assignment]
+    pair = CanDrivePair(bus, protocol)
+    try:
+        pair.send_cycle(None, 7)  # SYNC 7
+        sync = unpack_can_frame(peer.recv(100), 0)
+        assert sync is not None and sync[0] == protocol.sync_id and sync[3][0] == 7
+        for node in protocol.node_ids:
+            fb = encode_feedback(Feedback(node, 7, 1000 + node, 0.5, DriveState.ENABLED, True), protocol)
+            peer.send(pack_can_frame(fb.arbitration_id, fb.data))
+        hb = encode_heartbeat(Heartbeat(protocol.node_ids[0], DriveState.ENABLED, FaultFlags.NONE, session=3), protocol)
+        peer.send(pack_can_frame(hb.arbitration_id, hb.data))
+        fb = pair.collect(7, 100_000_000)
+        assert fb.raw_counts == tuple(1000 + n for n in protocol.node_ids) and fb.cmd_fresh == (True, True)
+        assert counting.recvmsg_calls == 2
+        assert pair.session(protocol.node_ids[0]) is None  # the heartbeat is not read yet
+        assert [w for w, *_ in bus.recv_raw(0.0)] == [hb.arbitration_id]
+    finally:
+        pair.close()
 
 
 def test_a_can_fd_frame_is_skipped_and_counted(stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]]) -> None:
