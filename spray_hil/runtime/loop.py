@@ -64,7 +64,7 @@ from spray_hil.hil_config import HilConfig
 from spray_hil.sinks import LoopSink, SinkFanout
 from spray_hil.runtime.cycle_books import CycleBooks
 from spray_hil.runtime.loop_run import UNTIL_STOPPED, LoopResult, LoopRun, drive_output, sleep_until  # noqa: F401 - UNTIL_STOPPED: part of this module's surface
-from spray_hil.runtime.loop_safety import LoopSafety
+from spray_hil.runtime.loop_safety import HEARTBEATS_LOST_TOLERATED, LoopSafety
 from spray_hil.trajectories import end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
@@ -114,8 +114,8 @@ class ControlLoop(LoopSafety):
         # a silent drive must be noticed within 1.5 of its heartbeat periods, however many
         # missed cycles the loop tolerates otherwise
         self.silence_limit_ns = int(1.5 * hil.drive_logic.heartbeat_period_ns)
-        # heartbeats missing while feedback flows: two in a row (one lost frame is tolerated)
-        self.heartbeat_loss_limit_ns = int(2.5 * hil.drive_logic.heartbeat_period_ns)
+        # heartbeats missing while feedback flows: more in a row than lost frames explain
+        self.heartbeat_loss_limit_ns = int((HEARTBEATS_LOST_TOLERATED + 1.5) * hil.drive_logic.heartbeat_period_ns)
         self._last_feedback_ns: int | None = None
         self.fault_detail: dict[str, Any] | None = None
         self.startup_syncs = 1  # SYNCs sent before cycle k0's control: the first, then any warm-up

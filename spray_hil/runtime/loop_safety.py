@@ -22,6 +22,14 @@ from spray_hil.hil_config import HilConfig
 from spray_hil.protocol import DriveState, describe_faults
 from spray_hil.sinks import SinkFanout
 
+#: heartbeats in a row a drive may lose on the bus while it answers every SYNC (docs/protocol.md).
+#: Why three: a lost frame is ordinary (0.1 % on a real bus), and losses are independent, so k in a
+#: row from one drive at 10 Hz come once per 0.1·1000^k s: one every ~100 s, two every ~28 hours —
+#: a false safety stop a day on one robot, as a 10-minute soak here met — three every ~3 years,
+#: four never. The feedback of every SYNC carries the drive's state, so a drive in FAULT still
+#: stops the run at once; only the heartbeat producer's own failure is noticed later (450 ms).
+HEARTBEATS_LOST_TOLERATED = 3
+
 _SPEED_L, _SPEED_R = FLAT_WHEEL_L + FLAT_SPEED, FLAT_WHEEL_R + FLAT_SPEED  # the estimated motor speeds
 
 if TYPE_CHECKING:
@@ -94,8 +102,8 @@ class LoopSafety:
                     continue
                 # a silent drive (no feedback either) stops the run at the driver's bound (1.5
                 # heartbeat periods); a drive still answering every SYNC is only declared lost when
-                # its heartbeats are missing beyond one lost frame: on a real bus (0.1 % frame loss
-                # is ordinary) one lost heartbeat comes every minute or so and is no drive failure
+                # more of its heartbeats are missing in a row than lost frames explain
+                # (HEARTBEATS_LOST_TOLERATED)
                 fb_age = node.feedback_age_ns
                 silent = fb_age is None or fb_age > self.silence_limit_ns
                 assert node.heartbeat_age_ns is not None

@@ -287,11 +287,13 @@ class _HealthOnly:
 
 @pytest.mark.parametrize(("hb_age_ms", "fb_age_ms", "stops"), [
     (200, 2, False),    # one heartbeat lost on the bus, feedback every cycle: not a drive failure
-    (260, 2, True),     # two in a row: its heartbeat producer is gone
+    (260, 2, False),    # two in a row: a lost frame twice (once a day at 0.1 % loss)
+    (440, 2, False),    # three in a row, with the next one late
+    (460, 2, True),     # four in a row: its heartbeat producer is gone
     (160, 160, True),   # silent: no feedback either, stopped at 1.5 periods
     (160, None, True),  # never a feedback
 ])
-def test_heartbeat_check_tolerates_one_lost_heartbeat_only_while_feedback_flows(
+def test_heartbeat_check_tolerates_lost_heartbeats_only_while_feedback_flows(
         tmp_path: Path, hb_age_ms: int, fb_age_ms: int | None, stops: bool) -> None:
     from spray_hil.drivers.base import WheelFeedback
     from spray_hil.protocol import DriveState
