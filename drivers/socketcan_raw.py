@@ -14,8 +14,9 @@ the two methods of :class:`~spray_hil.drivers.transport.SupportsRawFrames` on th
 * :meth:`~SocketcanRawBus.recv_raw`: every frame already queued (``recvmsg`` until the socket has
   no more, at most :data:`BATCH_MAX` a call, so a flood cannot hold the caller), waiting in
   ``select`` only when none is; :meth:`~SocketcanRawBus.recv_raw_upto` stops after as many frames
-  as the caller still waits for (:class:`~spray_hil.drivers.transport.SupportsBoundedRead`). Each frame keeps the kernel's receive stamp (``SO_TIMESTAMPNS``,
-  CLOCK_REALTIME), the stamp the hub's binary link carries too.
+  as the caller still waits for (:class:`~spray_hil.drivers.transport.SupportsBoundedRead`). Each
+  frame keeps the kernel's receive stamp (``SO_TIMESTAMPNS``, CLOCK_REALTIME), the stamp the hub's
+  binary link carries too.
 
 Frames are :data:`~spray_hil.frames.RawFrame` tuples, SocketCAN's ``struct can_frame`` fields in
 its order. Kernel filters (``CAN_RAW_FILTER``) apply as before; should the kernel refuse them,
