@@ -76,6 +76,7 @@ from spray_hil.virtual_bus.fastlink import frame_of
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
 from spray_hil.virtual_bus.serving import SyncClock, bus_time_ns, serve_bus
+from spray_hil.virtual_bus.stall_watch import StallWatch
 
 _RECONNECT_INTERVAL_S = 0.1
 _EVENTS_KEPT = 1000
@@ -151,6 +152,8 @@ class VirtualDrives:
         self._raw = supports_raw(bus)
         # the cycle's frames (commands, SYNC, feedback) without CanFrame objects; anything else: protocol.py
         self._codec = RawDriveCodec(protocol)
+        # real time: where the latest SYNC's lateness went (busy, collecting, not running)
+        self._stall = StallWatch() if time_mode != "lockstep" else None
 
     # ----------------------------------------------------------------- time
 
@@ -243,6 +246,8 @@ class VirtualDrives:
             at_ns = bus_time_ns(stamp_ns, now_ns, self._clock)
             if now_ns - at_ns >= self.period_ns // 2:
                 self.stats.late_syncs += 1
+            if self._stall is not None:
+                self._stall.on_sync(now_ns, at_ns)
             self._sync_clock.on_sync(at_ns, msg.counter)
         self._first_sync = False
         counts = self.plant.encoder_counts()
@@ -444,6 +449,8 @@ class VirtualDrives:
         """Stop and shut the bus down; safe to call twice."""
         self.stop()
         self.detach()
+        if self._stall is not None:
+            self._stall.close()
 
     def __enter__(self) -> "VirtualDrives":
         return self
@@ -479,6 +486,7 @@ class VirtualDrives:
             "physics_steps": self.stats.physics_steps,
             "late_syncs": self.stats.late_syncs,
             "free_run_undone": self._sync_clock.undone,
+            "stall": self._stall.summary(self.period_ns) if self._stall is not None else None,
             "undecodable": self.stats.rejected.get("undecodable", 0),
             "states": [n.state.name for n in self.nodes],
             "faults": self.stats.faults,

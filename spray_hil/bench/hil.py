@@ -181,13 +181,14 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "recorder_failed": summary.get("recorder_failed"), "log": str(log),
         "flood": flooder.summary() if flooder is not None else None,
         # the virtual drives' physics: SYNCs taken, plant periods computed, SYNCs handled half a
-        # period or more after they were on the bus, free-run periods undone for a SYNC learnt late
+        # period or more after they were on the bus, free-run periods undone for a SYNC learnt late;
+        # the latest SYNC's lateness and what the drives' process did meanwhile (virtual_bus/stall_watch.py)
         "drives": {k: drive_summary.get(k) for k in _DRIVE_KEYS},
         "machine": sampler.machine_percent(started + warm, loop_end),
     }
 
 
-_DRIVE_KEYS = ("syncs", "physics_steps", "late_syncs", "free_run_undone")
+_DRIVE_KEYS = ("syncs", "physics_steps", "late_syncs", "free_run_undone", "stall")
 
 
 def bench_hil(config: str | None, rates: list[float], duration_s: float, as_json: bool, *,

@@ -380,7 +380,7 @@ def run_soak(args: argparse.Namespace) -> tuple[list[Check], dict[str, Any]]:
         "recorder": stats, "log_bytes": rig["log"].stat().st_size,
         "metrics": {k: v for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
         "frames": asdict(acc), "hub_faults": channel.get("faults"), "bus_load": channel.get("bus_load"),
-        "drives": {k: rig["drives"].get(k) for k in ("frames_rx", "frames_tx", "syncs", "states", "faults")},
+        "drives": {k: rig["drives"].get(k) for k in ("frames_rx", "frames_tx", "syncs", "late_syncs", "stall", "states", "faults")},
         "rss": {"slope_kib_per_min": slope, "mcap_index_kib_per_min": index, "warmup_s": warmup_s,
                 "samples": rig["rss"]},
     }
@@ -400,6 +400,12 @@ def _print_report(checks: list[Check], report: dict[str, Any]) -> None:
               f"CPU {t['cpu_us_per_cycle']:.0f} µs/cycle")
     print(f"bus: load {100 * (report['bus_load'] or 0):.1f} %, faults {report['hub_faults']}; "
           f"log {report['log_bytes'] / 1e6:.1f} MB; tail {report['frames']['tail']}")
+    stall = (report.get("drives") or {}).get("stall")
+    if stall:
+        print(f"drives: {report['drives'].get('late_syncs')} SYNCs handled half a period late or more; the latest "
+              f"{stall['worst_sync_lag_us']:.0f} µs after its time on the bus, {stall['gap_us']:.0f} µs after the "
+              f"SYNC before it, the process's CPU {stall['gap_cpu_us']:.0f} µs of them and the garbage collector's "
+              f"{stall['gap_gc_us']:.0f}: {stall['verdict']}")
     for c in checks:
         print(f"[{'PASS' if c.ok else 'FAIL'}] {c.name}: {c.detail}")
     print("soak: PASSED" if report["passed"] else "soak: FAILED")

@@ -49,3 +49,8 @@ def test_bench_hil_with_a_flood_reports_the_flood_beside_the_loop(tmp_path) -> N
     drives = out["drives"]
     assert drives["syncs"] >= out["cycles"] and drives["physics_steps"] >= 0.9 * out["cycles"]
     assert drives["late_syncs"] >= 0 and drives["free_run_undone"] >= 0
+    # and, from the drives' process, its latest SYNC and what that process did meanwhile
+    stall = drives["stall"]
+    assert stall["verdict"] in ("none", "busy", "collecting garbage", "not running")
+    assert stall["worst_sync_lag_us"] >= 0 and stall["gap_us"] >= 0 and stall["gap_cpu_us"] >= 0
+    assert stall["gc"]["collections"] >= 0

@@ -62,6 +62,12 @@ def test_a_sync_handled_late_samples_the_period_it_was_sent_in(drives: tuple[Vir
     _sync(d, clock, 10, T0 + 10 * period + 7 * period // 10, T0 + 10 * period)
     assert d.stats.physics_steps == 10 and d.stats.late_syncs == 1
     assert d.plant.t_s == pytest.approx(10 * period * 1e-9)
+    # the summary keeps that SYNC's lateness and the gap before it; on the injected clock 1.7
+    # periods passed while this process's CPU clock hardly moved: "not running"
+    stall = d.summary()["stall"]
+    assert stall["worst_sync_lag_us"] == pytest.approx(0.7 * period / 1e3, abs=200)
+    assert stall["gap_us"] == pytest.approx(1.7 * period / 1e3)
+    assert stall["verdict"] == "not running"
 
 
 def test_without_a_stamp_the_counter_keeps_a_sync_handled_late_in_its_period(

@@ -121,6 +121,8 @@ def test_raw_batches_act_as_the_reference_decode(time_mode: str, data: st.DataOb
         ref.housekeeping_if_due(now)
         assert fast_bus.sent == ref_bus.sent
     a, b = fast.summary(), ref.summary()
+    # the stall watch measures this process (its CPU clock, its collections), not the drives' behaviour
+    a.pop("stall"), b.pop("stall")
     assert a == b
     assert fast.plant.x.tolist() == ref.plant.x.tolist()
 
