@@ -13,7 +13,7 @@ this process's socket while the process did one of three things, and each has it
 
 :class:`StallWatch` keeps, for the latest SYNC of the run (handled longest after its time on the
 bus), the wall-clock gap since the SYNC handled before it and the process's CPU time and the
-collector's time within that gap. It costs one ``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` a SYNC
+collector's time within that gap, and the collections from the first SYNC on. It costs one ``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` a SYNC
 (≈ 0.6 µs here, against the drives' ≈ 260 µs a cycle) and two calls per garbage collection.
 """
 
@@ -61,7 +61,9 @@ class StallWatch:
         self._callback = callback
 
     def on_gc(self, phase: str) -> None:
-        """``gc.callbacks``' phase ("start" or "stop") of one collection."""
+        """``gc.callbacks``' phase ("start" or "stop") of one collection; counted from the first SYNC on."""
+        if self._prev is None:  # start-up's collections (the real-time settings' freeze: tens of ms) are not the run's
+            return
         now = self._clock_ns()
         if phase == "start":
             self._gc_started_ns = now

@@ -84,8 +84,11 @@ def test_the_first_sync_has_no_gap_to_judge() -> None:
     assert w.worst_lag_ns == 0 and w.verdict(PERIOD) == "none"
 
 
-def test_real_collections_are_counted_until_closed_and_close_is_safe_twice() -> None:
+def test_real_collections_are_counted_from_the_first_sync_until_closed_and_close_is_safe_twice() -> None:
     w = StallWatch()
+    gc.collect()  # start-up's: not the run's
+    assert w.gc_collections == 0
+    w.on_sync(1_000, 0)
     gc.collect()
     seen = w.gc_collections
     assert seen >= 1 and w.gc_total_ns > 0 and w.gc_max_ns > 0
