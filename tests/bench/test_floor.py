@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import time
+from types import SimpleNamespace
+
 import pytest
 
 from spray_hil.bench.floor import bare_loop, round_trip
@@ -15,7 +18,23 @@ def test_bare_loop_reports_every_period() -> None:
     assert out["cycles"] == 50
     lat = out["lateness_us"]
     assert 0 <= lat["p50"] <= lat["p99"] <= lat["max"]
-    assert 0 <= out["late_periods"] <= 50 and out["cpu_us_per_cycle"] > 0
+    assert 0 <= out["late_periods"] <= out["late_half_periods"] <= 50 and out["cpu_us_per_cycle"] > 0
+
+
+def test_bare_loop_counts_half_period_wakeups_apart_from_whole_periods(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A wake-up 0.7 periods late is a late half period, not a late period; one 1.2 late is both."""
+    import spray_hil.bench.floor as floor
+
+    period = 1_000_000
+    lateness = iter([0, 700_000, 0, 1_200_000, 100_000])
+    clock = {"now": 0}
+    monkeypatch.setattr(floor, "sleep_until", lambda deadline, spin_ns=0: clock.update(now=deadline + next(lateness)))
+    # the module's own clock, not the time module's (other threads of the test process use that)
+    monkeypatch.setattr(floor, "time", SimpleNamespace(monotonic_ns=lambda: clock["now"],
+                                                       process_time_ns=time.process_time_ns))
+    out = floor.bare_loop(1e9 / period, 5 / 1000)
+    assert out["cycles"] == 5 and out["late_periods"] == 1 and out["late_half_periods"] == 2
+    assert out["lateness_us"]["max"] == 1200.0
 
 
 @pytest.mark.parametrize("link", ["unix", "tcp"])
