@@ -61,7 +61,6 @@ from spray_hil.protocol import (
     RejectReason,
     Sync,
     VoltageCommand,
-    classify,
     current_to_raw,
     decode,
 )

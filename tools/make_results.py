@@ -242,7 +242,7 @@ def main() -> int:
         "- `configs/paper.yaml` — the paper's own simulation: its motor constants with wheel and motor coaxial (no",
         "  33:1 gearbox, as its §3.1–3.2 say), no robot body (eq. 11/17 is the whole plant), 1 kHz control, the paper's",
         "  disturbances read as load torques of 0.1 mN·m per paper unit at the motor shaft.",
-        f"- `configs/asr.yaml` — the real robot: 33:1, 2048-count encoder, 60 kg with a sloshing,",
+        "- `configs/asr.yaml` — the real robot: 33:1, 2048-count encoder, 60 kg with a sloshing,",
         f"  draining 20 L tank, rough soil, 5 % motor mismatch, 500 Hz control; top speed {top_speed_m_s(cfgs['asr']):.3f} m/s.",
         "",
     ]
@@ -421,7 +421,7 @@ def main_cia402(jobs_n: int) -> int:
         rows = [(k, results[(c, s, k, "[]")]) for k in CONTROLLERS]
         traces = [(k, results[(c, s, k, "[]")].trace) for k in CONTROLLERS]
         figs = plot_compare(traces, f"{c}: {s}", FIG / c / s, "A")
-        lines += [f"## {s}", "", f"CiA 402 drive (current-commanded, u in A):", ""] + table(rows, "A") + [""]
+        lines += [f"## {s}", "", "CiA 402 drive (current-commanded, u in A):", ""] + table(rows, "A") + [""]
         lines += ["Own-protocol voltage drive (`asr`, u in V), for reference:", ""]
         lines += table([(k, results[("asr", s, k, "[]")]) for k in CONTROLLERS]) + [""]
         lines += [" ".join(f"![{f.stem}](figures/{f.relative_to(FIG).as_posix()})" for f in figs[:3]), ""]

@@ -43,7 +43,6 @@ from spray_hil.cia402 import (
 )
 from spray_hil.config import Config, ScenarioName
 from spray_hil.drivers.cia402_net import Cia402Network, load_object_dictionary
-from spray_hil.errors import BusError
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript

@@ -28,7 +28,7 @@ from typing import Annotated, Any, Literal, Self
 
 from pydantic import BeforeValidator, Field, model_validator
 
-from spray_hil.config import Frozen, load_config_file, parse_config
+from spray_hil.config import Frozen, parse_config
 
 NS_PER_S = 1_000_000_000
 CAN_EFF_MASK = 0x1FFFFFFF

@@ -19,7 +19,6 @@ Usage: python -m spray_hil.bench.telemetry [--seconds S] [--json]
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import socket

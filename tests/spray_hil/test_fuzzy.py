@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from spray_hil import fuzzy
-from spray_hil.config import load_builtin_config, Config, ControllerConfig, FuzzyConfig, load_config_file
+from spray_hil.config import load_builtin_config, Config, ControllerConfig, FuzzyConfig
 from spray_hil.controller import nominal_wheel_model
 from spray_hil.fuzzy import CENTRES, GRID_POINTS, LABELS, FuzzyController, infer, lookup, memberships, rule_output, surface
 from spray_hil.observer import WheelEstimate, WheelModel

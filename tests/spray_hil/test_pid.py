@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from spray_hil.analysis import closed_loop_eigenvalues
-from spray_hil.config import load_builtin_config, Config, ControllerConfig, PidConfig, load_config_file, with_overrides
+from spray_hil.config import load_builtin_config, Config, ControllerConfig, PidConfig, with_overrides
 from spray_hil.controller import nominal_wheel_model
 from spray_hil.errors import ConfigError
 from spray_hil.observer import WheelEstimate, WheelModel
