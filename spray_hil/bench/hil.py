@@ -170,7 +170,7 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "jitter_us": timing.get("jitter_us"), "latency_us": timing.get("latency_us"),
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,
         "floor": {"lateness_us": floor["lateness_us"], "late_periods": floor["late_periods"],
-                  "late_half_periods": floor.get("late_half_periods"),
+                  "late_half_periods": floor["late_half_periods"],
                   "cycles": floor["cycles"], "cpu_us_per_cycle": floor["cpu_us_per_cycle"],
                   "round_trip_us": floor.get("round_trip_us"), "round_trip_tcp_us": floor.get("round_trip_tcp_us"),
                   "machine": floor.get("machine")},
@@ -234,7 +234,7 @@ def _table(rows: list[dict[str, Any]], relaxed: bool) -> None:
             f"{_f(lat.get('p50'))} / {_f(lat.get('p99'))}",
             f"{_f(c['controller'])} / {_f(c['drives'])} / {_f(c['hub'])} / {_f(c['recorder'])}",
             f"{_f(fl['p50'])} / {_f(fl['p99'])}",
-            f"{r['floor']['late_periods']} / {r['floor'].get('late_half_periods')} in {r['floor']['cycles']}",
+            f"{r['floor']['late_periods']} / {r['floor']['late_half_periods']} in {r['floor']['cycles']}",
             f"{100 * (r['bus_load'] or 0):.1f} %",
         )
     Console().print(table)
