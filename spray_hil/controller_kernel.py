@@ -32,7 +32,9 @@ from spray_hil.controller import (
 from spray_hil.fuzzy import FuzzyController, fuzzy_feedback_of, lookup
 from spray_hil.guidance import feedforward_of, navigation_of
 from spray_hil.kinematics import Pose, arc_wheel_displacements, odometry_increment, tracking_error_of, wrap_angle
-from spray_hil.observer import GAIN_HORIZON, WheelEstimate, observer_propagate, observer_update
+from spray_hil.observer import (
+    GAIN_HORIZON, N_INTERVALS, TYPICAL_SAMPLES, WheelEstimate, interval_index, observer_propagate, observer_update,
+)
 from spray_hil.pid import (
     IntegralFeedbackLaw, PidController, feedforward_of as model_feedforward_of, integral_law_voltage, integrator_advance,
     integrator_after_saturation, pid_feedback_of,
@@ -56,9 +58,11 @@ _CNT_L, _CNT_R, _POSE_X, _POSE_Y, _POSE_TH, _ULAST_L, _ULAST_R, _UACT_L, _UACT_R
 _I_L, _BEFORE_L, _STEP_L, _RATE_F_L, _I_R, _BEFORE_R, _STEP_R, _RATE_F_R = range(18, 26)
 _NONFINITE = 26  # cycles whose law output was not finite (sent as 0 V)
 _GAP = 27  # periods coasted since the last measurement (both wheels: they coast together)
-N_STATE = 28
-# controller constants: observer [F | G] rows (15), scalars, then the Kalman gains by gap (4 each,
-# GAIN_HORIZON rows); the plant's (_RESOLUTION … _SUBSTEPS) are the offline kernel's, unused here
+# the last sample's time after its t_k, and the samples' usual offset (TrackingController's _late_ns, _typical_ns)
+_LATE, _TYPICAL = 28, 29
+N_STATE = 30
+# controller constants: observer [F | G] rows (15), scalars, the Kalman gains by gap (4 each,
+# GAIN_HORIZON rows), then [F | G] by sample interval (15 each, N_INTERVALS rows); the plant's (_RESOLUTION … _SUBSTEPS) are the offline kernel's, unused here
 _FG = 0
 (
     _RAD_PER_COUNT, _MOTOR_RAD_PER_COUNT, _WHEEL_PER_MOTOR, _R, _B, _T, _PERIOD_NS, _GK, _GB, _LOOK, _MAX_NAV, _LIMIT,
@@ -69,7 +73,8 @@ _FG = 0
     _Q0, _Q1, _Q2, _KI, _KI_T, _FF, _A1, _A2, _A3, _AC,
 ) = range(15, 55)
 _GAINS = 55
-N_PAR = _GAINS + 4 * GAIN_HORIZON
+_INTERVALS = _GAINS + 4 * GAIN_HORIZON
+N_PAR = _INTERVALS + 15 * N_INTERVALS
 
 # out: what ControlOutput carries. Voltages sent, pose at t_k, pose error and the reference at
 # t_{k+1} (ReferenceSample's fields in order), saturated and non-finite (1.0/0.0), then per wheel
@@ -118,15 +123,21 @@ def _applied_code(code: int, sent_v: float, previous_v: float) -> float:
     return 0.0
 
 
+def _fg_row(cp: Any, at: int) -> tuple[float, ...]:
+    """The 15 floats of an [F | G] row of the constants from ``at``."""
+    return (cp[at], cp[at + 1], cp[at + 2], cp[at + 3], cp[at + 4], cp[at + 5], cp[at + 6], cp[at + 7], cp[at + 8],
+            cp[at + 9], cp[at + 10], cp[at + 11], cp[at + 12], cp[at + 13], cp[at + 14])
+
+
 def controller_cycle(
     cs: Any, cp: Any, segments: Any, table: Any, out: Any, t_ns: float, c_l: float, c_r: float, have_counts: bool,
-    drive_l: int, drive_r: int,
+    drive_l: int, drive_r: int, late_ns: float,
 ) -> None:
     """:meth:`TrackingController.step` on arrays: counts (or none: ``have_counts`` False) → ``out``.
 
     ``drive_l``/``drive_r``: what each drive did at this SYNC (DriveOutput's values; LATCHED is
-    what "as commanded" means). The first cycle after a reset (``cs[_STARTED]`` 0) needs counts:
-    the caller checks.
+    what "as commanded" means). ``late_ns``: the sample's time after t_k (0: on the grid). The
+    first cycle after a reset (``cs[_STARTED]`` 0) needs counts: the caller checks.
     """
     fg = (cp[0], cp[1], cp[2], cp[3], cp[4], cp[5], cp[6], cp[7], cp[8], cp[9], cp[10], cp[11], cp[12], cp[13], cp[14])
     rad_per_count, motor_rad_per_count, wheel_per_motor = cp[_RAD_PER_COUNT], cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR]
@@ -152,8 +163,11 @@ def controller_cycle(
         if cs[_STARTED] != 0.0:
             at = _GAINS + 4 * int(min(cs[_GAP], GAIN_HORIZON - 1))
             gain = (cp[at], cp[at + 1], cp[at + 2], cp[at + 3])
-            zl = observer_update(fg, gain, cs[0], cs[1], cs[2], cs[3], c_l, rad_per_count, cs[_ULAST_L])
-            zr = observer_update(fg, gain, cs[4], cs[5], cs[6], cs[7], c_r, rad_per_count, cs[_ULAST_R])
+            since = _fg_row(cp, _INTERVALS + 15 * interval_index(late_ns - cs[_LATE], cp[_PERIOD_NS]))
+            zl = observer_update(since, gain, cs[0], cs[1], cs[2], cs[3], c_l, rad_per_count, cs[_ULAST_L])
+            zr = observer_update(since, gain, cs[4], cs[5], cs[6], cs[7], c_r, rad_per_count, cs[_ULAST_R])
+            cs[_LATE] = late_ns
+            cs[_TYPICAL] += (late_ns - cs[_TYPICAL]) / TYPICAL_SAMPLES
             px, py, pth = odometry_from_counts(
                 cs[_POSE_X], cs[_POSE_Y], cs[_POSE_TH], c_l, c_r, cs[_CNT_L], cs[_CNT_R], motor_rad_per_count, wheel_per_motor, r, b
             )
@@ -161,13 +175,15 @@ def controller_cycle(
         else:
             zl = ((c_l + 0.5) * rad_per_count, 0.0, 0.0, 0.0)
             zr = ((c_r + 0.5) * rad_per_count, 0.0, 0.0, 0.0)
+            cs[_LATE] = cs[_TYPICAL] = late_ns
             cs[_STARTED] = 1.0
         cs[_CNT_L], cs[_CNT_R] = c_l, c_r
         cs[_GAP] = 0.0
     cs[0], cs[1], cs[2], cs[3] = zl
     cs[4], cs[5], cs[6], cs[7] = zr
-    pl = observer_propagate(fg, zl[0], zl[1], zl[2], zl[3], cs[_UACT_L])
-    pr = observer_propagate(fg, zr[0], zr[1], zr[2], zr[3], cs[_UACT_R])
+    ahead = _fg_row(cp, _INTERVALS + 15 * interval_index(cs[_TYPICAL] - cs[_LATE], cp[_PERIOD_NS]))
+    pl = observer_propagate(ahead, zl[0], zl[1], zl[2], zl[3], cs[_UACT_L])
+    pr = observer_propagate(ahead, zr[0], zr[1], zr[2], zr[3], cs[_UACT_R])
     ref = reference_of(t_ns * 1e-9 + cp[_T], int(cp[_TRAJ]), cp[_TP0], cp[_TP1], cp[_TP2], segments)
     th_l, rate_l, accel_l, jerk_l, th_r, rate_r, accel_r, jerk_r, xe, ye, the = wheel_references(
         cs[_POSE_X], cs[_POSE_Y], cs[_POSE_TH], zl[0], zr[0], pl[0], pr[0],
@@ -243,7 +259,7 @@ def _wheel_out(
 
 # every plain-float function the cycle reaches (numba compiles them into it)
 HELPERS: tuple[Callable[..., Any], ...] = (
-    observer_propagate, observer_update, straight_sample, circle_sample, curve_sample, planar_sample, rows_sample,
+    observer_propagate, observer_update, interval_index, _fg_row, straight_sample, circle_sample, curve_sample, planar_sample, rows_sample,
     pose_along, _smoothstep5, square, navigation_of, tracking_error_of, wrap_angle, arc_wheel_displacements, feedforward_of,
     odometry_from_counts, odometry_increment, wheel_references, limit_pair, saturate_pair, discrete_equivalent_of,
     ssmc_voltage, smc_voltage, reference_of, model_feedforward_of, integral_law_voltage, integrator_advance,
@@ -275,7 +291,7 @@ def compiled_controller_cycle() -> Callable[..., None] | None:
     vec, f64, i64 = numba.float64[::1], numba.float64, numba.int64
     # time and counts as floats: what Python's arithmetic makes of them (exact for integers below
     # 2**53), so a fractional count is used as the Python controller would, not truncated
-    signature = numba.void(vec, vec, vec, vec, vec, f64, f64, f64, numba.boolean, i64, i64)
+    signature = numba.void(vec, vec, vec, vec, vec, f64, f64, f64, numba.boolean, i64, i64, f64)
     dispatcher = numba.njit(signature, cache=True, fastmath=False, error_model="python")(kernel)
     # the compiled entry point of that one signature: the call skips the dispatcher's type matching
     entry: Callable[..., None] = dispatcher.overloads[signature.args].entry_point
@@ -301,7 +317,9 @@ def controller_constants(ctrl: TrackingController, trajectory: object) -> tuple[
     cp = [0.0] * N_PAR
     cp[_FG:_FG + 15] = obs_l._fg
     cs[_GAP] = float(obs_l.gap)
-    cp[_GAINS:] = [k for row in obs_l.gains for k in row]
+    cp[_GAINS:_INTERVALS] = [k for row in obs_l.gains for k in row]
+    cp[_INTERVALS:] = [v for row in obs_l.intervals for v in row]
+    cs[_LATE], cs[_TYPICAL] = float(ctrl._late_ns), float(ctrl._typical_ns)
     cp[_RAD_PER_COUNT] = obs_l._rad_per_count
     cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR] = ctrl._motor_rad_per_count, ctrl._wheel_per_motor
     cp[_R], cp[_B], cp[_T], cp[_PERIOD_NS] = ctrl._r, ctrl._b, ctrl._t, float(ctrl.period_ns)
@@ -400,20 +418,20 @@ class CompiledController:
         cs[_ULAST_L] = cs[_ULAST_R] = cs[_UACT_L] = cs[_UACT_R] = 0.0
 
     def step(self, t_ns: int, counts: tuple[int, int] | None,
-             drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> ControlOutput:
+             drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> ControlOutput:
         """One cycle, as :meth:`TrackingController.step` (``counts=None``: the feedback was lost)."""
-        return output_of_flat(self.step_flat(t_ns, counts, drive_output))
+        return output_of_flat(self.step_flat(t_ns, counts, drive_output, late_ns))
 
     def step_flat(self, t_ns: int, counts: tuple[int, int] | None,
-                  drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> list[float]:
+                  drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> list[float]:
         """:meth:`step`'s output as its numbers (the ``FLAT_*`` layout), no objects: the real-time loop's
         step, which reads a few of them and hands them all to the state row."""
         d_l, d_r = (OUT_LATCHED, OUT_LATCHED) if drive_output is None else drive_output
         if counts is not None:
-            self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r)
+            self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r, late_ns)
             self._started = True
         elif self._started:
-            self._cycle(t_ns, 0, 0, False, d_l, d_r)
+            self._cycle(t_ns, 0, 0, False, d_l, d_r, late_ns)
         else:
             raise ValueError("the first cycle needs encoder counts")
         return self._floats()
@@ -451,8 +469,8 @@ def flat_step(controller: AnyController) -> Callable[..., list[float]]:
     step = controller.step
 
     def stepped(t_ns: int, counts: tuple[int, int] | None,
-                drive_output: tuple[DriveOutput, DriveOutput] | None = None) -> list[float]:
-        return flat_output(step(t_ns, counts, drive_output))
+                drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> list[float]:
+        return flat_output(step(t_ns, counts, drive_output, late_ns))
     return stepped
 
 

@@ -16,10 +16,19 @@ so the observer also provides the one-step prediction z(k+1|k) that the control
 laws act on. A period without a measurement (lost feedback, a coasted period of the
 real-time loop) is a prediction alone; the next measurement is corrected with the gain
 for that gap (:func:`kalman_gains`), not the every-period one.
+
+Sample times. In real time a SYNC leaves when the controller gets to it: a wake-up late by
+half a period is a sample taken half a period off the grid, with the voltage before it held
+that much longer. The observer propagates each measurement over the interval it actually
+ended (the SYNCs' send times), from a table of the exact ZOH discretization at
+:data:`INTERVAL_STEPS` steps a period (:func:`interval_table`, :func:`interval_index`), and
+predicts to the next SYNC at the loop's typical offset. On the grid (offline, lockstep, an
+on-time SYNC) the row is the period's own, bit for bit; the gain stays the steady-state one.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -79,6 +88,54 @@ class WheelEstimate:
 _set_angle, _set_speed, _set_accel, _set_disturbance = (
     WheelEstimate.__dict__[name].__set__ for name in ("angle_rad", "speed_rad_s", "accel_rad_s2", "disturbance_v")
 )
+
+
+#: a sample interval is resolved to 1/INTERVAL_STEPS of a period (3.9 µs at 1 kHz: a fifth of a count at
+#: full speed; T/16 left 3 counts of noise, which the sliding surface amplified); the table holds
+#: the intervals 0 … 2 periods (an interval needs a SYNC less than a period late after one on time:
+#: a later one the loop coasts as a stall)
+INTERVAL_STEPS = 256
+NOMINAL_INTERVAL = INTERVAL_STEPS
+N_INTERVALS = 2 * INTERVAL_STEPS + 1
+#: the samples' usual offset after the grid (where the next SYNC is expected) is their moving average
+#: over about this many (a lone late wake-up moves it by 1/32 of its lateness)
+TYPICAL_SAMPLES = 32.0
+
+
+def interval_index(change_ns: float, period_ns: float) -> int:
+    """The :func:`interval_table` row of an interval one period plus ``change_ns`` long (nearest step, clamped).
+
+    ``change_ns``: how much later the interval's ending sample was, against its start, than
+    the grid (the change in the SYNCs' offsets). Plain float arithmetic (floor of x + ½), the same
+    in the compiled controller.
+    """
+    i = math.floor((period_ns + change_ns) * INTERVAL_STEPS / period_ns + 0.5)
+    if i < 1:
+        return 1
+    if i > 2 * INTERVAL_STEPS:
+        return 2 * INTERVAL_STEPS
+    return int(i)
+
+
+def interval_table(model: WheelModel) -> tuple[tuple[float, ...], ...]:
+    """Rows 0 … 2·INTERVAL_STEPS of [F | G] (flat, as ``observer_propagate`` takes it) for an interval
+    of ``i / INTERVAL_STEPS`` periods; row :data:`NOMINAL_INTERVAL` is the model's own, bit for bit."""
+    rows = list(_off_grid_rows(model.coeffs, model.period_s))
+    f, g = augmented(model)
+    rows[NOMINAL_INTERVAL] = tuple(float(v) for r in range(3) for v in (*f[r], g[r]))
+    return tuple(rows)
+
+
+@functools.lru_cache(maxsize=16)
+def _off_grid_rows(coeffs: MotorCoefficients, period_s: float) -> tuple[tuple[float, ...], ...]:
+    # 513 matrix exponentials (≈ 40 ms): once per motor model and period, not per controller
+    rows = []
+    for i in range(N_INTERVALS):
+        phi, gamma = discretize(coeffs, period_s * i / INTERVAL_STEPS)
+        f = np.eye(4)
+        f[:3, :3], f[:3, 3] = phi, gamma
+        rows.append(tuple(float(v) for r in range(3) for v in (*f[r], gamma[r])))
+    return tuple(rows)
 
 
 # Gains for a measurement after up to this many periods without one (coasted: lost feedback, a stall
@@ -165,6 +222,7 @@ class WheelObserver:
         f, g = augmented(model)
         # rows 0..2 of [F | G], flat: (f00, f01, f02, f03, g0, f10, ...)
         self._fg = tuple(float(v) for i in range(3) for v in (*f[i], g[i]))
+        self.intervals = interval_table(model)  # [F | G] by sample interval (interval_index)
         # by gap (kalman_gains): a measurement after `gap` coasted periods is corrected with row `gap`
         self.gains: tuple[tuple[float, float, float, float], ...] = tuple(
             (float(k0), float(k1), float(k2), float(k3)) for k0, k1, k2, k3 in kalman_gains(model, cfg))
@@ -181,13 +239,17 @@ class WheelObserver:
         z0, z1, z2, z3 = self._z
         return observer_propagate(self._fg, z0, z1, z2, z3, u)
 
-    def update(self, counts: int, applied_v: float) -> WheelEstimate:
-        """Predict with the voltage applied over the last period, correct with the new count."""
+    def update(self, counts: int, applied_v: float, interval: int = NOMINAL_INTERVAL) -> WheelEstimate:
+        """Predict with the voltage applied over the last period, correct with the new count.
+
+        ``interval``: the :func:`interval_table` row of the time since the last sample (one period: the grid).
+        """
         z0, z1, z2, z3 = self._z
         gap = self.gap
         gain = self.gains[gap if gap < self._last_gap else self._last_gap]
         self.gap = 0
-        z = self._z = observer_update(self._fg, gain, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
+        fg = self._fg if interval == NOMINAL_INTERVAL else self.intervals[interval]
+        z = self._z = observer_update(fg, gain, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def coast(self, applied_v: float) -> WheelEstimate:
@@ -208,7 +270,11 @@ class WheelObserver:
         z = self._z
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
-    def predict(self, applied_v: float) -> WheelEstimate:
-        """z(k+1|k) for the voltage that acts over the coming period."""
+    def predict(self, applied_v: float, interval: int = NOMINAL_INTERVAL) -> WheelEstimate:
+        """z(k+1|k) for the voltage that acts over the coming period (``interval``: until the next SYNC, as in :meth:`update`)."""
+        if interval != NOMINAL_INTERVAL:
+            z0, z1, z2, z3 = self._z
+            p = observer_propagate(self.intervals[interval], z0, z1, z2, z3, applied_v)
+            return WheelEstimate(p[0], p[1], p[2], p[3])
         z = self._propagate(applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])

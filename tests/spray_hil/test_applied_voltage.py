@@ -11,6 +11,7 @@ from typing import Any
 
 from spray_hil.config import load_builtin_config
 from spray_hil.controller import DriveOutput, TrackingController
+from spray_hil.observer import NOMINAL_INTERVAL
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 
@@ -23,13 +24,13 @@ class Spy:
         self.updates: list[float] = []
         self.predictions: list[float] = []
 
-    def update(self, counts: int, voltage_v: float) -> Any:
+    def update(self, counts: int, voltage_v: float, interval: int = NOMINAL_INTERVAL) -> Any:
         self.updates.append(voltage_v)
-        return self.inner.update(counts, voltage_v)
+        return self.inner.update(counts, voltage_v, interval)
 
-    def predict(self, voltage_v: float) -> Any:
+    def predict(self, voltage_v: float, interval: int = NOMINAL_INTERVAL) -> Any:
         self.predictions.append(voltage_v)
-        return self.inner.predict(voltage_v)
+        return self.inner.predict(voltage_v, interval)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)

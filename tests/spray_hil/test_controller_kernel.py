@@ -54,13 +54,14 @@ def assert_same(a: ControlOutput, b: ControlOutput, where: str) -> None:
         assert a == b, where  # and the dataclasses' own ==, field for field
 
 
-# one step per cycle: count increments, a lost feedback (c == 9), what the drives did, and before the
-# step now and then a reset (at counts and maybe a pose of their own) or a hold_zero (``before``)
+# one step per cycle: count increments, a lost feedback (c == 9), what the drives did, before the
+# step now and then a reset (at counts and maybe a pose of their own) or a hold_zero (``before``), and
+# the sample's time after the grid (``late_ns``: mostly on it, sometimes off by up to beyond the table)
 RESET, HOLD_ZERO = 37, 23
 _drive = st.sampled_from(list(DriveOutput))
 EVENTS = st.lists(
     st.tuples(st.integers(-8, 60), st.integers(-8, 60), st.integers(0, 9), st.none() | st.tuples(_drive, _drive),
-              st.integers(0, 40)),
+              st.integers(0, 40), st.just(0) | st.integers(-300_000, 4_500_000)),
     min_size=200, max_size=300,
 )
 
@@ -75,8 +76,8 @@ def run_both(cfg: Config, scenario: ScenarioName, events: list[tuple[Any, ...]])
     jit.reset((counts[0], counts[1]))
     period = cfg.controller.period_ns
     k = compared = 0
-    seen = dict.fromkeys(("saturated", "lost", "held", "off", "reset", "hold_zero"), 0)
-    for i, (a, b, c, drive, before) in enumerate(events):
+    seen = dict.fromkeys(("saturated", "lost", "held", "off", "reset", "hold_zero", "late"), 0)
+    for i, (a, b, c, drive, before, late) in enumerate(events):
         where = f"event {i} at cycle {k}"
         if before == RESET:
             counts = [counts[0] - 977 * a, counts[1] + 1013 * b]
@@ -92,12 +93,12 @@ def run_both(cfg: Config, scenario: ScenarioName, events: list[tuple[Any, ...]])
         counts[1] += b
         fb = None if c == 9 else (counts[0], counts[1])  # one step in ten loses its feedback
         try:
-            out_py = py.step(k * period, fb, drive)
+            out_py = py.step(k * period, fb, drive, late)
         except ValueError as exc:  # a lost feedback on the first cycle after a reset
             with pytest.raises(ValueError, match=str(exc)):
-                jit.step(k * period, fb, drive)
+                jit.step(k * period, fb, drive, late)
             continue
-        assert_same(out_py, jit.step(k * period, fb, drive), where)
+        assert_same(out_py, jit.step(k * period, fb, drive, late), where)
         assert py.pose == jit.pose, where
         compared += 1
         k += 1
@@ -105,6 +106,7 @@ def run_both(cfg: Config, scenario: ScenarioName, events: list[tuple[Any, ...]])
         seen["lost"] += fb is None
         seen["held"] += drive is not None and DriveOutput.HELD in drive
         seen["off"] += drive is not None and DriveOutput.OFF in drive
+        seen["late"] += fb is not None and late != 0
     return {"compared": compared, **seen}
 
 
@@ -125,19 +127,20 @@ def test_compiled_controller_equals_the_python_controller(
 @pytest.mark.parametrize("kind", KINDS)
 def test_a_long_run_saturates_coasts_and_holds_like_the_python_controller(kind: str) -> None:
     """600 cycles of a fixed, varied sequence: saturation, lost feedbacks (single and six in a row), HELD and
-    OFF outputs, a hold_zero, a reset."""
+    OFF outputs, a hold_zero, a reset, samples off the grid (a typical offset, jitter, late SYNCs)."""
     events: list[tuple[Any, ...]] = []
     for k in range(600):
         drive = None if k % 3 else ((DriveOutput.HELD, DriveOutput.LATCHED) if k % 7 else (DriveOutput.OFF, DriveOutput.OFF))
         lost = 9 if k % 11 == 5 or 200 <= k < 206 else 0  # single losses, and a gap of six (its own gain)
         jump = 900 if 100 <= k < 110 else 0  # the left wheel slips far ahead: every law saturates
         before = HOLD_ZERO if k == 300 else RESET if k == 450 else 0
-        events.append((30 + (k * 7919) % 23 + jump, 25 + (k * 104729) % 37, lost, drive, before))
+        late = 150_000 + (k * 7919) % 90_000 + (1_300_000 if k % 17 == 3 else 0)  # 500 Hz: 0.65 periods late
+        events.append((30 + (k * 7919) % 23 + jump, 25 + (k * 104729) % 37, lost, drive, before, late))
     cfg = with_kind(load_builtin_config("asr"), kind)
     seen = run_both(cfg, "curve", events)
     assert seen["compared"] == 600
     assert seen["saturated"] > 0 and seen["lost"] > 0 and seen["held"] > 0 and seen["off"] > 0, seen
-    assert seen["reset"] == seen["hold_zero"] == 1
+    assert seen["reset"] == seen["hold_zero"] == 1 and seen["late"] > 500
 
 
 def _bits(values: list[float]) -> list[bytes]:
