@@ -272,14 +272,38 @@ class RobotPlant:
         aux[_CMD_L] = drive_command_v(voltage_left_v, self._resolution_v, self._vmax)
         aux[_CMD_R] = drive_command_v(voltage_right_v, self._resolution_v, self._vmax)
         x = np.ascontiguousarray(self.x, np.float64) if self.jit else self.x.tolist()
-        n, j = self._substeps, 0
-        while True:
-            j = self._advance(x, aux, self._par_k, self._soil, self._white, j, n)
-            if j >= n:
-                break
-            self.refresh()
+        self._substeps_of(x, 0, self._substeps)
         self.x = x if self.jit else np.array(x)
         self._pose = None
+
+    def step_switching(self, before_left_v: float, before_right_v: float, voltage_left_v: float, voltage_right_v: float,
+                       before_substeps: int) -> None:
+        """One control period whose first ``before_substeps`` physics steps hold the ``before_`` voltages and
+        the rest the new ones: the drives latched the new command that far into the period (a SYNC off
+        the plant's grid, :attr:`~spray_hil.virtual_bus.serving.SyncClock.offset_ns`). 0: :meth:`step`."""
+        n = self._substeps
+        j = min(max(int(before_substeps), 0), n)
+        if j == 0:
+            self.step(voltage_left_v, voltage_right_v)
+            return
+        aux = self._aux
+        aux[_CMD_L] = drive_command_v(before_left_v, self._resolution_v, self._vmax)
+        aux[_CMD_R] = drive_command_v(before_right_v, self._resolution_v, self._vmax)
+        x = np.ascontiguousarray(self.x, np.float64) if self.jit else self.x.tolist()
+        self._substeps_of(x, 0, j)
+        aux[_CMD_L] = drive_command_v(voltage_left_v, self._resolution_v, self._vmax)
+        aux[_CMD_R] = drive_command_v(voltage_right_v, self._resolution_v, self._vmax)
+        self._substeps_of(x, j, n)
+        self.x = x if self.jit else np.array(x)
+        self._pose = None
+
+    def _substeps_of(self, x: Any, first: int, stop: int) -> None:
+        """Physics steps ``first`` … ``stop``−1 of the period on ``x`` (the voltages in ``aux``), refreshing where the inner loop asks."""
+        j = first
+        while j < stop:
+            j = self._advance(x, self._aux, self._par_k, self._soil, self._white, j, stop)
+            if j < stop:
+                self.refresh()
 
     def save(self) -> PlantState:
         """The state now, to go back to with :meth:`restore` (a real-time drive undoing a free-run period).
@@ -394,6 +418,15 @@ class RobotPlant:
         """Motor-shaft encoder counts (unbounded integers; the drive wraps them)."""
         k = self._counts_per_rad
         return math.floor(float(self.x[0]) * k), math.floor(float(self.x[1]) * k)
+
+    def encoder_counts_at(self, ahead_s: float) -> tuple[int, int]:
+        """The counts ``ahead_s`` after the plant's time, the shafts turning at their speeds now: a SYNC a
+        fraction of a period off the plant's grid latches them there. The acceleration over that
+        fraction is left out: ½·α·t² is under a count even at full acceleration over a whole
+        500 Hz period (≈ 1 080 rad/s² from rest at 12 V: 0.7 counts)."""
+        x, k = self.x, self._counts_per_rad
+        return (math.floor((float(x[0]) + float(x[2]) * ahead_s) * k),
+                math.floor((float(x[1]) + float(x[3]) * ahead_s) * k))
 
     def currents_a(self) -> tuple[float, float]:
         return float(self.x[4]), float(self.x[5])

@@ -46,7 +46,7 @@ from spray_hil.drivers.cia402_net import Cia402Network, load_object_dictionary
 from spray_hil.plant import RobotPlant
 from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.faults import FaultScript
-from spray_hil.virtual_bus.serving import SyncClock, bus_time_ns, serve_bus
+from spray_hil.virtual_bus.serving import OffGridPlant, SyncClock, bus_time_ns, serve_bus
 
 _SDO_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
 _COMM_REGISTER_BIT, _GENERIC_REGISTER_BIT, _CURRENT_REGISTER_BIT = 0x10, 0x01, 0x02
@@ -109,8 +109,12 @@ class VirtualCia402Drives:
         self.syncs = self.physics_steps = self.frames_rx = 0
         self._first_sync = True
         # the current loop keeps regulating while free-running (a quick stop keeps braking)
+        # real time: sampled where the SYNCs were (SyncClock.offset_ns); the positions a SYNC latched
+        self._off_grid = OffGridPlant(self.plant, self.period_ns, cfg.physics.substeps,
+                                      lambda: (self.nodes[0].voltage_v, self.nodes[1].voltage_v))
+        self._latched: tuple[int, int] | None = None
         self._sync_clock = SyncClock(self.period_ns, self._physics_step, self._latch_all,
-                                     save=self.plant.save, restore=self.plant.restore)
+                                     save=self._off_grid.save, restore=self._off_grid.restore)
         for node_id in self.cia.node_ids:
             local = LocalNode(node_id, load_object_dictionary(node_id, self.cia.eds))
             modes = local.object_dictionary[SUPPORTED_DRIVE_MODES].default if supported_modes is None else supported_modes
@@ -172,7 +176,8 @@ class VirtualCia402Drives:
             node.events.append({"t_ns": self._clock(), "state": node.sm.state.label})
 
     def _position_raw(self, i: int) -> int:
-        return (self.plant.encoder_counts()[i] + (1 << 31)) % (1 << 32) - (1 << 31)
+        counts = self.plant.encoder_counts() if self._latched is None else self._latched
+        return (counts[i] + (1 << 31)) % (1 << 32) - (1 << 31)
 
     def _velocity_raw(self, i: int) -> int:
         counts_per_rad = self.plant.command_limits[2]
@@ -216,7 +221,7 @@ class VirtualCia402Drives:
     # ------------------------------------------------------------------ time
 
     def _physics_step(self) -> None:
-        self.plant.step(*(n.voltage_v for n in self.nodes))
+        self._off_grid.step()
         self.physics_steps += 1
 
     # ------------------------------------------------------------------- sync
@@ -231,8 +236,16 @@ class VirtualCia402Drives:
             # the positions latch at the SYNC's time on the wire (``timestamp``, the bus's stamp),
             # not at our handling of it: see VirtualDrives._on_sync
             self._sync_clock.on_sync(bus_time_ns(round(timestamp * 1e9), now, self._clock))
+            self._latched = self._off_grid.sample(self._sync_clock.offset_ns)  # the TPDOs' positions
         self._first_sync = False
-        for i, node in enumerate(self.nodes):
+        try:
+            self._transmit_tpdos()
+        finally:
+            self._latched = None
+        self._latch_all()
+
+    def _transmit_tpdos(self) -> None:
+        for node in self.nodes:
             if node.local.nmt.state != "OPERATIONAL":
                 continue
             for pdo in node.local.tpdo.values():
@@ -243,7 +256,6 @@ class VirtualCia402Drives:
                     if value is not None:
                         var.raw = value
                 pdo.transmit()
-        self._latch_all()
 
     def _latch_all(self) -> None:
         for i, node in enumerate(self.nodes):

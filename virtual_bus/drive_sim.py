@@ -75,7 +75,7 @@ from spray_hil.trajectories import make_trajectory
 from spray_hil.virtual_bus.fastlink import frame_of
 from spray_hil.virtual_bus.faults import FaultScript
 from spray_hil.virtual_bus.serving import RECV_SLICE_S as _RECV_SLICE_S
-from spray_hil.virtual_bus.serving import SyncClock, bus_time_ns, serve_bus
+from spray_hil.virtual_bus.serving import OffGridPlant, SyncClock, bus_time_ns, serve_bus
 from spray_hil.virtual_bus.stall_watch import StallWatch
 
 _RECONNECT_INTERVAL_S = 0.1
@@ -134,8 +134,10 @@ class VirtualDrives:
         )
         self.stats = DriveSimStats()
         self._first_sync = True
+        # real time: sampled where the SYNCs were, which the SyncClock places on the plant's grid
+        self._off_grid = OffGridPlant(self.plant, self.period_ns, cfg.physics.substeps, self._voltages)
         self._sync_clock = SyncClock(self.period_ns, self._physics_step,  # real time only
-                                     save=self.plant.save, restore=self.plant.restore, counter_modulus=SYNC_MODULUS)
+                                     save=self._off_grid.save, restore=self._off_grid.restore, counter_modulus=SYNC_MODULUS)
         self._stop = threading.Event()
         self._last_fault = [FaultFlags.NONE, FaultFlags.NONE]
         self._last_state = [n.state for n in self.nodes]
@@ -161,7 +163,7 @@ class VirtualDrives:
         return self.nodes[0].output_voltage_v, self.nodes[1].output_voltage_v
 
     def _physics_step(self) -> None:
-        self.plant.step(*self._voltages())
+        self._off_grid.step()
         self.stats.physics_steps += 1
 
     # ------------------------------------------------------------------- io
@@ -236,6 +238,7 @@ class VirtualDrives:
         """``stamp_ns``: the bus's CLOCK_REALTIME stamp of the SYNC (0: none), mapped by
         :func:`~spray_hil.virtual_bus.serving.bus_time_ns`."""
         self.stats.syncs += 1
+        counts = None
         if self._time_mode == "lockstep":
             if not self._first_sync:
                 self._physics_step()
@@ -249,8 +252,12 @@ class VirtualDrives:
             if self._stall is not None:
                 self._stall.on_sync(now_ns, at_ns)
             self._sync_clock.on_sync(at_ns, msg.counter)
+            # off the plant's grid (sent late) the encoders latch there, and the voltages before this
+            # SYNC's command hold that far into the next period
+            counts = self._off_grid.sample(self._sync_clock.offset_ns)
         self._first_sync = False
-        counts = self.plant.encoder_counts()
+        if counts is None:
+            counts = self.plant.encoder_counts()
         currents = self.plant.currents_a()
         self._apply_glitches(now_ns)
         if self._raw:  # the outbox is the batch; it leaves below, before anything else is done

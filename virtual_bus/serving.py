@@ -134,6 +134,18 @@ class SyncClock:
     and bounding it by that phase, put the plant a period ahead of the controller after such a late
     SYNC, or held it a period back. Without a counter (or when it disagrees: another controller, a
     counter reset) the distance is rounded and bounded by the phase, as above.
+
+    Off the grid. A paced SYNC that left late (a late wake-up of the controller, a preemption
+    before its write: up to a period) samples the plant late, and the command it carries starts
+    late: :attr:`offset_ns` is how far after the plant's period boundary the latest SYNC was, for
+    the drives to latch their encoders there (``RobotPlant.encoder_counts_at``) and switch the
+    voltage that far into the next period (``RobotPlant.step_switching``). The boundary is anchored
+    on the earliest SYNCs: the offset is a SYNC's lateness over the least of the last
+    :data:`ANCHOR_SYNCS` (the controller's usual send delay is the grid's, not an offset), so
+    jitter of the path is a few µs of offset and a late wake-up its lateness. Without the
+    counter (unpaced) a SYNC up to 3/4 of a period after the boundary is that period's, placed
+    as late as it is, and one later the next period's: a quarter of a period is left for SYNCs
+    early against the anchor (the path's jitter), where the stamps alone cannot tell.
     """
 
     PHASE_SYNCS = 64
@@ -143,6 +155,8 @@ class SyncClock:
     #: (a period or two on a loaded machine) is still its cycle's; a counter that jumps further is
     #: another controller's, or a reset
     COUNTER_TOLERANCE = 3.0
+    #: the grid is re-anchored on the least offset of each block of this many SYNCs
+    ANCHOR_SYNCS = 64
 
     def __init__(self, period_ns: int, step: Callable[[], None], after_free_step: Callable[[], None] | None = None,
                  save: Callable[[], Any] | None = None, restore: Callable[[Any], None] | None = None,
@@ -158,6 +172,9 @@ class SyncClock:
         self._phase_ns = 0  # the plant's period boundaries on the wall clock: phase + steps * period
         self._syncs = 0
         self._saved: deque[Any] = deque(maxlen=self.MAX_UNDO)  # the state before each free-run period
+        self.offset_ns = 0  # the latest SYNC's time after the plant's period boundary (paced; 0: on it)
+        self._least_ns = 0  # the least offset of the current block of ANCHOR_SYNCS, and its size
+        self._block = 0
 
     def on_sync(self, now_ns: int, counter: int | None = None) -> None:
         """A SYNC that was on the bus at ``now_ns``, carrying ``counter`` (None: none): step the plant to it."""
@@ -167,7 +184,8 @@ class SyncClock:
             return
         period = self.period_ns
         elapsed = (now_ns - self.t0_ns) / period
-        since = max(1, round(elapsed))  # periods since the last SYNC
+        # periods since the last boundary, a SYNC 3/4 of a period late still its own
+        since = max(1, math.floor((self.offset_ns + now_ns - self.t0_ns) / period + 0.25))
         paced = False  # by the controller's counter
         if counter is not None and last_counter is not None and self._modulus:
             advance = (counter - last_counter) % self._modulus
@@ -192,10 +210,25 @@ class SyncClock:
         for _ in range(wanted):
             self._step()
             self.steps += 1
+        self._place(now_ns - self.t0_ns - since * period)
         self._syncs += 1
         if self._syncs < self.PHASE_SYNCS:  # later, a plant ahead would drag the phase with it
             self._phase_ns = min(self._phase_ns, now_ns - self.steps * period)
         self.t0_ns, self.free_steps = now_ns, 0
+
+    def _place(self, drift_ns: int) -> None:
+        """:attr:`offset_ns` of this SYNC, ``drift_ns`` later on the grid than the one before it."""
+        # earlier than the boundary: the boundary moves to it
+        offset = max(self.offset_ns + drift_ns, 0)
+        if self._block == 0 or offset < self._least_ns:
+            self._least_ns = offset
+        self._block += 1
+        if self._block >= self.ANCHOR_SYNCS:
+            # the block's earliest SYNC is the boundary now: a lasting shift (a startup's first interval,
+            # a slower path) is not taken for lateness
+            offset -= self._least_ns
+            self._block = 0
+        self.offset_ns = min(offset, self.period_ns)
 
     def next_due_ns(self) -> int | None:
         """The first time :meth:`free_run` would step (None before the first SYNC)."""
@@ -216,3 +249,46 @@ class SyncClock:
             self.steps += 1
             if self._after_free is not None:
                 self._after_free()
+
+
+class OffGridPlant:
+    """A real-time drive's plant, sampled where its SYNCs were (:attr:`SyncClock.offset_ns`).
+
+    :meth:`sample` at a SYNC: the encoders' counts at the SYNC's offset after the plant's period
+    boundary; the voltages before the SYNC's latch (``voltages()`` then) hold as far into the next
+    period, which :meth:`step` runs (whole physics steps: the switch's time is rounded to one,
+    a few hundredths of a count for a cycle's change of voltage). The drive's ``SyncClock`` steps
+    and saves through :meth:`step`, :meth:`save` and :meth:`restore`, so an undone free-run
+    period keeps its switch.
+    """
+
+    def __init__(self, plant: Any, period_ns: int, substeps: int, voltages: Callable[[], tuple[float, float]]) -> None:
+        self.plant, self._period_ns, self._substeps, self._voltages = plant, period_ns, substeps, voltages
+        self.switch: tuple[float, float, int] | None = None  # (voltages before the latch, physics steps they hold)
+
+    def sample(self, offset_ns: int) -> tuple[int, int]:
+        """The counts a SYNC ``offset_ns`` after the boundary latches (before the drives latch its command)."""
+        plant = self.plant
+        if not offset_ns:
+            return plant.encoder_counts()  # type: ignore[no-any-return]
+        held = round(offset_ns * self._substeps / self._period_ns)
+        if held:
+            v_l, v_r = self._voltages()
+            self.switch = (v_l, v_r, held)
+        return plant.encoder_counts_at(offset_ns * 1e-9)  # type: ignore[no-any-return]
+
+    def step(self) -> None:
+        """One period with the drives' voltages (after a switch, its first steps with those before it)."""
+        switch = self.switch
+        if switch is None:
+            self.plant.step(*self._voltages())
+        else:
+            self.switch = None
+            self.plant.step_switching(switch[0], switch[1], *self._voltages(), switch[2])
+
+    def save(self) -> tuple[Any, tuple[float, float, int] | None]:
+        return self.plant.save(), self.switch
+
+    def restore(self, state: tuple[Any, tuple[float, float, int] | None]) -> None:
+        self.plant.restore(state[0])
+        self.switch = state[1]

@@ -110,3 +110,41 @@ def test_a_missing_or_implausible_stamp_falls_back_to_the_handling_time(stamp_of
     now = 42_000_000_000
     stamp = 0 if stamp_offset_ns is None else time.time_ns() + stamp_offset_ns
     assert bus_time_ns(stamp, now, lambda: now) == now
+
+
+def test_a_sync_sent_late_latches_the_encoders_at_its_time_and_starts_its_command_there(
+        drives: tuple[VirtualDrives, _Clock]) -> None:
+    """SYNC 10 was on the bus 0.6 periods after its place on the grid (the controller sent it late): the
+    encoders latch there — the counts of the shafts 0.6 periods on — and the voltages before it hold
+    that far into the next period; SYNC 11, on time, is sampled on the grid again."""
+    from spray_hil.drivers.transport import message_to_frame
+    from spray_hil.protocol import Feedback, decode
+
+    d, clock = drives
+    rx = can.Bus(interface="virtual", channel="bus-time")
+    period, width = d.period_ns, 1 << d._protocol.counts_width_bits
+    try:
+        for k in range(10):
+            _sync(d, clock, k, T0 + k * period, T0 + k * period)
+        d.plant.x[2] = d.plant.x[3] = 150.0  # both shafts turning (rad/s)
+        while rx.recv(timeout=0) is not None:
+            pass
+        late = 6 * period // 10
+        _sync(d, clock, 10, T0 + 10 * period + late, T0 + 10 * period + late)
+        # (the stamps are made on the real wall clock beside the injected one: a few µs apart)
+        offset = d._sync_clock.offset_ns
+        assert offset == pytest.approx(late, abs=100_000) and d.plant.t_s == pytest.approx(10 * period * 1e-9)
+        expected = d.plant.encoder_counts_at(offset * 1e-9)
+        assert expected[0] - d.plant.encoder_counts()[0] >= 40  # 150 rad/s for 1.2 ms: ≈ 59 counts on
+        answers = []
+        while (msg := rx.recv(timeout=0.05)) is not None:
+            m = decode(message_to_frame(msg), d._protocol)
+            if isinstance(m, Feedback):
+                answers.append(m.counts_raw)
+        assert answers == [expected[0] % width, expected[1] % width]
+        assert d._off_grid.switch == (0.0, 0.0, round(offset * d._cfg.physics.substeps / period))
+        _sync(d, clock, 11, T0 + 11 * period, T0 + 11 * period)
+        assert d._sync_clock.offset_ns < 100_000 and d._off_grid.switch is None  # consumed by the period's step
+        assert d.stats.physics_steps == 11
+    finally:
+        rx.shutdown()

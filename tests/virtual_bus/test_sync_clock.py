@@ -131,11 +131,12 @@ def _counted() -> tuple[SyncClock, list[int]]:
 
 def test_a_sync_sent_late_is_its_own_cycles_by_its_counter() -> None:
     """The controller sent SYNC 10 0.74 periods late and SYNC 11 on time: the plant samples cycles 10
-    and 11. Its grid is 0.8 periods after the warm-up's (which set the wall-clock phase); rounding
-    the stamps' distance put the plant a period ahead of it at SYNC 10."""
+    and 11. Its grid is 0.8 periods after the warm-up's (which set the wall-clock phase). Without the
+    counter the stamps place it too, being under 3/4 of a period late (rounding their distance put
+    the plant a period ahead at SYNC 10)."""
     t = 1_000_000_000
     warm = SyncClock.PHASE_SYNCS
-    for make, at_10, at_11 in ((_counted, 1, 2), (_clock, 2, 2)):
+    for make, at_10, at_11 in ((_counted, 1, 2), (_clock, 1, 2)):
         clock, steps = make()
         for k in range(warm):  # the warm-up: one counter value, its own grid
             clock.on_sync(t + k * T, 0)
@@ -212,3 +213,58 @@ def test_a_sync_whose_write_was_delayed_more_than_a_period_keeps_the_plant_on_th
     for k in range(11, 20):
         clock.on_sync(t + k * T, k)
         assert len(steps) == k
+
+
+def test_a_sync_sent_late_is_placed_off_the_grid_by_its_lateness() -> None:
+    """Paced SYNCs with a few µs of jitter, one 0.7 periods late: the late one's offset is its lateness over
+    the earliest SYNCs', the others' a few µs; the plant takes one period per SYNC all the same."""
+    clock, steps = _counted()
+    t = 1_000_000_000
+    jitter = [3_000, 11_000, 0, 7_000, 5_000, 2_000, 9_000, 4_000]
+    offsets = []
+    for k in range(40):
+        late = 7 * T // 10 if k == 20 else 0
+        clock.on_sync(t + k * T + 100_000 + jitter[k % 8] + late, k % 256)
+        offsets.append(clock.offset_ns)
+    assert len(steps) == 39
+    assert offsets[20] == 7 * T // 10 + jitter[20 % 8]  # over the earliest (jitter 0) SYNC's time
+    assert all(o <= 11_000 for k, o in enumerate(offsets) if k != 20)
+    assert offsets[21] == jitter[21 % 8]  # the next one on time again
+
+
+def test_a_lasting_shift_of_the_syncs_is_the_grids_after_a_block() -> None:
+    """The path's delay grows by 0.3 periods for good (a startup's first interval, a slower route): it is an
+    offset until a block of ANCHOR_SYNCS has seen it, then the grid's."""
+    clock, steps = _counted()
+    t = 1_000_000_000
+    n = SyncClock.ANCHOR_SYNCS
+    for k in range(n):
+        clock.on_sync(t + k * T, k % 256)
+    assert clock.offset_ns == 0
+    offsets = []
+    for k in range(n, 4 * n):
+        clock.on_sync(t + k * T + 3 * T // 10, k % 256)
+        offsets.append(clock.offset_ns)
+    assert offsets[0] == 3 * T // 10
+    assert offsets[-1] == 0 and offsets.count(3 * T // 10) <= 2 * n  # re-anchored within two blocks
+    assert len(steps) == 4 * n - 1
+
+
+def test_without_a_counter_a_sync_under_three_quarters_late_is_placed_and_a_later_one_is_the_next_periods() -> None:
+    clock, steps = _clock()  # no counter: the stamps alone
+    t = 1_000_000_000
+    for k in range(10):
+        clock.on_sync(t + k * T + (4 * T // 10 if k == 7 else 0))
+        assert clock.offset_ns == (4 * T // 10 if k == 7 else 0)
+    assert len(steps) == 9
+    clock.on_sync(t + 10 * T + 8 * T // 10)  # 0.8 periods late: taken for the next period's, early
+    assert len(steps) == 11 and clock.offset_ns == 0
+
+
+def test_a_sync_more_than_a_period_late_is_placed_a_period_late_at_most() -> None:
+    t = 1_000_000_000
+    paced, _ = _counted()
+    for k in range(10):
+        paced.on_sync(t + k * T, k)
+    paced.on_sync(t + 10 * T + 14 * T // 10, 10)  # its write delayed 1.4 periods (preempted after the check)
+    assert paced.offset_ns == T
