@@ -162,10 +162,9 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         "rate_hz": rate, "duration_s": duration_s, "cycles": timing.get("cycles"),
         "achieved_rate_hz": timing.get("achieved_rate_hz"), "overruns": timing.get("overruns"),
         "missed_feedback": timing.get("missed_feedback"), "safety_stop": summary.get("fault") or None,
-        # the overruns' share that woke ≥ half a period late but < one (coasted, not sent late;
-        # the floor's late_periods count only ≥ one period), the SYNCs a drive held its last command at,
-        # and the cycles whose SYNC left ≥ half a period late (their sample coasted)
-        "late_skips": timing.get("late_skips"), "stale_commands": timing.get("stale_commands"),
+        # the SYNCs a drive held its last command at, and the cycles whose SYNC left ≥ half a period
+        # late (sent late, sampled then: the observer takes their time; the floor's late_half_periods)
+        "stale_commands": timing.get("stale_commands"),
         "late_samples": timing.get("late_samples"),
         "jitter_us": timing.get("jitter_us"), "latency_us": timing.get("latency_us"),
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,

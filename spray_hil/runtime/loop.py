@@ -15,8 +15,9 @@ update → write)::
     _sleep_until     the deadline of SYNC k+1
     _collect         drives.collect(k): SYNC k's answers, already received (a missing one coasts)
     _check_drives, _control   as above, on sample k
-    _catch_up_to_send  SYNC k+1 half a period or more late (a stall, a late wake-up): coast those
-                     periods instead (_catch_up, _coast); nothing computed before a stall is sent
+    _catch_up_to_send  SYNC k+1 a period or more late (a stall): coast those periods instead
+                     (_catch_up, _coast); nothing computed before a stall is sent. A SYNC less
+                     late leaves late: the controller is told its sample's time (``late_ns``)
     _send            drives.send_cycle(command from sample k, k+1): command and SYNC in one write
     _record          as above
 
@@ -277,16 +278,16 @@ class ControlLoop(LoopSafety):
         # a stall past the limit stops before anything is judged on bookkeeping it froze (the drives'
         # heartbeats wait unread in the socket, and would look a stall's length old)
         self._check_stall(start_ns - deadline_ns)
-        got_feedback = measured = self._collect(run, start_ns) if k > run.k0 else True
+        got_feedback = self._collect(run, start_ns) if k > run.k0 else True
+        late_ns = 0
         if k > run.k0 and got_feedback:
             self._check_drives(run.fb, start_ns)
-            if run.fb.sync_sent_ns - (run.t0_ns + k * self.period_ns) >= self.period_ns // 2:
-                # preempted after the lateness check, before the SYNC's write: the drives sampled half
-                # a period or more off the time the observer assumes. The sample coasts (the model
-                # alone this cycle); the next on-time sample is consistent with the model again
+            # the drives sampled when this SYNC left: a wake-up or a preemption before its write put the
+            # sample off the grid, and the observer propagates over the interval the samples really ended
+            late_ns = run.fb.sync_sent_ns - (run.t0_ns + k * self.period_ns)
+            if late_ns >= self.period_ns // 2:
                 run.late_samples += 1
-                measured = False
-        out = self._control(run, measured, start_ns)
+        out = self._control(run, got_feedback, start_ns, late_ns)
         run.k += 1
         if run.k < run.n:
             self._catch_up_to_send(run)
@@ -294,27 +295,15 @@ class ControlLoop(LoopSafety):
         self._record(run, k, deadline_ns, start_ns, got_feedback, out)
 
     def _catch_up_to_send(self, run: LoopRun) -> None:
-        """Before SYNC ``run.k`` leaves: if its deadline is half a period or more behind, coast the periods
-        instead (stall: :meth:`_catch_up`; a late wake-up: one period, then sleep to the next)."""
-        deadline_ns = run.t0_ns + run.k * self.period_ns
-        while True:
-            deadline_ns = self._catch_up(run, deadline_ns)
-            if run.k >= run.n:
-                return
-            late = time.monotonic_ns() - deadline_ns
-            if late < self.period_ns // 2:
-                return
-            # the drives sample at SYNC: sent this late it would sample the plant half a period or more
-            # off the time the observer assumes, and the estimate would jump (a burst of full-scale
-            # corrections); coast this period instead, as after a stall
-            self._coast(run, 1)
-            run.late_skips += 1
-            run.overruns += 1  # a coasted period like a stalled one (they are a part of the overruns)
-            deadline_ns += self.period_ns
-            if run.k >= run.n:
-                return
-            self._k = run.k
-            self._sleep_until(deadline_ns)
+        """Before SYNC ``run.k`` leaves: if its deadline is a period or more behind, coast the periods
+        instead (:meth:`_catch_up`).
+
+        Less late, it leaves late (a late wake-up, a preemption while computing): the drives sample
+        when it comes, and the next cycle tells the controller so (``late_ns``), whose observer
+        propagates over the interval the samples really ended. Half a period late, the cycle is
+        counted in ``late_samples``; it is not an overrun (no period is lost).
+        """
+        self._catch_up(run, run.t0_ns + run.k * self.period_ns)
 
     def _send(self, run: LoopRun) -> None:
         """The command and SYNC ``run.k`` (real time); a heartbeat still unheard leaves it unsent (its sample is missing)."""
@@ -387,12 +376,12 @@ class ControlLoop(LoopSafety):
             return True
         return self._feedback(run, start_ns, self.drives.cycle, run.command, run.k, run.timeout_ns)
 
-    def _control(self, run: LoopRun, got_feedback: bool, start_ns: int) -> list[float]:
+    def _control(self, run: LoopRun, got_feedback: bool, start_ns: int, late_ns: int = 0) -> list[float]:
         """The controller's step (on a lost feedback it coasts one period on its model).
 
         The feedback says what each drive did at this SYNC (``cmd_fresh``, its state): the
         controller's model is driven by the voltage actually applied, so a late or lost command
-        is not mistaken for a disturbance.
+        is not mistaken for a disturbance. ``late_ns``: the sample's time after its deadline (real time).
         """
         applied = None
         if got_feedback:
@@ -400,7 +389,7 @@ class ControlLoop(LoopSafety):
             applied = (drive_output(fb.drive_state[0], fb.cmd_fresh[0]), drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
             if run.k > run.k0 and DriveOutput.HELD in applied:
                 run.stale_commands += 1
-        out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied)
+        out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied, late_ns)
         if out[FLAT_NONFINITE]:
             raise SafetyStop("controller", FLAT_FAULT, start_ns)
         if got_feedback:
@@ -446,7 +435,6 @@ class ControlLoop(LoopSafety):
             "overruns": run.overruns,
             "missed_feedback": run.total_missed,
             "stale_commands": run.stale_commands,
-            "late_skips": run.late_skips,
             "late_samples": run.late_samples,
             "startup_syncs": self.startup_syncs,
             **books.timing(),

@@ -71,8 +71,7 @@ class LoopRun:
     total_missed: int = 0
     miss_start_ns: int = 0  # from when the drives' current silence is counted
     stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
-    late_skips: int = 0  # of the overruns: cycles coasted because the loop woke more than half a period late
-    late_samples: int = 0  # cycles whose SYNC left half a period or more late: their sample coasted
+    late_samples: int = 0  # cycles whose SYNC left half a period or more late (sampled then: ControlLoop._control's late_ns)
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
     sent_k: int = -1  # real time: the cycle whose SYNC was sent last
     unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent

@@ -41,7 +41,7 @@ def test_bench_hil_with_a_flood_reports_the_flood_beside_the_loop(tmp_path) -> N
     assert flood["ended_by"] is None and flood["frames_sent"] > 1000  # it flooded throughout
     assert out["cycles"] is not None and out["cycles"] > 0 and out["emulate_bitrate"]
     # the overruns' parts are reported beside them: the coasted late wake-ups are a part of the overruns
-    assert 0 <= out["late_skips"] <= out["overruns"] and out["stale_commands"] >= 0 and out["late_samples"] >= 0
+    assert "late_skips" not in out and out["stale_commands"] >= 0 and out["late_samples"] >= 0
     assert out["safety_stop"] is None, out["safety_stop"]
     assert out["frames_routed"] > flood["frames_sent"] // 2  # the wire carried the flood too
     # the drives' physics beside the loop: a SYNC per cycle at least (the warm-up's too); the plant

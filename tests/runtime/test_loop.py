@@ -222,8 +222,8 @@ def _diverging_from(loop: ControlLoop, first: int, last: int) -> None:
     """From cycle ``first`` to ``last`` the controller reports an estimated speed just beyond the plausible."""
     real_step = loop._step  # the loop's step, its output as numbers (controller_kernel.FLAT_*)
 
-    def diverging(t_ns: int, counts: Any, drive_output: Any = None) -> Any:
-        out = list(real_step(t_ns, counts, drive_output))
+    def diverging(t_ns: int, counts: Any, drive_output: Any = None, late_ns: int = 0) -> Any:
+        out = list(real_step(t_ns, counts, drive_output, late_ns))
         if first * loop.period_ns <= t_ns <= last * loop.period_ns:
             out[FLAT_WHEEL_R + FLAT_SPEED] = -1.01 * loop.speed_limit_rad_s
         return out
@@ -327,12 +327,11 @@ def _realtime_drives(tmp_path: Path) -> tuple[Config, str, VirtualDrives, thread
     return cfg, channel, sim, thread
 
 
-@pytest.mark.parametrize(("late_periods", "skipped"), [(0.7, 1), (3.3, 3)])
+@pytest.mark.parametrize(("late_periods", "skipped"), [(1.2, 1), (3.3, 3)])
 def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
         tmp_path: Path, late_periods: float, skipped: int) -> None:
-    """After a wake-up half a period or more late nothing computed before it is sent: the periods slept
-    through are coasted on the model (a SYNC sent that late would sample the plant off the observer's
-    time; a command computed before a stall is stale)."""
+    """After a wake-up a period or more late nothing computed before it is sent: the periods slept
+    through are coasted on the model (a command computed before a stall is stale)."""
     from spray_hil.runtime import loop as loop_module
 
     cfg, channel, sim, thread = _realtime_drives(tmp_path)
@@ -360,7 +359,7 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
     timing = result.timing
     assert woke_late
     # (a loaded machine may add to the lateness: 0.7 periods can become a whole one, coasted as a stall)
-    assert timing["overruns"] >= skipped and timing["late_skips"] <= timing["overruns"]
+    assert timing["overruns"] >= skipped
     assert timing["cycles"] + timing["overruns"] == 100  # the skipped periods are coasted, not lost
     syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
     sniffer.shutdown()
@@ -368,9 +367,54 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
         assert k % 256 not in syncs[1:], (k, syncs[25:40])
 
 
-def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -> None:
+def test_a_wake_up_less_than_a_period_late_sends_its_sync_late_and_says_so(tmp_path: Path) -> None:
+    """Woken 0.7 periods late the loop computes and sends SYNC k late, no period lost; the next cycle
+    hands the controller that sample with its time (``late_ns`` ≥ 0.7 periods), and the one after it
+    an on-time sample again."""
+    from spray_hil.runtime import loop as loop_module
+
+    cfg, channel, sim, thread = _realtime_drives(tmp_path)
+    hil = cfg.hil
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
+            loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
+            period = loop.period_ns
+            real_sleep, real_step = loop_module.sleep_until, loop._step
+            woke_late: list[int] = []
+            handed: dict[int, tuple[bool, int]] = {}
+
+            def oversleep_once(deadline_ns: int) -> None:
+                if loop._k >= 30 and not woke_late:
+                    woke_late.append(loop._k)  # the SYNC this sleep is for
+                    deadline_ns += int(0.7 * period)
+                real_sleep(deadline_ns)
+
+            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: int = 0) -> Any:
+                handed[t_ns // period] = (counts is not None, late_ns)
+                return real_step(t_ns, counts, applied, late_ns)
+
+            loop._sleep_until = oversleep_once  # type: ignore[method-assign]
+            loop._step = step  # type: ignore[method-assign]
+            result = loop.run()
+    finally:
+        sim.close()
+        thread.join(5)
+    k = woke_late[0]
+    syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
+    sniffer.shutdown()
+    assert k % 256 in syncs[1:]  # sent, late
+    assert result.timing["late_samples"] >= 1
+    measured, late_ns = handed[k]
+    # (on a loaded machine its answer may miss the collect: the sample then coasts, with no time to say)
+    if measured:
+        assert 0.7 * period <= late_ns < period
+    assert sum(1 for m, late in handed.values() if m and late < period // 2) >= 10  # the others on time
+
+
+def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) -> None:
     """Preempted after the loop's lateness check, before the SYNC's write: the drives sampled 0.7 periods
-    off the observer's time, so the controller is not handed that sample (it coasts one cycle)."""
+    off the grid, and the controller is handed that sample with its time (the observer's interval)."""
     import time
 
     cfg, channel, sim, thread = _realtime_drives(tmp_path)
@@ -381,6 +425,7 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
             real_send, real_step = pair.send_cycle, loop._step
             preempted: list[int] = []
             handed: dict[int, bool] = {}
+            lateness: dict[int, int] = {}
 
             def preempted_once(command: Any, k: int) -> Any:
                 if k >= 30 and not preempted:  # (a loaded machine may have coasted cycle 30 itself)
@@ -388,9 +433,10 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
                     time.sleep(0.7 * loop.period_ns / 1e9)
                 return real_send(command, k)
 
-            def step(t_ns: int, counts: Any, *args: Any) -> Any:
+            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: int = 0) -> Any:
                 handed[t_ns // loop.period_ns] = counts is not None
-                return real_step(t_ns, counts, *args)
+                lateness[t_ns // loop.period_ns] = late_ns
+                return real_step(t_ns, counts, applied, late_ns)
 
             pair.send_cycle = preempted_once  # type: ignore[method-assign]
             loop._step = step  # type: ignore[method-assign]
@@ -401,7 +447,10 @@ def test_a_sync_sent_half_a_period_late_has_its_sample_coasted(tmp_path: Path) -
     # (on a loaded machine the answer to a SYNC sent that late may not be in by the collect: it is then
     # a missed feedback, and the sample coasts all the same)
     assert preempted and result.timing["late_samples"] + result.timing["missed_feedback"] >= 1
-    assert handed[preempted[0]] is False  # that cycle's sample coasted
+    k = preempted[0]
+    if handed[k]:  # (its answer may miss the collect on a loaded machine: a missed feedback, coasted)
+        assert lateness[k] >= 0.7 * loop.period_ns
+        assert result.timing["late_samples"] >= 1
     assert sum(handed.values()) >= 10  # the other cycles' samples were used
 
 
@@ -431,8 +480,8 @@ def test_real_time_wakes_once_a_period_and_never_waits_on_the_bus_in_one(tmp_pat
     periods = timing["cycles"] + timing["overruns"]
     assert periods == 100
     assert calls["cycle"] == 2  # startup's SYNC, the safe stop's
-    # the stall's coasted periods are slept through at once, a late wake-up's one by one
-    assert timing["cycles"] <= calls["sleep"] <= timing["cycles"] + timing["late_skips"]
+    # the stall's coasted periods are slept through at once
+    assert calls["sleep"] == timing["cycles"]
     # (cycle() is send_cycle() then collect(): its two calls count there too)
     sent = calls["send"] - calls["cycle"]
     assert sent == 99 - timing["overruns"] and calls["collect"] == calls["send"]
