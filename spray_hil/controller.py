@@ -33,7 +33,7 @@ from spray_hil.errors import ConfigError
 from spray_hil.guidance import Guidance, feedforward_of, navigation_of
 from spray_hil.kinematics import Pose, odometry_increment, odometry_step
 from spray_hil.motor import command_limit, drive_coefficients, effective_inertia
-from spray_hil.observer import TYPICAL_SAMPLES, WheelEstimate, WheelModel, WheelObserver, interval_index, make_wheel_model
+from spray_hil.observer import WheelEstimate, WheelModel, WheelObserver, interval_index, make_wheel_model
 from spray_hil.trajectories import ReferenceSample, Trajectory
 from spray_hil.wheel_law import WheelLaw, WheelReference
 
@@ -234,8 +234,7 @@ class TrackingController:
             law.reset()
         self._u_last = (0.0, 0.0)  # over [t_{k-1}, t_k)
         self._u_active = (0.0, 0.0)  # over [t_k, t_{k+1})
-        self._late_ns = 0.0  # the last sample's time after its t_k (the observers' state is at that offset)
-        self._typical_ns = 0.0  # the samples' usual offset (moving average): where the next SYNC is expected
+        self._late_ns: float = 0.0  # the last sample's time after its t_k (the observers' state is at that offset)
         self._started = False
 
     def hold_zero(self) -> None:
@@ -243,7 +242,8 @@ class TrackingController:
         self._u_last = self._u_active = (0.0, 0.0)
 
     def step(self, t_ns: int, counts: tuple[int, int] | None,
-             drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> ControlOutput:
+             drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: float = 0,
+             next_late_ns: float = 0) -> ControlOutput:
         """One cycle; ``counts=None`` when the feedback of this cycle was lost (coast on the model).
 
         ``drive_output``: what each drive did at this cycle's SYNC (None: as commanded, which is
@@ -251,8 +251,9 @@ class TrackingController:
         then the one the drive applies, not the one the controller sent.
 
         ``late_ns``: how long after t_k this cycle's SYNC left, its sample's time (real time; 0 on
-        the grid). The observers propagate over the interval since the last sample, and predict
-        to the next SYNC at the usual offset (:func:`~spray_hil.observer.interval_index`).
+        the grid); ``next_late_ns``: how long after t_{k+1} the next SYNC, which carries this
+        command, is expected to leave. The observers propagate over the interval since the last
+        sample and predict over the one to the next SYNC (:func:`~spray_hil.observer.interval_index`).
         """
         if drive_output is not None:
             self._u_active = (
@@ -281,7 +282,6 @@ class TrackingController:
             since = interval_index(late_ns - self._late_ns, self.period_ns)
             est = (self.observers[0].update(c_l, u_l, since), self.observers[1].update(c_r, u_r, since))
             self._late_ns = late_ns
-            self._typical_ns += (late_ns - self._typical_ns) / TYPICAL_SAMPLES
             last_l, last_r = self._counts
             p = self.pose
             self.pose = Pose(*odometry_from_counts(
@@ -291,12 +291,12 @@ class TrackingController:
             for obs, c in zip(self.observers, counts):
                 obs.reset(c)
             est = (self.observers[0].estimate(), self.observers[1].estimate())
-            self._late_ns = self._typical_ns = late_ns
+            self._late_ns = late_ns
             self._started = True
         self._counts = counts
         est_l, est_r = est
         a_l, a_r = self._u_active
-        ahead = interval_index(self._typical_ns - self._late_ns, self.period_ns)
+        ahead = interval_index(next_late_ns - self._late_ns, self.period_ns)
         pred_l, pred_r = self.observers[0].predict(a_l, ahead), self.observers[1].predict(a_r, ahead)
         ref = self.trajectory.sample(t_ns * 1e-9 + self._t)
         p = self.pose

@@ -33,7 +33,7 @@ from spray_hil.fuzzy import FuzzyController, fuzzy_feedback_of, lookup
 from spray_hil.guidance import feedforward_of, navigation_of
 from spray_hil.kinematics import Pose, arc_wheel_displacements, odometry_increment, tracking_error_of, wrap_angle
 from spray_hil.observer import (
-    GAIN_HORIZON, N_INTERVALS, TYPICAL_SAMPLES, WheelEstimate, interval_index, observer_propagate, observer_update,
+    GAIN_HORIZON, N_INTERVALS, WheelEstimate, interval_index, observer_propagate, observer_update,
 )
 from spray_hil.pid import (
     IntegralFeedbackLaw, PidController, feedforward_of as model_feedforward_of, integral_law_voltage, integrator_advance,
@@ -58,9 +58,8 @@ _CNT_L, _CNT_R, _POSE_X, _POSE_Y, _POSE_TH, _ULAST_L, _ULAST_R, _UACT_L, _UACT_R
 _I_L, _BEFORE_L, _STEP_L, _RATE_F_L, _I_R, _BEFORE_R, _STEP_R, _RATE_F_R = range(18, 26)
 _NONFINITE = 26  # cycles whose law output was not finite (sent as 0 V)
 _GAP = 27  # periods coasted since the last measurement (both wheels: they coast together)
-# the last sample's time after its t_k, and the samples' usual offset (TrackingController's _late_ns, _typical_ns)
-_LATE, _TYPICAL = 28, 29
-N_STATE = 30
+_LATE = 28  # the last sample's time after its t_k (TrackingController's _late_ns)
+N_STATE = 29
 # controller constants: observer [F | G] rows (15), scalars, the Kalman gains by gap (4 each,
 # GAIN_HORIZON rows), then [F | G] by sample interval (15 each, N_INTERVALS rows); the plant's (_RESOLUTION … _SUBSTEPS) are the offline kernel's, unused here
 _FG = 0
@@ -131,13 +130,14 @@ def _fg_row(cp: Any, at: int) -> tuple[float, ...]:
 
 def controller_cycle(
     cs: Any, cp: Any, segments: Any, table: Any, out: Any, t_ns: float, c_l: float, c_r: float, have_counts: bool,
-    drive_l: int, drive_r: int, late_ns: float,
+    drive_l: int, drive_r: int, late_ns: float, next_late_ns: float,
 ) -> None:
     """:meth:`TrackingController.step` on arrays: counts (or none: ``have_counts`` False) → ``out``.
 
     ``drive_l``/``drive_r``: what each drive did at this SYNC (DriveOutput's values; LATCHED is
-    what "as commanded" means). ``late_ns``: the sample's time after t_k (0: on the grid). The
-    first cycle after a reset (``cs[_STARTED]`` 0) needs counts: the caller checks.
+    what "as commanded" means). ``late_ns``: the sample's time after t_k (0: on the grid);
+    ``next_late_ns``: the next SYNC's expected time after t_{k+1}. The first cycle after a reset
+    (``cs[_STARTED]`` 0) needs counts: the caller checks.
     """
     fg = (cp[0], cp[1], cp[2], cp[3], cp[4], cp[5], cp[6], cp[7], cp[8], cp[9], cp[10], cp[11], cp[12], cp[13], cp[14])
     rad_per_count, motor_rad_per_count, wheel_per_motor = cp[_RAD_PER_COUNT], cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR]
@@ -167,7 +167,6 @@ def controller_cycle(
             zl = observer_update(since, gain, cs[0], cs[1], cs[2], cs[3], c_l, rad_per_count, cs[_ULAST_L])
             zr = observer_update(since, gain, cs[4], cs[5], cs[6], cs[7], c_r, rad_per_count, cs[_ULAST_R])
             cs[_LATE] = late_ns
-            cs[_TYPICAL] += (late_ns - cs[_TYPICAL]) / TYPICAL_SAMPLES
             px, py, pth = odometry_from_counts(
                 cs[_POSE_X], cs[_POSE_Y], cs[_POSE_TH], c_l, c_r, cs[_CNT_L], cs[_CNT_R], motor_rad_per_count, wheel_per_motor, r, b
             )
@@ -175,13 +174,13 @@ def controller_cycle(
         else:
             zl = ((c_l + 0.5) * rad_per_count, 0.0, 0.0, 0.0)
             zr = ((c_r + 0.5) * rad_per_count, 0.0, 0.0, 0.0)
-            cs[_LATE] = cs[_TYPICAL] = late_ns
+            cs[_LATE] = late_ns
             cs[_STARTED] = 1.0
         cs[_CNT_L], cs[_CNT_R] = c_l, c_r
         cs[_GAP] = 0.0
     cs[0], cs[1], cs[2], cs[3] = zl
     cs[4], cs[5], cs[6], cs[7] = zr
-    ahead = _fg_row(cp, _INTERVALS + 15 * interval_index(cs[_TYPICAL] - cs[_LATE], cp[_PERIOD_NS]))
+    ahead = _fg_row(cp, _INTERVALS + 15 * interval_index(next_late_ns - cs[_LATE], cp[_PERIOD_NS]))
     pl = observer_propagate(ahead, zl[0], zl[1], zl[2], zl[3], cs[_UACT_L])
     pr = observer_propagate(ahead, zr[0], zr[1], zr[2], zr[3], cs[_UACT_R])
     ref = reference_of(t_ns * 1e-9 + cp[_T], int(cp[_TRAJ]), cp[_TP0], cp[_TP1], cp[_TP2], segments)
@@ -291,7 +290,7 @@ def compiled_controller_cycle() -> Callable[..., None] | None:
     vec, f64, i64 = numba.float64[::1], numba.float64, numba.int64
     # time and counts as floats: what Python's arithmetic makes of them (exact for integers below
     # 2**53), so a fractional count is used as the Python controller would, not truncated
-    signature = numba.void(vec, vec, vec, vec, vec, f64, f64, f64, numba.boolean, i64, i64, f64)
+    signature = numba.void(vec, vec, vec, vec, vec, f64, f64, f64, numba.boolean, i64, i64, f64, f64)
     dispatcher = numba.njit(signature, cache=True, fastmath=False, error_model="python")(kernel)
     # the compiled entry point of that one signature: the call skips the dispatcher's type matching
     entry: Callable[..., None] = dispatcher.overloads[signature.args].entry_point
@@ -319,7 +318,7 @@ def controller_constants(ctrl: TrackingController, trajectory: object) -> tuple[
     cs[_GAP] = float(obs_l.gap)
     cp[_GAINS:_INTERVALS] = [k for row in obs_l.gains for k in row]
     cp[_INTERVALS:] = [v for row in obs_l.intervals for v in row]
-    cs[_LATE], cs[_TYPICAL] = float(ctrl._late_ns), float(ctrl._typical_ns)
+    cs[_LATE] = float(ctrl._late_ns)
     cp[_RAD_PER_COUNT] = obs_l._rad_per_count
     cp[_MOTOR_RAD_PER_COUNT], cp[_WHEEL_PER_MOTOR] = ctrl._motor_rad_per_count, ctrl._wheel_per_motor
     cp[_R], cp[_B], cp[_T], cp[_PERIOD_NS] = ctrl._r, ctrl._b, ctrl._t, float(ctrl.period_ns)
@@ -418,20 +417,22 @@ class CompiledController:
         cs[_ULAST_L] = cs[_ULAST_R] = cs[_UACT_L] = cs[_UACT_R] = 0.0
 
     def step(self, t_ns: int, counts: tuple[int, int] | None,
-             drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> ControlOutput:
+             drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: float = 0,
+             next_late_ns: float = 0) -> ControlOutput:
         """One cycle, as :meth:`TrackingController.step` (``counts=None``: the feedback was lost)."""
-        return output_of_flat(self.step_flat(t_ns, counts, drive_output, late_ns))
+        return output_of_flat(self.step_flat(t_ns, counts, drive_output, late_ns, next_late_ns))
 
     def step_flat(self, t_ns: int, counts: tuple[int, int] | None,
-                  drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> list[float]:
+                  drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: float = 0,
+                  next_late_ns: float = 0) -> list[float]:
         """:meth:`step`'s output as its numbers (the ``FLAT_*`` layout), no objects: the real-time loop's
         step, which reads a few of them and hands them all to the state row."""
         d_l, d_r = (OUT_LATCHED, OUT_LATCHED) if drive_output is None else drive_output
         if counts is not None:
-            self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r, late_ns)
+            self._cycle(t_ns, counts[0], counts[1], True, d_l, d_r, late_ns, next_late_ns)
             self._started = True
         elif self._started:
-            self._cycle(t_ns, 0, 0, False, d_l, d_r, late_ns)
+            self._cycle(t_ns, 0, 0, False, d_l, d_r, late_ns, next_late_ns)
         else:
             raise ValueError("the first cycle needs encoder counts")
         return self._floats()
@@ -469,8 +470,9 @@ def flat_step(controller: AnyController) -> Callable[..., list[float]]:
     step = controller.step
 
     def stepped(t_ns: int, counts: tuple[int, int] | None,
-                drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: int = 0) -> list[float]:
-        return flat_output(step(t_ns, counts, drive_output, late_ns))
+                drive_output: tuple[DriveOutput, DriveOutput] | None = None, late_ns: float = 0,
+                next_late_ns: float = 0) -> list[float]:
+        return flat_output(step(t_ns, counts, drive_output, late_ns, next_late_ns))
     return stepped
 
 

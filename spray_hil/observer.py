@@ -22,7 +22,8 @@ half a period is a sample taken half a period off the grid, with the voltage bef
 that much longer. The observer propagates each measurement over the interval it actually
 ended (the SYNCs' send times), from a table of the exact ZOH discretization at
 :data:`INTERVAL_STEPS` steps a period (:func:`interval_table`, :func:`interval_index`), and
-predicts to the next SYNC at the loop's typical offset. On the grid (offline, lockstep, an
+predicts to the time the next SYNC is expected to leave (the loop's wake-up plus its usual
+delay to the write). On the grid (offline, lockstep, an
 on-time SYNC) the row is the period's own, bit for bit; the gain stays the steady-state one.
 """
 
@@ -97,9 +98,6 @@ _set_angle, _set_speed, _set_accel, _set_disturbance = (
 INTERVAL_STEPS = 256
 NOMINAL_INTERVAL = INTERVAL_STEPS
 N_INTERVALS = 2 * INTERVAL_STEPS + 1
-#: the samples' usual offset after the grid (where the next SYNC is expected) is their moving average
-#: over about this many (a lone late wake-up moves it by 1/32 of its lateness)
-TYPICAL_SAMPLES = 32.0
 
 
 def interval_index(change_ns: float, period_ns: float) -> int:

@@ -77,7 +77,7 @@ def run_cycles(
             t_ns = k * period_ns
             c_l = math.floor(x[0] * counts_per_rad)
             c_r = math.floor(x[1] * counts_per_rad)
-            controller_cycle(cs, cp, segments, table, out, t_ns, c_l, c_r, True, OUT_LATCHED, OUT_LATCHED, 0.0)
+            controller_cycle(cs, cp, segments, table, out, t_ns, c_l, c_r, True, OUT_LATCHED, OUT_LATCHED, 0.0, 0.0)
             # --- the simulator's trace row, then the plant gets the command of cycle k−1 ---
             t_s = t_ns * 1e-9
             rt = reference_of(t_s, traj, tp0, tp1, tp2, segments)

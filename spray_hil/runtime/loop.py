@@ -69,6 +69,8 @@ from spray_hil.runtime.loop_safety import HEARTBEATS_LOST_TOLERATED, LoopSafety
 from spray_hil.trajectories import end_time_s, make_trajectory
 
 TWO_PI = 2.0 * math.pi
+#: the usual delay from a wake-up to its SYNC's write is a moving average over about 16 cycles
+SEND_DELAY_GAIN = 1.0 / 16.0
 
 
 class ControlLoop(LoopSafety):
@@ -284,10 +286,16 @@ class ControlLoop(LoopSafety):
             self._check_drives(run.fb, start_ns)
             # the drives sampled when this SYNC left: a wake-up or a preemption before its write put the
             # sample off the grid, and the observer propagates over the interval the samples really ended
-            late_ns = run.fb.sync_sent_ns - (run.t0_ns + k * self.period_ns)
+            sent_ns = run.fb.sync_sent_ns
+            late_ns = sent_ns - (run.t0_ns + k * self.period_ns)
             if late_ns >= self.period_ns // 2:
                 run.late_samples += 1
-        out = self._control(run, got_feedback, start_ns, late_ns)
+            delay = sent_ns - run.wake_ns  # from the wake-up that sent it to its write
+            if 0 <= delay < self.period_ns // 2:
+                run.send_delay_ns += (delay - run.send_delay_ns) * SEND_DELAY_GAIN
+        run.wake_ns = start_ns
+        # SYNC k+1, which carries this command, leaves the usual delay after this wake-up
+        out = self._control(run, got_feedback, start_ns, late_ns, start_ns - deadline_ns + run.send_delay_ns)
         run.k += 1
         if run.k < run.n:
             self._catch_up_to_send(run)
@@ -376,12 +384,14 @@ class ControlLoop(LoopSafety):
             return True
         return self._feedback(run, start_ns, self.drives.cycle, run.command, run.k, run.timeout_ns)
 
-    def _control(self, run: LoopRun, got_feedback: bool, start_ns: int, late_ns: int = 0) -> list[float]:
+    def _control(self, run: LoopRun, got_feedback: bool, start_ns: int, late_ns: float = 0,
+                 next_late_ns: float = 0) -> list[float]:
         """The controller's step (on a lost feedback it coasts one period on its model).
 
         The feedback says what each drive did at this SYNC (``cmd_fresh``, its state): the
         controller's model is driven by the voltage actually applied, so a late or lost command
-        is not mistaken for a disturbance. ``late_ns``: the sample's time after its deadline (real time).
+        is not mistaken for a disturbance. ``late_ns``: the sample's time after its deadline,
+        ``next_late_ns`` the next SYNC's expected one (real time; the observer's intervals).
         """
         applied = None
         if got_feedback:
@@ -389,7 +399,7 @@ class ControlLoop(LoopSafety):
             applied = (drive_output(fb.drive_state[0], fb.cmd_fresh[0]), drive_output(fb.drive_state[1], fb.cmd_fresh[1]))
             if run.k > run.k0 and DriveOutput.HELD in applied:
                 run.stale_commands += 1
-        out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied, late_ns)
+        out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied, late_ns, next_late_ns)
         if out[FLAT_NONFINITE]:
             raise SafetyStop("controller", FLAT_FAULT, start_ns)
         if got_feedback:

@@ -72,6 +72,8 @@ class LoopRun:
     miss_start_ns: int = 0  # from when the drives' current silence is counted
     stale_commands: int = 0  # cycles in which a drive had no fresh command at SYNC (it held its output)
     late_samples: int = 0  # cycles whose SYNC left half a period or more late (sampled then: ControlLoop._control's late_ns)
+    wake_ns: int = 0  # the latest wake-up (real time): the SYNC it sent is collected at the next
+    send_delay_ns: float = 0.0  # usual time from a wake-up to its SYNC's write (the next SYNC's expected lateness)
     implausible: int = 0  # consecutive cycles with an estimated motor speed beyond the plausible
     sent_k: int = -1  # real time: the cycle whose SYNC was sent last
     unsent: TimeoutError_ | None = None  # why the last SYNC due was not sent

@@ -222,8 +222,8 @@ def _diverging_from(loop: ControlLoop, first: int, last: int) -> None:
     """From cycle ``first`` to ``last`` the controller reports an estimated speed just beyond the plausible."""
     real_step = loop._step  # the loop's step, its output as numbers (controller_kernel.FLAT_*)
 
-    def diverging(t_ns: int, counts: Any, drive_output: Any = None, late_ns: int = 0) -> Any:
-        out = list(real_step(t_ns, counts, drive_output, late_ns))
+    def diverging(t_ns: int, counts: Any, drive_output: Any = None, *times: float) -> Any:
+        out = list(real_step(t_ns, counts, drive_output, *times))
         if first * loop.period_ns <= t_ns <= last * loop.period_ns:
             out[FLAT_WHEEL_R + FLAT_SPEED] = -1.01 * loop.speed_limit_rad_s
         return out
@@ -382,7 +382,8 @@ def test_a_wake_up_less_than_a_period_late_sends_its_sync_late_and_says_so(tmp_p
             period = loop.period_ns
             real_sleep, real_step = loop_module.sleep_until, loop._step
             woke_late: list[int] = []
-            handed: dict[int, tuple[bool, int]] = {}
+            handed: dict[int, tuple[bool, float]] = {}
+            expected: dict[int, float] = {}
 
             def oversleep_once(deadline_ns: int) -> None:
                 if loop._k >= 30 and not woke_late:
@@ -390,9 +391,10 @@ def test_a_wake_up_less_than_a_period_late_sends_its_sync_late_and_says_so(tmp_p
                     deadline_ns += int(0.7 * period)
                 real_sleep(deadline_ns)
 
-            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: int = 0) -> Any:
+            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: float = 0, next_late_ns: float = 0) -> Any:
                 handed[t_ns // period] = (counts is not None, late_ns)
-                return real_step(t_ns, counts, applied, late_ns)
+                expected[t_ns // period] = next_late_ns
+                return real_step(t_ns, counts, applied, late_ns, next_late_ns)
 
             loop._sleep_until = oversleep_once  # type: ignore[method-assign]
             loop._step = step  # type: ignore[method-assign]
@@ -406,6 +408,8 @@ def test_a_wake_up_less_than_a_period_late_sends_its_sync_late_and_says_so(tmp_p
     assert k % 256 in syncs[1:]  # sent, late
     assert result.timing["late_samples"] >= 1
     measured, late_ns = handed[k]
+    # the late SYNC was expected that late: its command was computed after the late wake-up
+    assert expected[k - 1] >= 0.7 * period
     # (on a loaded machine its answer may miss the collect: the sample then coasts, with no time to say)
     if measured:
         assert 0.7 * period <= late_ns < period
@@ -433,10 +437,10 @@ def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) 
                     time.sleep(0.7 * loop.period_ns / 1e9)
                 return real_send(command, k)
 
-            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: int = 0) -> Any:
+            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: float = 0, next_late_ns: float = 0) -> Any:
                 handed[t_ns // loop.period_ns] = counts is not None
                 lateness[t_ns // loop.period_ns] = late_ns
-                return real_step(t_ns, counts, applied, late_ns)
+                return real_step(t_ns, counts, applied, late_ns, next_late_ns)
 
             pair.send_cycle = preempted_once  # type: ignore[method-assign]
             loop._step = step  # type: ignore[method-assign]

@@ -56,12 +56,13 @@ def assert_same(a: ControlOutput, b: ControlOutput, where: str) -> None:
 
 # one step per cycle: count increments, a lost feedback (c == 9), what the drives did, before the
 # step now and then a reset (at counts and maybe a pose of their own) or a hold_zero (``before``), and
-# the sample's time after the grid (``late_ns``: mostly on it, sometimes off by up to beyond the table)
+# the sample's time after the grid and the next SYNC's expected one (``late_ns``, ``next_late_ns``: mostly
+# on it, sometimes off by up to beyond the table)
 RESET, HOLD_ZERO = 37, 23
 _drive = st.sampled_from(list(DriveOutput))
 EVENTS = st.lists(
     st.tuples(st.integers(-8, 60), st.integers(-8, 60), st.integers(0, 9), st.none() | st.tuples(_drive, _drive),
-              st.integers(0, 40), st.just(0) | st.integers(-300_000, 4_500_000)),
+              st.integers(0, 40), st.just(0) | st.integers(-300_000, 4_500_000), st.just(0) | st.integers(-300_000, 2_500_000)),
     min_size=200, max_size=300,
 )
 
@@ -77,7 +78,7 @@ def run_both(cfg: Config, scenario: ScenarioName, events: list[tuple[Any, ...]])
     period = cfg.controller.period_ns
     k = compared = 0
     seen = dict.fromkeys(("saturated", "lost", "held", "off", "reset", "hold_zero", "late"), 0)
-    for i, (a, b, c, drive, before, late) in enumerate(events):
+    for i, (a, b, c, drive, before, late, ahead) in enumerate(events):
         where = f"event {i} at cycle {k}"
         if before == RESET:
             counts = [counts[0] - 977 * a, counts[1] + 1013 * b]
@@ -93,12 +94,12 @@ def run_both(cfg: Config, scenario: ScenarioName, events: list[tuple[Any, ...]])
         counts[1] += b
         fb = None if c == 9 else (counts[0], counts[1])  # one step in ten loses its feedback
         try:
-            out_py = py.step(k * period, fb, drive, late)
+            out_py = py.step(k * period, fb, drive, late, ahead)
         except ValueError as exc:  # a lost feedback on the first cycle after a reset
             with pytest.raises(ValueError, match=str(exc)):
-                jit.step(k * period, fb, drive, late)
+                jit.step(k * period, fb, drive, late, ahead)
             continue
-        assert_same(out_py, jit.step(k * period, fb, drive, late), where)
+        assert_same(out_py, jit.step(k * period, fb, drive, late, ahead), where)
         assert py.pose == jit.pose, where
         compared += 1
         k += 1
@@ -135,7 +136,8 @@ def test_a_long_run_saturates_coasts_and_holds_like_the_python_controller(kind: 
         jump = 900 if 100 <= k < 110 else 0  # the left wheel slips far ahead: every law saturates
         before = HOLD_ZERO if k == 300 else RESET if k == 450 else 0
         late = 150_000 + (k * 7919) % 90_000 + (1_300_000 if k % 17 == 3 else 0)  # 500 Hz: 0.65 periods late
-        events.append((30 + (k * 7919) % 23 + jump, 25 + (k * 104729) % 37, lost, drive, before, late))
+        ahead = 150_000 + (k * 104729) % 70_000 + (900_000 if k % 19 == 4 else 0)
+        events.append((30 + (k * 7919) % 23 + jump, 25 + (k * 104729) % 37, lost, drive, before, late, ahead))
     cfg = with_kind(load_builtin_config("asr"), kind)
     seen = run_both(cfg, "curve", events)
     assert seen["compared"] == 600
