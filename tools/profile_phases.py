@@ -4,8 +4,11 @@ Starts the attached hub + virtual drives (real time), runs the controller in thi
 :class:`~spray_hil.runtime.loop.ControlLoop`'s steps wrapped in ``time.thread_time_ns`` (the loop
 thread's CPU) and ``time.monotonic_ns``, and prints per step its CPU and wall time per cycle. A
 wrapper costs well under a microsecond, so the figures are close to the unprofiled ones;
-``_sleep_until``'s CPU is the wake-up's. ``tools/profile_cycle.py`` ranks functions (cProfile)
-instead; ``spray-hil bench hil`` is the unwrapped process total.
+``_sleep_until``'s CPU is the wake-up's. It also splits the process's CPU over the periods
+(every thread) into user and system time (``os.times``): the system share is the kernel's work
+charged to this process — its system calls, and waking the drives' process with each write.
+``tools/profile_cycle.py`` ranks functions (cProfile) instead; ``spray-hil bench hil`` is the
+unwrapped process total.
 
     python tools/profile_phases.py [--rate 1000] [--duration 20] [--scenario straight]
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import sys
 import tempfile
 import time
@@ -24,6 +28,18 @@ from pathlib import Path
 from typing import Any
 
 STEPS = ("_period", "_sleep_until", "_collect", "_check_drives", "_control", "_catch_up_to_send", "_send", "_record")
+
+
+def _times_kept(real: Callable[..., Any], window: dict[str, Any]) -> Callable[..., Any]:
+    """``real`` (the period), keeping ``os.times()`` at its first call and every 1 000th after (and their count)."""
+    def period(self: Any, *args: Any, **kwargs: Any) -> Any:
+        n = window["calls"] = window["calls"] + 1
+        if n == 1:
+            window["first"] = os.times()
+        elif n % 1000 == 1:
+            window["last"], window["periods"] = os.times(), n - 1
+        return real(self, *args, **kwargs)
+    return period
 
 
 def _timed(real: Callable[..., Any], totals: list[int]) -> Callable[..., Any]:
@@ -53,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     totals: dict[str, list[int]] = {name: [0, 0, 0] for name in STEPS}
     for name in STEPS:
         setattr(ControlLoop, name, _timed(getattr(ControlLoop, name), totals[name]))
+    window: dict[str, Any] = {"calls": 0}
+    ControlLoop._period = _times_kept(ControlLoop._period, window)  # type: ignore[method-assign]
     out = Path(tempfile.mkdtemp(prefix="spray-hil-phases-"))
     common = ["--config", args.config, "--rate", str(args.rate)]
     with rig.hub_and_drives("realtime", ["--scenario", args.scenario, *common], attached=True) as (_hub, _drives, port):
@@ -69,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in STEPS:
         cpu, calls, wall = totals[name]
         print(f"{name:20} {cpu / cycles / 1e3:12.1f} {wall / cycles / 1e3:13.1f} {calls / cycles:11.2f}")
+    if "last" in window:
+        first, last, periods = window["first"], window["last"], window["periods"]
+        user, system = ((last[i] - first[i]) / periods * 1e6 for i in (0, 1))
+        print(f"the process over {periods} periods (every thread): user {user:.1f} µs, system {system:.1f} µs a period")
     return 0
 
 
