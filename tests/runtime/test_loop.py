@@ -12,7 +12,7 @@ import threading
 import uuid
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import numpy as np
@@ -327,11 +327,28 @@ def _realtime_drives(tmp_path: Path) -> tuple[Config, str, VirtualDrives, thread
     return cfg, channel, sim, thread
 
 
-@pytest.mark.parametrize(("late_periods", "skipped"), [(1.2, 1), (3.3, 3)])
-def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
-        tmp_path: Path, late_periods: float, skipped: int) -> None:
-    """After a wake-up a period or more late nothing computed before it is sent: the periods slept
-    through are coasted on the model (a command computed before a stall is stale)."""
+def _handed(loop: ControlLoop) -> dict[int, tuple[bool, float, float]]:
+    """What the loop hands its controller, by cycle: (a sample measured, its ``late_ns``, ``next_late_ns``)."""
+    real_step, handed = loop._step, {}
+
+    def step(t_ns: int, counts: Any, applied: Any = None, late_ns: float = 0, next_late_ns: float = 0) -> Any:
+        handed[t_ns // loop.period_ns] = (counts is not None, late_ns, next_late_ns)
+        return real_step(t_ns, counts, applied, late_ns, next_late_ns)
+
+    loop._step = step  # type: ignore[method-assign]
+    return handed
+
+
+class _Overslept(NamedTuple):
+    result: Any
+    period_ns: int
+    k: int  # the SYNC the late sleep was for
+    syncs: list[int]  # the SYNC counters on the bus
+    handed: dict[int, tuple[bool, float, float]]  # what the controller was handed (_handed)
+
+
+def _oversleeping_once(tmp_path: Path, late_periods: float) -> _Overslept:
+    """A 0.2 s real-time run whose one wake-up from cycle 30 on comes ``late_periods`` late."""
     from spray_hil.runtime import loop as loop_module
 
     cfg, channel, sim, thread = _realtime_drives(tmp_path)
@@ -340,7 +357,6 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
-            period = loop.period_ns
             real_sleep = loop_module.sleep_until
             woke_late: list[int] = []
 
@@ -348,72 +364,53 @@ def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
                 # this one wake-up comes late (a loaded machine may have coasted cycle 30 itself)
                 if loop._k >= 30 and not woke_late:
                     woke_late.append(loop._k)
-                    deadline_ns += int(late_periods * period)
+                    deadline_ns += int(late_periods * loop.period_ns)
                 real_sleep(deadline_ns)
 
             loop._sleep_until = oversleep_once  # type: ignore[method-assign]
+            handed = _handed(loop)
             result = loop.run()
     finally:
         sim.close()
         thread.join(5)
-    timing = result.timing
-    assert woke_late
-    # (a loaded machine may add to the lateness: 0.7 periods can become a whole one, coasted as a stall)
-    assert timing["overruns"] >= skipped
-    assert timing["cycles"] + timing["overruns"] == 100  # the skipped periods are coasted, not lost
     syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
     sniffer.shutdown()
-    for k in range(woke_late[0], woke_late[0] + skipped):  # no SYNC (nor the command before it) for the periods slept through
-        assert k % 256 not in syncs[1:], (k, syncs[25:40])
+    assert woke_late
+    return _Overslept(result, loop.period_ns, woke_late[0], syncs, handed)
+
+
+@pytest.mark.parametrize(("late_periods", "skipped"), [(1.2, 1), (3.3, 3)])
+def test_a_late_wake_up_coasts_instead_of_sending_what_was_computed_before_it(
+        tmp_path: Path, late_periods: float, skipped: int) -> None:
+    """After a wake-up a period or more late nothing computed before it is sent: the periods slept
+    through are coasted on the model (a command computed before a stall is stale)."""
+    run = _oversleeping_once(tmp_path, late_periods)
+    timing = run.result.timing
+    # (a loaded machine may add to the lateness: 1.2 periods can become two, coasted as a stall)
+    assert timing["overruns"] >= skipped
+    assert timing["cycles"] + timing["overruns"] == 100  # the skipped periods are coasted, not lost
+    for k in range(run.k, run.k + skipped):  # no SYNC (nor the command before it) for the periods slept through
+        assert k % 256 not in run.syncs[1:], (k, run.syncs[25:40])
 
 
 def test_a_wake_up_less_than_a_period_late_sends_its_sync_late_and_says_so(tmp_path: Path) -> None:
     """Woken 0.7 periods late the loop computes and sends SYNC k late, no period lost; the next cycle
-    hands the controller that sample with its time (``late_ns`` ≥ 0.7 periods), and the one after it
-    an on-time sample again."""
-    from spray_hil.runtime import loop as loop_module
-
-    cfg, channel, sim, thread = _realtime_drives(tmp_path)
-    hil = cfg.hil
-    sniffer = can.Bus(interface="virtual", channel=channel)
-    try:
-        with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
-            loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
-            period = loop.period_ns
-            real_sleep, real_step = loop_module.sleep_until, loop._step
-            woke_late: list[int] = []
-            handed: dict[int, tuple[bool, float]] = {}
-            expected: dict[int, float] = {}
-
-            def oversleep_once(deadline_ns: int) -> None:
-                if loop._k >= 30 and not woke_late:
-                    woke_late.append(loop._k)  # the SYNC this sleep is for
-                    deadline_ns += int(0.7 * period)
-                real_sleep(deadline_ns)
-
-            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: float = 0, next_late_ns: float = 0) -> Any:
-                handed[t_ns // period] = (counts is not None, late_ns)
-                expected[t_ns // period] = next_late_ns
-                return real_step(t_ns, counts, applied, late_ns, next_late_ns)
-
-            loop._sleep_until = oversleep_once  # type: ignore[method-assign]
-            loop._step = step  # type: ignore[method-assign]
-            result = loop.run()
-    finally:
-        sim.close()
-        thread.join(5)
-    k = woke_late[0]
-    syncs = [m.counter for m in _decoded(sniffer, hil) if type(m).__name__ == "Sync"]
-    sniffer.shutdown()
-    assert k % 256 in syncs[1:]  # sent, late
-    assert result.timing["late_samples"] >= 1
-    measured, late_ns = handed[k]
-    # the late SYNC was expected that late: its command was computed after the late wake-up
-    assert expected[k - 1] >= 0.7 * period
+    hands the controller that sample with its time (``late_ns`` ≥ 0.7 periods), the command before
+    it was computed expecting it that late, and the other samples are on time."""
+    run = _oversleeping_once(tmp_path, 0.7)
+    period, k, handed = run.period_ns, run.k, run.handed
+    if k % 256 not in run.syncs[1:]:
+        # (a loaded machine can add the 0.3 periods that make it a stall: coasted, as the test above)
+        assert run.result.timing["overruns"] >= 1 and handed[k - 1][2] >= 0.7 * period
+        return
+    # sent, late
+    assert run.result.timing["late_samples"] >= 1
+    assert handed[k - 1][2] >= 0.7 * period  # computed after the late wake-up, for a SYNC that late
+    measured, late_ns, _ = handed[k]
     # (on a loaded machine its answer may miss the collect: the sample then coasts, with no time to say)
     if measured:
         assert 0.7 * period <= late_ns < period
-    assert sum(1 for m, late in handed.values() if m and late < period // 2) >= 10  # the others on time
+    assert sum(1 for m, late, _ in handed.values() if m and late < period // 2) >= 10  # the others on time
 
 
 def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) -> None:
@@ -426,10 +423,8 @@ def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) 
     try:
         with CanDrivePair(can.Bus(interface="virtual", channel=channel), hil.protocol) as pair:
             loop = ControlLoop(cfg, hil, "straight", pair, duration_s=0.2, install_signal_handlers=False)
-            real_send, real_step = pair.send_cycle, loop._step
+            real_send = pair.send_cycle
             preempted: list[int] = []
-            handed: dict[int, bool] = {}
-            lateness: dict[int, int] = {}
 
             def preempted_once(command: Any, k: int) -> Any:
                 if k >= 30 and not preempted:  # (a loaded machine may have coasted cycle 30 itself)
@@ -437,13 +432,8 @@ def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) 
                     time.sleep(0.7 * loop.period_ns / 1e9)
                 return real_send(command, k)
 
-            def step(t_ns: int, counts: Any, applied: Any = None, late_ns: float = 0, next_late_ns: float = 0) -> Any:
-                handed[t_ns // loop.period_ns] = counts is not None
-                lateness[t_ns // loop.period_ns] = late_ns
-                return real_step(t_ns, counts, applied, late_ns, next_late_ns)
-
             pair.send_cycle = preempted_once  # type: ignore[method-assign]
-            loop._step = step  # type: ignore[method-assign]
+            handed = _handed(loop)
             result = loop.run()
     finally:
         sim.close()
@@ -451,11 +441,11 @@ def test_a_sync_sent_half_a_period_late_is_measured_at_its_time(tmp_path: Path) 
     # (on a loaded machine the answer to a SYNC sent that late may not be in by the collect: it is then
     # a missed feedback, and the sample coasts all the same)
     assert preempted and result.timing["late_samples"] + result.timing["missed_feedback"] >= 1
-    k = preempted[0]
-    if handed[k]:  # (its answer may miss the collect on a loaded machine: a missed feedback, coasted)
-        assert lateness[k] >= 0.7 * loop.period_ns
+    measured, late_ns, _ = handed[preempted[0]]
+    if measured:  # (its answer may miss the collect on a loaded machine: a missed feedback, coasted)
+        assert late_ns >= 0.7 * loop.period_ns
         assert result.timing["late_samples"] >= 1
-    assert sum(handed.values()) >= 10  # the other cycles' samples were used
+    assert sum(m for m, _, _ in handed.values()) >= 10  # the other cycles' samples were used
 
 
 def test_real_time_wakes_once_a_period_and_never_waits_on_the_bus_in_one(tmp_path: Path) -> None:
