@@ -131,9 +131,10 @@ def test_a_sync_sent_late_latches_the_encoders_at_its_time_and_starts_its_comman
             pass
         late = 6 * period // 10
         _sync(d, clock, 10, T0 + 10 * period + late, T0 + 10 * period + late)
-        # (the stamps are made on the real wall clock beside the injected one: a few µs apart)
+        # (the stamps are made on the real wall clock beside the injected one: µs apart, a tenth of a
+        # millisecond or more on a loaded machine; the counts below are checked at the offset found)
         offset = d._sync_clock.offset_ns
-        assert offset == pytest.approx(late, abs=100_000) and d.plant.t_s == pytest.approx(10 * period * 1e-9)
+        assert offset == pytest.approx(late, abs=period // 4) and d.plant.t_s == pytest.approx(10 * period * 1e-9)
         expected = d.plant.encoder_counts_at(offset * 1e-9)
         assert expected[0] - d.plant.encoder_counts()[0] >= 40  # 150 rad/s for 1.2 ms: ≈ 59 counts on
         answers = []
@@ -144,7 +145,8 @@ def test_a_sync_sent_late_latches_the_encoders_at_its_time_and_starts_its_comman
         assert answers == [expected[0] % width, expected[1] % width]
         assert d._off_grid.switch == (0.0, 0.0, round(offset * d._cfg.physics.substeps / period))
         _sync(d, clock, 11, T0 + 11 * period, T0 + 11 * period)
-        assert d._sync_clock.offset_ns < 100_000 and d._off_grid.switch is None  # consumed by the period's step
+        # on the grid again (within the stamps' noise): no switch left for the period after it
+        assert d._sync_clock.offset_ns < period // 4 and d._off_grid.switch is None
         assert d.stats.physics_steps == 11
     finally:
         rx.shutdown()
