@@ -119,21 +119,16 @@ def interval_table(model: WheelModel) -> tuple[tuple[float, ...], ...]:
     """Rows 0 … 2·INTERVAL_STEPS of [F | G] (flat, as ``observer_propagate`` takes it) for an interval
     of ``i / INTERVAL_STEPS`` periods; row :data:`NOMINAL_INTERVAL` is the model's own, bit for bit."""
     rows = list(_off_grid_rows(model.coeffs, model.period_s))
-    f, g = augmented(model)
-    rows[NOMINAL_INTERVAL] = tuple(float(v) for r in range(3) for v in (*f[r], g[r]))
+    rows[NOMINAL_INTERVAL] = flat_fg(model)
     return tuple(rows)
 
 
 @functools.lru_cache(maxsize=16)
 def _off_grid_rows(coeffs: MotorCoefficients, period_s: float) -> tuple[tuple[float, ...], ...]:
     # 513 matrix exponentials (≈ 40 ms): once per motor model and period, not per controller
-    rows = []
-    for i in range(N_INTERVALS):
-        phi, gamma = discretize(coeffs, period_s * i / INTERVAL_STEPS)
-        f = np.eye(4)
-        f[:3, :3], f[:3, 3] = phi, gamma
-        rows.append(tuple(float(v) for r in range(3) for v in (*f[r], gamma[r])))
-    return tuple(rows)
+    intervals_s = [period_s * i / INTERVAL_STEPS for i in range(N_INTERVALS)]
+    # (augmented reads the matrices only: the model's encoder and limit do not matter here)
+    return tuple(flat_fg(WheelModel(coeffs, t, *discretize(coeffs, t), 1.0, 0.0)) for t in intervals_s)
 
 
 # Gains for a measurement after up to this many periods without one (coasted: lost feedback, a stall
@@ -179,6 +174,12 @@ def augmented(model: WheelModel) -> tuple[NDArray[np.float64], NDArray[np.float6
     return f, g
 
 
+def flat_fg(model: WheelModel) -> tuple[float, ...]:
+    """Rows 0..2 of [F | G] (:func:`augmented`) as plain floats, as ``observer_propagate`` takes them."""
+    f, g = augmented(model)
+    return tuple(float(v) for i in range(3) for v in (*f[i], g[i]))
+
+
 # The observer's per-cycle arithmetic on plain floats: WheelObserver and the compiled offline loop
 # (spray_hil/offline_kernel.py) call the same two functions. ``fg`` is rows 0..2 of [F | G], flat
 # (f00, f01, f02, f03, g0, f10, ...); ``gain`` the Kalman gain.
@@ -217,10 +218,10 @@ class WheelObserver:
     """
 
     def __init__(self, model: WheelModel, cfg: ObserverConfig) -> None:
-        f, g = augmented(model)
-        # rows 0..2 of [F | G], flat: (f00, f01, f02, f03, g0, f10, ...)
-        self._fg = tuple(float(v) for i in range(3) for v in (*f[i], g[i]))
-        self.intervals = interval_table(model)  # [F | G] by sample interval (interval_index)
+        # rows 0..2 of [F | G], flat: (f00, f01, f02, f03, g0, f10, ...); then by sample interval
+        # (interval_index), the period's own at NOMINAL_INTERVAL
+        self._fg = flat_fg(model)
+        self.intervals = interval_table(model)
         # by gap (kalman_gains): a measurement after `gap` coasted periods is corrected with row `gap`
         self.gains: tuple[tuple[float, float, float, float], ...] = tuple(
             (float(k0), float(k1), float(k2), float(k3)) for k0, k1, k2, k3 in kalman_gains(model, cfg))
@@ -246,8 +247,7 @@ class WheelObserver:
         gap = self.gap
         gain = self.gains[gap if gap < self._last_gap else self._last_gap]
         self.gap = 0
-        fg = self._fg if interval == NOMINAL_INTERVAL else self.intervals[interval]
-        z = self._z = observer_update(fg, gain, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
+        z = self._z = observer_update(self.intervals[interval], gain, z0, z1, z2, z3, counts, self._rad_per_count, applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])
 
     def coast(self, applied_v: float) -> WheelEstimate:
@@ -270,9 +270,6 @@ class WheelObserver:
 
     def predict(self, applied_v: float, interval: int = NOMINAL_INTERVAL) -> WheelEstimate:
         """z(k+1|k) for the voltage that acts over the coming period (``interval``: until the next SYNC, as in :meth:`update`)."""
-        if interval != NOMINAL_INTERVAL:
-            z0, z1, z2, z3 = self._z
-            p = observer_propagate(self.intervals[interval], z0, z1, z2, z3, applied_v)
-            return WheelEstimate(p[0], p[1], p[2], p[3])
-        z = self._propagate(applied_v)
+        z0, z1, z2, z3 = self._z
+        z = observer_propagate(self.intervals[interval], z0, z1, z2, z3, applied_v)
         return WheelEstimate(z[0], z[1], z[2], z[3])

@@ -1,6 +1,6 @@
 """What the controller's model should assume while the loop coasts: an offline experiment.
 
-When the real-time loop coasts a period (a stall of its process, or a wake-up half a period late:
+When the real-time loop coasts a period (a stall of its process of a period or more:
 ``ControlLoop._coast``), no SYNC goes out, so the drives latch nothing and hold the output they
 latched last. The loop's controller steps its model meanwhile. Two ways to drive that model:
 

@@ -236,8 +236,8 @@ class VirtualCia402Drives:
             # the positions latch at the SYNC's time on the wire (``timestamp``, the bus's stamp),
             # not at our handling of it: see VirtualDrives._on_sync
             self._sync_clock.on_sync(bus_time_ns(round(timestamp * 1e9), now, self._clock))
-            self._latched = self._off_grid.sample(self._sync_clock.offset_ns)  # the TPDOs' positions
         self._first_sync = False
+        self._latched = self._off_grid.sample(self._sync_clock.offset_ns)  # the TPDOs' positions (on the grid in lockstep)
         try:
             self._transmit_tpdos()
         finally:

@@ -238,7 +238,6 @@ class VirtualDrives:
         """``stamp_ns``: the bus's CLOCK_REALTIME stamp of the SYNC (0: none), mapped by
         :func:`~spray_hil.virtual_bus.serving.bus_time_ns`."""
         self.stats.syncs += 1
-        counts = None
         if self._time_mode == "lockstep":
             if not self._first_sync:
                 self._physics_step()
@@ -252,12 +251,10 @@ class VirtualDrives:
             if self._stall is not None:
                 self._stall.on_sync(now_ns, at_ns)
             self._sync_clock.on_sync(at_ns, msg.counter)
-            # off the plant's grid (sent late) the encoders latch there, and the voltages before this
-            # SYNC's command hold that far into the next period
-            counts = self._off_grid.sample(self._sync_clock.offset_ns)
         self._first_sync = False
-        if counts is None:
-            counts = self.plant.encoder_counts()
+        # off the plant's grid (a SYNC sent late; never in lockstep) the encoders latch there, and the
+        # voltages before this SYNC's command hold that far into the next period
+        counts = self._off_grid.sample(self._sync_clock.offset_ns)
         currents = self.plant.currents_a()
         self._apply_glitches(now_ns)
         if self._raw:  # the outbox is the batch; it leaves below, before anything else is done

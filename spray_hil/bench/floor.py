@@ -48,8 +48,8 @@ def bare_loop(rate_hz: float, duration_s: float, spin_ns: int = 0) -> dict[str, 
         "lateness_us": {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
                         "max": float(us.max())},
         "late_periods": int(np.count_nonzero(late >= period_ns)),
-        # the threshold of the rig's late skips (a SYNC that would leave half a period late coasts):
-        # the machine's own count beside the rig's, like for like
+        # the class of the rig's late_samples (SYNCs sent half a period late or more): the machine's
+        # own count beside the rig's, like for like
         "late_half_periods": int(np.count_nonzero(late >= period_ns // 2)),
         "cpu_us_per_cycle": cpu_ns / n / 1e3,
     }

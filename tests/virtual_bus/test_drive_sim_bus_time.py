@@ -127,8 +127,6 @@ def test_a_sync_sent_late_latches_the_encoders_at_its_time_and_starts_its_comman
         for k in range(10):
             _sync(d, clock, k, T0 + k * period, T0 + k * period)
         d.plant.x[2] = d.plant.x[3] = 150.0  # both shafts turning (rad/s)
-        while rx.recv(timeout=0) is not None:
-            pass
         late = 6 * period // 10
         _sync(d, clock, 10, T0 + 10 * period + late, T0 + 10 * period + late)
         # (the stamps are made on the real wall clock beside the injected one: µs apart, a tenth of a
@@ -140,7 +138,7 @@ def test_a_sync_sent_late_latches_the_encoders_at_its_time_and_starts_its_comman
         answers = []
         while (msg := rx.recv(timeout=0.05)) is not None:
             m = decode(message_to_frame(msg), d._protocol)
-            if isinstance(m, Feedback):
+            if isinstance(m, Feedback) and m.cycle_echo == 10:  # SYNC 10's answers (the earlier ones wait too)
                 answers.append(m.counts_raw)
         assert answers == [expected[0] % width, expected[1] % width]
         assert d._off_grid.switch == (0.0, 0.0, round(offset * d._cfg.physics.substeps / period))
