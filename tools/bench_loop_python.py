@@ -11,11 +11,16 @@ buses: the controller's ``send_raw`` hands the frames straight to the real
 controller's ``recv_raw``. The drives' share is measured around their call and subtracted.
 Recorder (its own process, fed through its pipe) and telemetry (Zenoh on loopback) as in a run.
 
-    python tools/bench_loop_python.py [--cycles 20000] [--repeat 5] [--no-sinks] [--json]
+    python tools/bench_loop_python.py [--cycles 20000] [--repeat 5] [--no-sinks] [--sleep-us 0] [--json]
 
 Prints, per repetition and as the median, the loop thread's CPU per cycle minus the drives' (µs),
 beside a floor measured in the same run (a bare Python loop of the same number of iterations
 that does one function call and one list append per cycle).
+
+``--sleep-us N``: each cycle ends with a sleep of N µs, as a real-time cycle does (the same work,
+in one process, nothing else of ours running while it sleeps). The sleeps' own CPU — N µs sleeps
+alone, as many, measured in the same repetition — is subtracted: what is left is the cycle's Python
+after a sleep, beside the same Python hot (``--sleep-us 0``).
 """
 
 from __future__ import annotations
@@ -94,7 +99,7 @@ def _config(tmp: Path) -> Config:
         "time_mode": "lockstep", "startup_timeout_s": 1.0, "lockstep_feedback_timeout_s": 1.0}}))
 
 
-def run_once(cycles: int, sinks: bool, tmp: Path) -> dict[str, float]:
+def run_once(cycles: int, sinks: bool, tmp: Path, sleep_s: float = 0.0) -> dict[str, float]:
     from spray_hil.drivers.can_drive import CanDrivePair
     from spray_hil.runtime.loop import ControlLoop
     from spray_hil.virtual_bus.drive_sim import VirtualDrives
@@ -123,6 +128,8 @@ def run_once(cycles: int, sinks: bool, tmp: Path) -> dict[str, float]:
     def on_cycle(k: int, _out: object) -> None:
         if k == warm or k == last:  # start-up (heartbeat waits, first calls) is left out
             marks[k] = (time.thread_time_ns(), drive_end.serve_ns)
+        if sleep_s:
+            time.sleep(sleep_s)
 
     loop = ControlLoop(cfg, hil, "straight", pair, duration_s=(last + 1) / rate, telemetry=telemetry,
                        recorder=recorder, install_signal_handlers=False, on_cycle=on_cycle)
@@ -136,6 +143,14 @@ def run_once(cycles: int, sinks: bool, tmp: Path) -> dict[str, float]:
             recorder.close()
     (t0, d0), (t1, d1) = marks[warm], marks[last]
     return {"controller_us": ((t1 - t0) - (d1 - d0)) / cycles / 1e3, "drives_us": (d1 - d0) / cycles / 1e3}
+
+
+def sleeps_once(cycles: int, sleep_s: float) -> float:
+    """CPU per ``time.sleep(sleep_s)`` alone (µs): the wake-ups' share, subtracted with ``--sleep-us``."""
+    t0 = time.thread_time_ns()
+    for _ in range(cycles):
+        time.sleep(sleep_s)
+    return (time.thread_time_ns() - t0) / cycles / 1e3
 
 
 def floor_once(cycles: int) -> float:
@@ -155,21 +170,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=20000)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-sinks", action="store_true", help="without the flight recorder")
+    ap.add_argument("--sleep-us", type=float, default=0.0, help="sleep this long at the end of each cycle")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.cycles < 100 or args.repeat < 1:
         ap.error("--cycles must be >= 100 and --repeat >= 1")
+    if not 0 <= args.sleep_us <= 100_000:
+        ap.error(f"--sleep-us must be within 0..100000, got {args.sleep_us:g}")
+    sleep_s = args.sleep_us / 1e6
     rows = []
     with tempfile.TemporaryDirectory(prefix="spray-hil-loopbench-") as tmp:
         for i in range(args.repeat):
-            r = run_once(args.cycles, not args.no_sinks, Path(tmp) / str(i))
+            r = run_once(args.cycles, not args.no_sinks, Path(tmp) / str(i), sleep_s)
+            if sleep_s:
+                r["sleeps_us"] = sleeps_once(args.cycles, sleep_s)
+                r["controller_us"] -= r["sleeps_us"]
             r["floor_us"] = floor_once(args.cycles)
             rows.append(r)
             if not args.json:
                 print(f"run {i}: controller {r['controller_us']:.1f} µs/cycle, drives {r['drives_us']:.1f}, "
                       f"floor {r['floor_us']:.3f}", file=sys.stderr)
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-    out = {"cycles": args.cycles, "repeat": args.repeat, "sinks": not args.no_sinks, "median": med, "runs": rows}
+    out = {"cycles": args.cycles, "repeat": args.repeat, "sinks": not args.no_sinks, "sleep_us": args.sleep_us,
+           "median": med, "runs": rows}
     print(json.dumps(out) if args.json else f"median: controller {med['controller_us']:.1f} µs/cycle of Python, "
           f"drives {med['drives_us']:.1f}, floor {med['floor_us']:.3f}")
     return 0
