@@ -394,6 +394,16 @@ class CompiledController:
         self._started = False
         self.reset((0, 0))
 
+    def kernel_arrays(self) -> tuple[Any, Any, Any, Any, Any]:
+        """The cycle's arrays, ``(state, constants, segments, fuzzy table, output)``: a compiled caller
+        that runs :func:`controller_cycle` on them (spray_hil/cycle_kernel.py) steps this controller."""
+        return self._cs, self._cp, self._segments, self._table, self._out
+
+    @property
+    def started(self) -> bool:
+        """Whether a cycle with counts has run since the last reset."""
+        return self._started
+
     @property
     def pose(self) -> Pose:
         """The odometry estimate at the last cycle's t_k."""
