@@ -240,6 +240,34 @@ def supports_raw(bus: can.BusABC | None) -> bool:
 
 
 @runtime_checkable
+class SupportsRecords(Protocol):
+    """A raw-frame bus whose frames are fixed-size records a compiled cycle reads and writes as bytes
+    (the ``sprayhub`` interface: :data:`~spray_hil.raw_codec_kernel.HUB_RECORD`).
+
+    ``record_layout`` is ``(size, data offset, stamp offset or -1)`` and ``record_struct`` a
+    :class:`struct.Struct` that unpacks a record into a :data:`~spray_hil.frames.RawFrame`.
+    ``recv_records_into(buf)`` copies the whole records received so far into ``buf`` without
+    waiting and returns their bytes (−1: frames already taken out as messages wait first: read
+    them the ordinary way); ``unread_records(data)`` puts records back in front, for the next
+    read of any kind; ``send_records(data)`` writes records in one call.
+    """
+
+    record_layout: tuple[int, int, int]
+    record_struct: Any
+
+    def recv_records_into(self, buf: memoryview) -> int: ...
+
+    def unread_records(self, data: memoryview) -> None: ...
+
+    def send_records(self, data: memoryview) -> None: ...
+
+
+def supports_records(bus: can.BusABC | None) -> bool:
+    """Whether ``bus`` offers :class:`SupportsRecords` (answer kept per class)."""
+    return bus is not None and _has(bus, SupportsRecords)
+
+
+@runtime_checkable
 class SupportsBoundedRead(Protocol):
     """A raw-frame bus that reads one frame per system call (SocketCAN) and can stop early.
 

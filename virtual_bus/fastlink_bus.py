@@ -155,6 +155,48 @@ class SprayHubBus(can.BusABC):
         elif records:
             self._write(b"".join(records))
 
+    # ------------------------------------------------- records for a compiled cycle
+    #: the records as bytes (spray_hil.raw_codec_kernel.HUB_RECORD): size, data offset, stamp offset
+    record_layout: tuple[int, int, int] = (RECORD_SIZE, 16, 8)
+    record_struct = RECORD
+
+    def recv_records_into(self, buf: memoryview) -> int:
+        """The whole records received so far copied into ``buf`` without waiting (drivers/transport.py
+        ``SupportsRecords``): their bytes, or −1 while messages taken out by ``recv`` wait (read those
+        first, the ordinary way). A record's part, and what does not fit, stay for the next read."""
+        if self._queue:
+            return -1
+        pending = self._pending
+        have = len(pending)
+        if have > len(buf):
+            return -1
+        if have:
+            buf[:have] = pending
+        try:
+            got = self._sock.recv_into(buf[have:])
+        except BlockingIOError:
+            got = -1
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+        if got == 0 and len(buf) > have:
+            raise can.CanOperationError(f"{self.channel_info}: the hub closed the connection")
+        total = have + max(got, 0)
+        usable = total - total % RECORD_SIZE
+        if have or usable != total:
+            self._pending = bytearray(buf[usable:total])
+        return usable
+
+    def unread_records(self, data: memoryview) -> None:
+        """Records back in front of whatever is still to be read (the next read of any kind sees them first)."""
+        self._pending[:0] = data
+
+    def send_records(self, data: memoryview) -> None:
+        """Whole records in one write (inside :meth:`batch`, into the batch)."""
+        if self._batch is not None:
+            self._batch.append(bytes(data))
+            return
+        self._write(data)  # type: ignore[arg-type]
+
     def recv_raw(self, timeout: float | None) -> list[RawFrame]:
         """Every whole frame already received, waiting up to ``timeout`` s for the first.
 
