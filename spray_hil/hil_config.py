@@ -98,6 +98,11 @@ class LoopConfig(Frozen):
     # busy-waiting burns the CPU the robot's small computer does not have; SCHED_FIFO
     # (hil.realtime) gives a punctual wake-up without it
     spin_us: int = Field(0, ge=0, le=5000, description="busy-wait this long before each deadline")
+    # the interpreter's work of a cycle, compiled, is a fraction of its CPU (docs/performance.md,
+    # "Thirteenth round"); any cycle that is not plain still runs in Python, so this is a speed switch
+    compiled_cycle: bool = Field(True, description=(
+        "real time: a plain cycle (both answers in, nothing else on the bus) as one compiled call where the "
+        "link (sprayhub), the controller and numba allow; false: every cycle in Python"))
     # the figures of a run show its last minute; the MCAP file is the full record and the metrics
     # are streamed (spray_hil/streaming.py), so nothing else the loop keeps grows with the run
     trace_window_s: float = Field(60.0, gt=0, le=600, description="the last this many seconds are kept for figures")

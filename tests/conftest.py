@@ -30,6 +30,7 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 # whole modules that start processes
 _PROCESS_MODULES = {
     "runtime/test_hil.py",
+    "drivers/test_cycle_lane.py",
     "runtime/test_rig.py",
     "bench/test_flood.py",
     "safety/test_safety_watchdog.py",
@@ -82,6 +83,7 @@ _SLOW_TESTS = {
 # real-time rigs: run alone, after the parallel part
 _REALTIME_MODULES = {
     "runtime/test_hil.py",
+    "drivers/test_cycle_lane.py",
     "safety/test_safety_watchdog.py",
     "safety/test_safety_supervise.py",
     "telemetry_e2e/test_e2e_disk_full.py",
@@ -93,14 +95,16 @@ _REALTIME_TESTS = {
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Build (or load) the HIL loop's compiled controller cycle once, in the main process, before any
+    """Build (or load) the HIL loop's compiled controller cycle (and plain real-time cycle) once, in the main process, before any
     worker or child process starts: on a fresh clone numba's cache is empty, and every controller
     process started before it is written would compile it again (seconds each, on a loaded machine)."""
     if hasattr(config, "workerinput"):  # an xdist worker: the main process has done it
         return
     from spray_hil.controller_kernel import compiled_controller_cycle
+    from spray_hil.cycle_kernel import compiled_lane_cycle
 
     compiled_controller_cycle()
+    compiled_lane_cycle()  # the real-time loop's plain cycle, likewise
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

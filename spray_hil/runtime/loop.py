@@ -56,6 +56,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from spray_hil.drivers.base import DrivePair, WheelCommand, WheelFeedback
+from spray_hil.drivers.cycle_lane import CycleLane
 from spray_hil.config import Config, ScenarioName
 from spray_hil.controller import ControlOutput, DriveOutput
 from spray_hil.controller_kernel import FLAT_FAULT, FLAT_NONFINITE, flat_step, make_controller, output_of_flat
@@ -103,6 +104,9 @@ class ControlLoop(LoopSafety):
         self._step = flat_step(self.controller)
         self.period_ns = cfg.controller.period_ns
         self.lockstep = hil.loop.time_mode == "lockstep"
+        # real time: the plain cycle as one compiled call where the link and controller allow (built,
+        # or loaded from numba's cache, here); every other cycle, and lockstep, in Python
+        self._lane = None if self.lockstep or not hil.loop.compiled_cycle else CycleLane.for_pair(drives, self.controller)
         self._stop_reason = ""
         self._stop = threading.Event()
         self._rad_per_count = TWO_PI / cfg.drive.encoder_counts_per_rev
@@ -161,6 +165,8 @@ class ControlLoop(LoopSafety):
                 stop = exc
                 self._declare_fault(exc)
             finally:
+                if self._lane is not None:
+                    self._lane.release()  # the driver's own state for the safe stop's frames
                 self._safe_stop()
         result = self._result(run, stop)
         self.last_result = result  # also after a safety stop: what ran until then is still worth reporting
@@ -280,6 +286,9 @@ class ControlLoop(LoopSafety):
         # a stall past the limit stops before anything is judged on bookkeeping it froze (the drives'
         # heartbeats wait unread in the socket, and would look a stall's length old)
         self._check_stall(start_ns - deadline_ns)
+        lane = self._lane
+        if lane is not None and k > run.k0 and run.sent_k == k and self._lane_period(run, lane, k, deadline_ns, start_ns):
+            return
         got_feedback = self._collect(run, start_ns) if k > run.k0 else True
         late_ns = 0
         if k > run.k0 and got_feedback:
@@ -301,6 +310,61 @@ class ControlLoop(LoopSafety):
             self._catch_up_to_send(run)
             self._send(run)
         self._record(run, k, deadline_ns, start_ns, got_feedback, out)
+
+    def _lane_period(self, run: LoopRun, lane: CycleLane, k: int, deadline_ns: int, start_ns: int) -> bool:
+        """:meth:`_period` after its wake-up with collect, control and the codec as one compiled call
+        (:class:`~spray_hil.drivers.cycle_lane.CycleLane`); the same checks, books and sends around it.
+
+        False: the cycle is not a plain one (a heartbeat or another frame came with the answers, one
+        is missing or stale, a drive is in FAULT); nothing was changed, :meth:`_period` runs it.
+        """
+        period = self.period_ns
+        sent_ns = lane.sync_sent_ns
+        late_ns = sent_ns - (run.t0_ns + k * period)
+        send_delay = run.send_delay_ns
+        delay = sent_ns - run.wake_ns
+        if 0 <= delay < period // 2:
+            send_delay += (delay - send_delay) * SEND_DELAY_GAIN
+        try:
+            if not lane.step(k, k * period, late_ns, start_ns - deadline_ns + send_delay):
+                return False
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", start_ns) from exc
+        fb = run.fb = lane.feedback(k)
+        self._last_feedback_ns = fb.received_ns
+        run.missed = 0
+        if late_ns >= period // 2:
+            run.late_samples += 1
+        run.send_delay_ns = send_delay
+        run.wake_ns = start_ns
+        if k % self._health_every == 0:
+            self._check_heartbeats(start_ns)
+        out = lane.output()
+        if lane.held:
+            run.stale_commands += 1
+        if out[FLAT_NONFINITE]:
+            raise SafetyStop("controller", FLAT_FAULT, start_ns)
+        self._check_estimate(run, out, start_ns)
+        run.command = WheelCommand(out[0], out[1])
+        run.k += 1
+        if run.k < run.n:
+            next_deadline_ns = run.t0_ns + run.k * period
+            if lane.refused or time.monotonic_ns() - next_deadline_ns >= period:
+                # a stall since the wake-up (coast, as _catch_up_to_send does), or a voltage the
+                # codec refuses (the driver's path says why): what the lane encoded is not sent
+                lane.discard()
+                self._catch_up(run, next_deadline_ns)
+                self._send(run)
+            else:
+                try:
+                    lane.send(run.k)
+                except BusError as exc:
+                    raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
+                run.sent_k = run.k
+        else:
+            lane.discard()  # the run's last sample: nothing is sent after it (the safe stop's frames follow)
+        self._record(run, k, deadline_ns, start_ns, True, out)
+        return True
 
     def _catch_up_to_send(self, run: LoopRun) -> None:
         """Before SYNC ``run.k`` leaves: if its deadline is a period or more behind, coast the periods
@@ -446,6 +510,8 @@ class ControlLoop(LoopSafety):
             "missed_feedback": run.total_missed,
             "stale_commands": run.stale_commands,
             "late_samples": run.late_samples,
+            # real time: cycles run as one compiled call (drivers/cycle_lane.py), the rest in Python
+            "compiled_cycles": 0 if self._lane is None else self._lane.taken,
             "startup_syncs": self.startup_syncs,
             **books.timing(),
             "cpu_us_per_cycle": cpu / max(cycles, 1) / 1e3,

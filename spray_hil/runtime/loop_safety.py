@@ -93,25 +93,29 @@ class LoopSafety:
                     raise SafetyStop("drive_fault", f"{side} drive reports FAULT: {describe_faults(flags)}", start_ns)
         # heartbeats come every 100 ms: looking every ~10 ms bounds detection and spares the loop
         if not self.lockstep and self._k % self._health_every == 0:
-            try:
-                nodes = self.drives.health().nodes
-            except BusError as exc:
-                raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
-            for side, node in zip(("left", "right"), nodes):
-                if node.last_heartbeat is None or node.heartbeat_alive:
-                    continue
-                # a silent drive (no feedback either) stops the run at the driver's bound (1.5
-                # heartbeat periods); a drive still answering every SYNC is only declared lost when
-                # more of its heartbeats are missing in a row than lost frames explain
-                # (HEARTBEATS_LOST_TOLERATED)
-                fb_age = node.feedback_age_ns
-                silent = fb_age is None or fb_age > self.silence_limit_ns
-                assert node.heartbeat_age_ns is not None
-                if silent or node.heartbeat_age_ns > self.heartbeat_loss_limit_ns:
-                    raise SafetyStop(
-                        "drive_fault", f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago"
-                        f"{', no feedback either' if silent else ''})", start_ns,
-                    )
+            self._check_heartbeats(start_ns)
+
+    def _check_heartbeats(self, start_ns: int) -> None:
+        """A drive whose heartbeat stopped (real time, every ``_health_every`` cycles): a safety stop."""
+        try:
+            nodes = self.drives.health().nodes
+        except BusError as exc:
+            raise SafetyStop("bus_lost", f"bus link lost: {exc}", time.monotonic_ns()) from exc
+        for side, node in zip(("left", "right"), nodes):
+            if node.last_heartbeat is None or node.heartbeat_alive:
+                continue
+            # a silent drive (no feedback either) stops the run at the driver's bound (1.5
+            # heartbeat periods); a drive still answering every SYNC is only declared lost when
+            # more of its heartbeats are missing in a row than lost frames explain
+            # (HEARTBEATS_LOST_TOLERATED)
+            fb_age = node.feedback_age_ns
+            silent = fb_age is None or fb_age > self.silence_limit_ns
+            assert node.heartbeat_age_ns is not None
+            if silent or node.heartbeat_age_ns > self.heartbeat_loss_limit_ns:
+                raise SafetyStop(
+                    "drive_fault", f"{side} drive heartbeat lost (last {node.heartbeat_age_ns / 1e6:.0f} ms ago"
+                    f"{', no feedback either' if silent else ''})", start_ns,
+                )
 
     def _check_estimate(self, run: LoopRun, out: list[float], start_ns: int) -> None:
         """A diverged observer: an estimated motor speed beyond any the motor can reach, cycle after cycle.
