@@ -2,9 +2,10 @@
 
 :func:`spray_hil.cycle_kernel.lane_cycle` reads SYNC k's two answers from the link's records,
 steps the compiled controller and writes both commands and SYNC k+1; this module binds it to a
-drive pair on a record link (``SupportsRecords``: the hub's ``sprayhub`` interface) and keeps the
-driver's books as its own cycles would: the commands' alive counters, the encoder unwrapping,
-the cycle and feedback-age bookkeeping its health reports, the SYNC's send time, the taps.
+drive pair on a record link (``SupportsRecords``: the hub's ``sprayhub`` interface, SocketCAN's
+raw path) and keeps the driver's books as its own cycles would: the commands' alive counters, the
+encoder unwrapping, the cycle and feedback-age bookkeeping its health reports, the SYNC's send
+time, the taps.
 
 While the lane runs cycles it holds the counters and the unwrapping in its arrays
 (:meth:`CycleLane.acquire`); any cycle it does not take — a heartbeat in the batch, an answer

@@ -18,6 +18,12 @@ the two methods of :class:`~spray_hil.drivers.transport.SupportsRawFrames` on th
   frame keeps the kernel's receive stamp (``SO_TIMESTAMPNS``, CLOCK_REALTIME), the stamp the hub's
   binary link carries too.
 
+* :meth:`~SocketcanRawBus.recv_records_into`, :meth:`~SocketcanRawBus.unread_records`,
+  :meth:`~SocketcanRawBus.send_records` (:class:`~spray_hil.drivers.transport.SupportsRecords`):
+  the compiled real-time cycle's bytes (``drivers/cycle_lane.py``), each frame as the hub's link
+  carries it — its ``can_frame`` fields and the kernel's receive stamp in one 24-byte record — so
+  the one compiled cycle serves the robot's bus as it serves the hub's.
+
 Frames are :data:`~spray_hil.frames.RawFrame` tuples, SocketCAN's ``struct can_frame`` fields in
 its order. Kernel filters (``CAN_RAW_FILTER``) apply as before; should the kernel refuse them,
 python-can falls back to filtering in ``recv``, which this path does not do: the driver then sees
@@ -39,7 +45,7 @@ from can.interfaces.socketcan.socketcan import RECEIVED_ANCILLARY_BUFFER_SIZE, R
 
 from spray_hil.frames import RawFrame
 
-__all__ = ["BATCH_MAX", "CAN_FRAME", "CAN_MTU", "SocketcanRawBus", "pack_can_frame", "unpack_can_frame"]
+__all__ = ["BATCH_MAX", "CAN_FRAME", "CAN_MTU", "RECORD", "RECORDS_PER_READ", "SocketcanRawBus", "pack_can_frame", "unpack_can_frame"]
 
 #: ``struct can_frame``: can_id (with the EFF/RTR/ERR flag bits), len, __pad, __res0, len8_dlc, data[8];
 #: len8_dlc written as python-can writes it (the length again; the kernel reads it only for dlc 9..15)
@@ -47,6 +53,11 @@ CAN_FRAME: Final = struct.Struct("=IB2xB8s")
 CAN_MTU: Final = CAN_FRAME.size  # 16
 #: frames one :meth:`SocketcanRawBus.recv_raw` takes at most (the driver calls again for more)
 BATCH_MAX: Final = 64
+#: a frame as a compiled cycle's record (spray_hil.raw_codec_kernel.HUB_RECORD; the hub's binary link's
+#: layout): can_id, len, 3 bytes zero, the receive stamp (CLOCK_REALTIME ns), data[8] — a RawFrame packed
+RECORD: Final = struct.Struct("<IB3xq8s")
+#: the answers a compiled cycle waits for: a read for records stops after as many (one recvmsg each)
+RECORDS_PER_READ: Final = 2
 
 
 def pack_can_frame(can_id: int, data: bytes) -> bytes:
@@ -78,6 +89,54 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
     """python-can's SocketCAN bus with the raw-frame fast path (see the module docstring)."""
 
     skipped_fd_frames: int = 0
+    #: the compiled cycle's records (size, data offset, stamp offset): the hub link's layout
+    record_layout: tuple[int, int, int] = (RECORD.size, 16, 8)
+    record_struct = RECORD
+    _unread: tuple[RawFrame, ...] = ()
+
+    def recv_records_into(self, buf: memoryview) -> int:
+        """The frames already received, as records in ``buf`` without waiting: their bytes (at most
+        :data:`RECORDS_PER_READ` frames, one ``recvmsg`` each: a later heartbeat stays queued for the next
+        read); −1 while frames given back (:meth:`unread_records`) wait: read those the ordinary way."""
+        if self._unread:
+            return -1
+        recvmsg = self.socket.recvmsg
+        size = RECORD.size
+        n = 0
+        while n < RECORDS_PER_READ * size and n + size <= len(buf):
+            try:
+                buffer, ancillary, _flags, _addr = recvmsg(constants.CANFD_MTU, RECEIVED_ANCILLARY_BUFFER_SIZE,
+                                                           socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: failed to receive: {exc.strerror}", exc.errno) from exc
+            frame = unpack_can_frame(buffer, _stamp_ns(ancillary))
+            if frame is None:
+                if not buffer:  # a CAN socket never reads empty; a closed stand-in (tests) does
+                    raise can.CanOperationError(f"{self.channel_info}: the socket was closed")
+                self.skipped_fd_frames += 1
+                continue
+            RECORD.pack_into(buf, n, *frame)
+            n += size
+        return n
+
+    def unread_records(self, data: memoryview) -> None:
+        """Records back in front: the next :meth:`recv_raw` returns their frames first, in order."""
+        self._unread = (*RECORD.iter_unpack(data), *self._unread)
+
+    def send_records(self, data: memoryview) -> None:
+        """Records' frames in order, one write each, without waiting (:meth:`send_raw`'s errors)."""
+        send = self.socket.send
+        for can_id, length, _stamp, payload in RECORD.iter_unpack(data):
+            try:
+                sent = send(CAN_FRAME.pack(can_id, length, length, payload), socket.MSG_DONTWAIT)
+            except BlockingIOError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: transmit buffer full", exc.errno) from exc
+            except OSError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: failed to transmit: {exc.strerror}", exc.errno) from exc
+            if sent != CAN_MTU:
+                raise can.CanOperationError(f"{self.channel_info}: the kernel took {sent} of a frame's {CAN_MTU} bytes")
 
     def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """Standard-id data frames ``(arbitration_id, data)`` in order, one write each, without waiting.
@@ -116,6 +175,9 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
         sock = self.socket
         recvmsg = sock.recvmsg
         out: list[RawFrame] = []
+        if self._unread:  # frames a compiled cycle gave back come first
+            out.extend(self._unread[:max_frames])
+            self._unread = self._unread[max_frames:]
         waited = False
         while len(out) < max_frames:
             try:

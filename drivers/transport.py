@@ -242,7 +242,8 @@ def supports_raw(bus: can.BusABC | None) -> bool:
 @runtime_checkable
 class SupportsRecords(Protocol):
     """A raw-frame bus whose frames are fixed-size records a compiled cycle reads and writes as bytes
-    (the ``sprayhub`` interface: :data:`~spray_hil.raw_codec_kernel.HUB_RECORD`).
+    (:data:`~spray_hil.raw_codec_kernel.HUB_RECORD`: the ``sprayhub`` interface's own records, and
+    SocketCAN's raw path, which writes its frames and their kernel stamps in that layout).
 
     ``record_layout`` is ``(size, data offset, stamp offset or -1)`` and ``record_struct`` a
     :class:`struct.Struct` that unpacks a record into a :data:`~spray_hil.frames.RawFrame`.

@@ -26,8 +26,16 @@ from hypothesis import strategies as st
 
 from spray_hil.config import load_config_file
 from spray_hil.drivers.can_drive import CanDrivePair
-from spray_hil.drivers.socketcan_raw import BATCH_MAX, SocketcanRawBus, pack_can_frame, unpack_can_frame
-from spray_hil.drivers.transport import supports_bounded_read, supports_raw
+from spray_hil.cycle_kernel import compiled_lane_cycle
+from spray_hil.drivers.socketcan_raw import (
+    BATCH_MAX,
+    RECORD,
+    RECORDS_PER_READ,
+    SocketcanRawBus,
+    pack_can_frame,
+    unpack_can_frame,
+)
+from spray_hil.drivers.transport import supports_bounded_read, supports_raw, supports_records
 from spray_hil.protocol import DriveState, FaultFlags, Feedback, Heartbeat, encode_feedback, encode_heartbeat
 from spray_hil.runtime.loop import ControlLoop
 from spray_hil.runtime.rig import config_with_hil
@@ -263,3 +271,69 @@ def test_open_bus_gives_the_raw_socketcan_bus_where_socketcan_exists() -> None:
     with bus:
         assert isinstance(bus, SocketcanRawBus) and supports_raw(bus)
 
+
+
+def test_records_are_the_frames_with_the_kernels_stamp_two_a_read(
+        stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]]) -> None:
+    """A compiled cycle's read: the cycle's two answers as hub-link records; a third frame stays queued."""
+    bus, peer = _bus(stand_in_sockets)
+    with bus:
+        assert supports_records(bus) and bus.record_layout == (24, 16, 8)
+        before = time.time_ns()
+        frames = [(0x181, bytes(range(8))), (0x182, bytes(range(8, 16))), (0x701, b"\x05")]
+        for ident, data in frames:
+            peer.send(pack_can_frame(ident, data))
+        after = time.time_ns()
+        buf = np.zeros(64 * 24, np.uint8)
+        n = bus.recv_records_into(memoryview(buf))
+        assert n == 2 * 24 == RECORDS_PER_READ * RECORD.size
+        got = list(RECORD.iter_unpack(buf[:n].tobytes()))
+        assert [(i, d, p) for i, d, _, p in got] == [(0x181, 8, frames[0][1]), (0x182, 8, frames[1][1])]
+        assert all(before <= ts <= after for _, _, ts, _ in got)
+        # given back, they come first, then the frame still queued
+        bus.unread_records(memoryview(buf[:n]))
+        assert bus.recv_records_into(memoryview(buf)) == -1
+        batch = bus.recv_raw(0.0)
+        assert [(i, d) for i, d, _, _ in batch] == [(0x181, 8), (0x182, 8), (0x701, 1)]
+        assert [ts for _, _, ts, _ in batch[:2]] == [ts for _, _, ts, _ in got]
+        assert bus.recv_records_into(memoryview(buf)) == 0  # nothing left, and no wait
+
+
+def test_sent_records_are_the_raw_paths_frames(stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]]) -> None:
+    bus, peer = _bus(stand_in_sockets)
+    with bus:
+        frames = [(0x201, b"\x01\x02\x03\x04\x05\x06\x07"), (0x202, b"\x09\x08\x07\x06\x05\x04\x03"), (0x080, b"\x05\xa1")]
+        records = b"".join(RECORD.pack(i, len(d), 123, d) for i, d in frames)
+        bus.send_records(memoryview(records))
+        got = [peer.recv(100) for _ in frames]
+    assert got == [pack_can_frame(i, d) for i, d in frames]
+
+
+@pytest.mark.skipif(compiled_lane_cycle() is None, reason="numba is not installed: the compiled cycle is optional")
+def test_a_real_time_run_takes_its_plain_cycles_compiled_over_socketcan(
+    tmp_path: Path, stand_in_sockets: Callable[..., tuple[socket.socket, socket.socket]],
+) -> None:
+    """The robot's bus gets the compiled cycle too: a real-time run over the raw SocketCAN path, the
+    drives accepting every command whichever path sent it."""
+    cfg = load_config_file(config_with_hil("asr", out_dir=tmp_path, hil={
+        "loop": {"time_mode": "realtime", "warmup_s": 0.0, "feedback_timeout_fraction": 2.0,
+                 "max_missed_feedback": 50, "max_stall_s": 0.25},
+        "drive_logic": {"watchdog_timeout_ns": 300_000_000}, "realtime": {"enabled": False}}))
+    hil = cfg.hil
+    stand_in_sockets(both=True)
+    controller_bus = SocketcanRawBus(channel="can0")
+    drives = VirtualDrives(SocketcanRawBus(channel="can0"), cfg, "straight", hil.protocol, hil.drive_logic, "realtime")
+    thread = threading.Thread(target=drives.serve, daemon=True)
+    thread.start()
+    pair = CanDrivePair(controller_bus, hil.protocol)
+    try:
+        res = ControlLoop(cfg, hil, "straight", pair, duration_s=0.6, install_signal_handlers=False).run()
+    finally:
+        drives.close()
+        thread.join(5)
+        pair.close()
+    assert res.fault == ""
+    assert res.timing["compiled_cycles"] > 0.5 * res.cycles
+    summary = drives.summary()
+    for node in summary["nodes"]:  # type: ignore[union-attr]
+        assert node["rejected"] == {}, node
