@@ -166,6 +166,8 @@ def bench_once(config: str, rate: float, duration_s: float, *, emulate_bitrate: 
         # late (sent late, sampled then: the observer takes their time; the floor's late_half_periods)
         "stale_commands": timing.get("stale_commands"),
         "late_samples": timing.get("late_samples"),
+        # cycles run as one compiled call (drivers/cycle_lane.py); the rest ran in Python
+        "compiled_cycles": timing.get("compiled_cycles"),
         "jitter_us": timing.get("jitter_us"), "latency_us": timing.get("latency_us"),
         "compute_us": timing.get("compute_us"), "cpu_us_per_cycle": cpu_out,
         "floor": {"lateness_us": floor["lateness_us"], "late_periods": floor["late_periods"],

@@ -9,6 +9,7 @@ import pytest
 
 from spray_hil.bench.flood import FLOOD_ID, Flooder
 from spray_hil.bench.hil import bench_once
+from spray_hil.cycle_kernel import compiled_lane_cycle
 from spray_hil.runtime import rig
 
 
@@ -42,6 +43,9 @@ def test_bench_hil_with_a_flood_reports_the_flood_beside_the_loop(tmp_path) -> N
     assert out["cycles"] is not None and out["cycles"] > 0 and out["emulate_bitrate"]
     # the overruns' parts are reported beside them: the coasted late wake-ups are a part of the overruns
     assert "late_skips" not in out and out["stale_commands"] >= 0 and out["late_samples"] >= 0
+    # a flood on another id never reaches the controller (the hub filters): its plain cycles stay compiled
+    if compiled_lane_cycle() is not None:
+        assert 0 < out["compiled_cycles"] <= out["cycles"]
     assert out["safety_stop"] is None, out["safety_stop"]
     assert out["frames_routed"] > flood["frames_sent"] // 2  # the wire carried the flood too
     # the drives' physics beside the loop: a SYNC per cycle at least (the warm-up's too); the plant

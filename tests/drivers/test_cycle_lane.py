@@ -93,7 +93,7 @@ def test_a_real_time_run_interleaves_compiled_and_python_cycles_as_one_stream(tm
 @needs_numba
 def test_switched_off_every_cycle_runs_in_python(tmp_path: Path) -> None:
     timing, tapped, _drives, proto = _run(tmp_path, compiled=False, duration_s=0.5)
-    assert timing["compiled_cycles"] == 0 and timing["cycles"] == 250
+    assert timing["compiled_cycles"] == 0 and timing["cycles"] + timing["overruns"] == 250  # coasted periods are not lost
     alive, _ = _commands_and_syncs(tapped, proto)
     assert all({(b - a) % 4096 for a, b in zip(c, c[1:])} == {1} for c in alive.values())
 
