@@ -3,12 +3,13 @@
 Starts the attached hub + virtual drives (real time), runs the controller in this process with
 :class:`~spray_hil.runtime.loop.ControlLoop`'s steps wrapped in ``time.thread_time_ns`` (the loop
 thread's CPU) and ``time.monotonic_ns``, and prints per step its CPU and wall time per cycle. A
-wrapper costs well under a microsecond, so the figures are close to the unprofiled ones;
-``_sleep_until``'s CPU is the wake-up's. It also splits the process's CPU over the periods
-(every thread) into user and system time (``os.times``): the system share is the kernel's work
-charged to this process — its system calls, and waking the drives' process with each write.
-``tools/profile_cycle.py`` ranks functions (cProfile) instead; ``spray-hil bench hil`` is the
-unwrapped process total.
+wrapper costs about 1.5 µs here (a ``thread_time_ns`` read is ≈ 0.7 µs on this VM), so read the
+steps against each other and the unwrapped total from ``spray-hil bench hil``. ``_sleep_until``'s
+CPU is the wake-up's; ``_lane_period`` is the compiled plain cycle with the checks, books and sends
+around it (its ``lane.*`` parts and ``_record`` inside it). It also splits the process's CPU over
+the periods (every thread) into user and system time (``os.times``): the system share is the
+kernel's work charged to this process — its system calls, and waking the drives' process with
+each write. ``tools/profile_cycle.py`` ranks functions (cProfile) instead.
 
     python tools/profile_phases.py [--rate 1000] [--duration 20] [--scenario straight]
 """
@@ -27,7 +28,10 @@ from contextlib import redirect_stdout
 from pathlib import Path
 from typing import Any
 
-STEPS = ("_period", "_sleep_until", "_collect", "_check_drives", "_control", "_catch_up_to_send", "_send", "_record")
+STEPS = ("_period", "_sleep_until", "_collect", "_check_drives", "_control", "_catch_up_to_send", "_send", "_lane_period",
+         "_record")
+#: the compiled plain cycle's parts (drivers/cycle_lane.py), inside _lane_period
+LANE_STEPS = ("step", "feedback", "output", "send")
 
 
 def _times_kept(real: Callable[..., Any], window: dict[str, Any]) -> Callable[..., Any]:
@@ -66,9 +70,13 @@ def main(argv: list[str] | None = None) -> int:
     from spray_hil.runtime import rig
     from spray_hil.runtime.loop import ControlLoop
 
-    totals: dict[str, list[int]] = {name: [0, 0, 0] for name in STEPS}
+    from spray_hil.drivers.cycle_lane import CycleLane
+
+    totals: dict[str, list[int]] = {name: [0, 0, 0] for name in (*STEPS, *(f"lane.{n}" for n in LANE_STEPS))}
     for name in STEPS:
         setattr(ControlLoop, name, _timed(getattr(ControlLoop, name), totals[name]))
+    for name in LANE_STEPS:
+        setattr(CycleLane, name, _timed(getattr(CycleLane, name), totals[f"lane.{name}"]))
     window: dict[str, Any] = {"calls": 0}
     ControlLoop._period = _times_kept(ControlLoop._period, window)  # type: ignore[method-assign]
     out = Path(tempfile.mkdtemp(prefix="spray-hil-phases-"))
@@ -84,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{cycles} cycles at {args.rate:g} Hz; the loop's process CPU {timing.get('cpu_us_per_cycle', float('nan')):.1f} "
           f"µs/cycle; overruns {timing.get('overruns')}, missed feedback {timing.get('missed_feedback')}")
     print(f"{'step':20} {'CPU µs/cycle':>12} {'wall µs/cycle':>13} {'calls/cycle':>11}")
-    for name in STEPS:
+    for name in totals:
         cpu, calls, wall = totals[name]
         print(f"{name:20} {cpu / cycles / 1e3:12.1f} {wall / cycles / 1e3:13.1f} {calls / cycles:11.2f}")
     if "last" in window:
