@@ -23,7 +23,7 @@ import can
 import numpy as np
 
 from spray_hil.controller_kernel import CompiledController
-from spray_hil.crc import _CRC8H2F, crc_after_id
+from spray_hil.crc import _CRC8H2F
 from spray_hil.cycle_kernel import (
     FO_APPLIED_L,
     FO_APPLIED_R,
@@ -31,32 +31,11 @@ from spray_hil.cycle_kernel import (
     LANE_REFUSED,
     LS_ALIVE_L,
     LS_ALIVE_R,
-    LS_CMD_CRC_L,
-    LS_CMD_CRC_R,
-    LS_CMD_ID_L,
-    LS_CMD_ID_R,
-    LS_COUNTS_L,
-    LS_COUNTS_R,
-    LS_DATA_AT,
-    LS_ENABLE,
-    LS_FB_CRC_L,
-    LS_FB_CRC_R,
-    LS_FB_ID_L,
-    LS_FB_ID_R,
-    LS_LIMIT_RAW,
-    LS_MAX_STAMP_AGE,
-    LS_RAW_L,
-    LS_RAW_R,
-    LS_SESSION_L,
-    LS_SESSION_R,
-    LS_SIZE,
-    LS_STAMP_AT,
-    LS_SYNC_CRC,
-    LS_SYNC_ID,
-    LS_WIDTH,
     N_FO,
-    N_LS,
+    carried,
+    carry,
     compiled_lane_cycle,
+    lane_state,
 )
 from spray_hil.controller import DriveOutput
 from spray_hil.drivers.base import WheelFeedback
@@ -85,21 +64,14 @@ class CycleLane:
 
     def __init__(self, pair: CanDrivePair, controller: CompiledController, kernel: Any) -> None:
         bus = pair._bus
-        size, data_at, stamp_at = bus.record_layout
+        size, _data_at, stamp_at = bus.record_layout
         proto = pair.protocol
         self._pair, self._bus, self._kernel = pair, bus, kernel
         self._unpack = bus.record_struct.iter_unpack
         node_l, node_r = self._nodes = proto.node_ids
-        ls = self._ls = np.zeros(N_LS, np.int64)
-        ls[LS_SIZE], ls[LS_DATA_AT], ls[LS_STAMP_AT] = size, data_at, stamp_at
-        for at, ident in ((LS_FB_ID_L, proto.feedback_id(node_l)), (LS_FB_ID_R, proto.feedback_id(node_r)),
-                          (LS_CMD_ID_L, proto.command_id(node_l)), (LS_CMD_ID_R, proto.command_id(node_r))):
-            ls[at] = ident
-        ls[LS_FB_CRC_L], ls[LS_FB_CRC_R] = crc_after_id(proto.feedback_id(node_l)), crc_after_id(proto.feedback_id(node_r))
-        ls[LS_CMD_CRC_L], ls[LS_CMD_CRC_R] = crc_after_id(proto.command_id(node_l)), crc_after_id(proto.command_id(node_r))
-        ls[LS_SYNC_ID], ls[LS_SYNC_CRC] = proto.sync_id, crc_after_id(proto.sync_id)
-        ls[LS_WIDTH], ls[LS_LIMIT_RAW], ls[LS_MAX_STAMP_AGE] = proto.counts_width_bits, voltage_raw_limit(proto), MAX_STAMP_AGE_NS
-        ls[LS_ENABLE] = 1  # the loop's commands (WheelCommand's default)
+        self._ls = lane_state(bus.record_layout, (proto.feedback_id(node_l), proto.feedback_id(node_r)),
+                              (proto.command_id(node_l), proto.command_id(node_r)), proto.sync_id,
+                              proto.counts_width_bits, voltage_raw_limit(proto), MAX_STAMP_AGE_NS)
         self._table = np.array(_CRC8H2F, np.int64)
         self._fo = np.zeros(N_FO, np.int64)
         self._rx = np.zeros(_RX_RECORDS * size, np.uint8)
@@ -111,8 +83,6 @@ class CycleLane:
         self._controller = controller.kernel_arrays()
         self._owned = False
         self._flags = (0, 0)
-        self._n = 0
-        self._read_ns = 0
         self.refused = False
         self.taken = 0
         self.given_back = 0
@@ -141,11 +111,8 @@ class CycleLane:
         if (node_l not in sessions or node_r not in sessions or unwrap[0]._raw is None or unwrap[1]._raw is None
                 or pair._rx or pair._link_error is not None):
             return False
-        ls = self._ls
-        ls[LS_ALIVE_L], ls[LS_ALIVE_R] = pair._alive[node_l], pair._alive[node_r]
-        ls[LS_SESSION_L], ls[LS_SESSION_R] = sessions[node_l], sessions[node_r]
-        ls[LS_RAW_L], ls[LS_RAW_R] = unwrap[0]._raw, unwrap[1]._raw
-        ls[LS_COUNTS_L], ls[LS_COUNTS_R] = unwrap[0]._total, unwrap[1]._total
+        carry(self._ls, (pair._alive[node_l], pair._alive[node_r]), (sessions[node_l], sessions[node_r]),
+              (unwrap[0]._raw, unwrap[1]._raw), (unwrap[0]._total, unwrap[1]._total))
         # heartbeats change only on the driver's path, which runs only after release()
         heartbeats = pair._heartbeats
         hb_l, hb_r = heartbeats.get(node_l), heartbeats.get(node_r)
@@ -157,11 +124,12 @@ class CycleLane:
         """Hand the counters and the unwrapping back to the driver (its Python path runs next)."""
         if not self._owned:
             return
-        pair, ls = self._pair, self._ls
+        pair = self._pair
         node_l, node_r = self._nodes
-        pair._alive = {node_l: int(ls[LS_ALIVE_L]), node_r: int(ls[LS_ALIVE_R])}
+        alive, raw, counts = carried(self._ls)
+        pair._alive = {node_l: alive[0], node_r: alive[1]}
         for i, unwrap in enumerate(pair._unwrap):
-            unwrap._raw, unwrap._total = int(ls[LS_RAW_L + i]), int(ls[LS_COUNTS_L + i])
+            unwrap._raw, unwrap._total = raw[i], counts[i]
         self._owned = False
 
     # ------------------------------------------------------------- cycle
@@ -190,7 +158,6 @@ class CycleLane:
                               float(late_ns), float(next_late_ns))
         if status == LANE_FALLBACK:
             return self._give_back(n)
-        self._n, self._read_ns = n, mono
         node_l, node_r = self._nodes
         with pair._lock:
             pair._cycles += 1

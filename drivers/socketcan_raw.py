@@ -127,16 +127,8 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
 
     def send_records(self, data: memoryview) -> None:
         """Records' frames in order, one write each, without waiting (:meth:`send_raw`'s errors)."""
-        send = self.socket.send
         for can_id, length, _stamp, payload in RECORD.iter_unpack(data):
-            try:
-                sent = send(CAN_FRAME.pack(can_id, length, length, payload), socket.MSG_DONTWAIT)
-            except BlockingIOError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: transmit buffer full", exc.errno) from exc
-            except OSError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: failed to transmit: {exc.strerror}", exc.errno) from exc
-            if sent != CAN_MTU:
-                raise can.CanOperationError(f"{self.channel_info}: the kernel took {sent} of a frame's {CAN_MTU} bytes")
+            self._send_frame(CAN_FRAME.pack(can_id, length, length, payload))
 
     def send_raw(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """Standard-id data frames ``(arbitration_id, data)`` in order, one write each, without waiting.
@@ -145,16 +137,19 @@ class SocketcanRawBus(SocketcanBus):  # type: ignore[misc]  # python-can's class
         Raises ``can.CanOperationError`` when the kernel refuses one (a full transmit queue, the
         interface down); the frames before it have left.
         """
-        send = self.socket.send
         for can_id, data in frames:
-            try:
-                sent = send(pack_can_frame(can_id, data), socket.MSG_DONTWAIT)
-            except BlockingIOError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: transmit buffer full", exc.errno) from exc
-            except OSError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: failed to transmit: {exc.strerror}", exc.errno) from exc
-            if sent != CAN_MTU:
-                raise can.CanOperationError(f"{self.channel_info}: the kernel took {sent} of a frame's {CAN_MTU} bytes")
+            self._send_frame(pack_can_frame(can_id, data))
+
+    def _send_frame(self, frame: bytes) -> None:
+        """One ``struct can_frame`` written without waiting; ``can.CanOperationError`` when the kernel refuses it."""
+        try:
+            sent = self.socket.send(frame, socket.MSG_DONTWAIT)
+        except BlockingIOError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: transmit buffer full", exc.errno) from exc
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: failed to transmit: {exc.strerror}", exc.errno) from exc
+        if sent != CAN_MTU:
+            raise can.CanOperationError(f"{self.channel_info}: the kernel took {sent} of a frame's {CAN_MTU} bytes")
 
     def recv_raw(self, timeout: float | None) -> list[RawFrame]:
         """Every frame already received (at most :data:`BATCH_MAX`), waiting up to ``timeout`` s for the first.

@@ -27,6 +27,7 @@ from typing import Any, Final
 import numpy as np
 
 from spray_hil.controller_kernel import OUT_HELD, OUT_LATCHED, OUT_OFF, controller_cycle, register_helpers
+from spray_hil.crc import crc_after_id
 from spray_hil.protocol import ALIVE_MODULUS, SYNC_MODULUS
 from spray_hil.raw_codec_kernel import (
     FB_COUNTS,
@@ -127,6 +128,37 @@ def lane_cycle(rx: Any, n: int, ls: Any, table: Any, fo: Any, cs: Any, cp: Any, 
         return LANE_REFUSED
     ls[LS_ALIVE_L], ls[LS_ALIVE_R] = alive_l, alive_r
     return 3 * size
+
+
+def lane_state(layout: tuple[int, int, int], feedback_ids: tuple[int, int], command_ids: tuple[int, int], sync_id: int,
+               counts_width: int, limit_raw: int, max_stamp_age_ns: int) -> Any:
+    """A new ``ls`` for a link's record ``layout`` (size, data offset, stamp offset) and a pair's ids
+    (left, right), commands enabled; the state the cycles carry is zero (:func:`carry` sets it)."""
+    ls = np.zeros(N_LS, np.int64)
+    ls[LS_SIZE], ls[LS_DATA_AT], ls[LS_STAMP_AT] = layout
+    ls[LS_FB_ID_L], ls[LS_FB_ID_R] = feedback_ids
+    ls[LS_FB_CRC_L], ls[LS_FB_CRC_R] = crc_after_id(feedback_ids[0]), crc_after_id(feedback_ids[1])
+    ls[LS_CMD_ID_L], ls[LS_CMD_ID_R] = command_ids
+    ls[LS_CMD_CRC_L], ls[LS_CMD_CRC_R] = crc_after_id(command_ids[0]), crc_after_id(command_ids[1])
+    ls[LS_SYNC_ID], ls[LS_SYNC_CRC] = sync_id, crc_after_id(sync_id)
+    ls[LS_WIDTH], ls[LS_LIMIT_RAW], ls[LS_MAX_STAMP_AGE] = counts_width, limit_raw, max_stamp_age_ns
+    ls[LS_ENABLE] = 1
+    return ls
+
+
+def carry(ls: Any, alive: tuple[int, int], sessions: tuple[int, int], raw: tuple[int, int], counts: tuple[int, int]) -> None:
+    """The state the cycles carry, per wheel (left, right): the last alive counter sent, the drive's
+    session, the last raw encoder value and the continuous count it unwrapped to."""
+    ls[LS_ALIVE_L], ls[LS_ALIVE_R] = alive
+    ls[LS_SESSION_L], ls[LS_SESSION_R] = sessions
+    ls[LS_RAW_L], ls[LS_RAW_R] = raw
+    ls[LS_COUNTS_L], ls[LS_COUNTS_R] = counts
+
+
+def carried(ls: Any) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
+    """:func:`carry`'s alive counters, raw values and counts as they are now (the sessions do not change)."""
+    return ((int(ls[LS_ALIVE_L]), int(ls[LS_ALIVE_R])), (int(ls[LS_RAW_L]), int(ls[LS_RAW_R])),
+            (int(ls[LS_COUNTS_L]), int(ls[LS_COUNTS_R])))
 
 
 @functools.cache

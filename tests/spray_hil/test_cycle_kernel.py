@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from spray_hil.config import Config, load_builtin_config
 from spray_hil.controller_kernel import CompiledController, compiled_controller_cycle
-from spray_hil.crc import _CRC8H2F, crc_after_id
+from spray_hil.crc import _CRC8H2F
 from spray_hil.cycle_kernel import (
     FO_APPLIED_L,
     FO_APPLIED_R,
@@ -30,35 +30,12 @@ from spray_hil.cycle_kernel import (
     FO_RECEIVED,
     FO_STATE_R,
     LANE_FALLBACK,
-    LS_ALIVE_L,
-    LS_ALIVE_R,
-    LS_CMD_CRC_L,
-    LS_CMD_CRC_R,
-    LS_CMD_ID_L,
-    LS_CMD_ID_R,
-    LS_COUNTS_L,
-    LS_COUNTS_R,
-    LS_DATA_AT,
-    LS_ENABLE,
-    LS_FB_CRC_L,
-    LS_FB_CRC_R,
-    LS_FB_ID_L,
-    LS_FB_ID_R,
-    LS_LIMIT_RAW,
-    LS_MAX_STAMP_AGE,
-    LS_RAW_L,
-    LS_RAW_R,
-    LS_SESSION_L,
-    LS_SESSION_R,
-    LS_SIZE,
-    LS_STAMP_AT,
-    LS_SYNC_CRC,
-    LS_SYNC_ID,
-    LS_WIDTH,
     N_FO,
-    N_LS,
+    carried,
+    carry,
     compiled_lane_cycle,
     lane_cycle,
+    lane_state,
 )
 from spray_hil.drivers.base import CountUnwrapper
 from spray_hil.protocol import DriveState, ProtocolConfig, voltage_raw_limit
@@ -82,20 +59,10 @@ def _kernels() -> list[Any]:
 
 def _lane_state(proto: ProtocolConfig, alive: tuple[int, int], sessions: tuple[int, int],
                 raw: tuple[int, int], counts: tuple[int, int]) -> Any:
-    ls = np.zeros(N_LS, np.int64)
     l, r = proto.node_ids
-    ls[LS_SIZE], ls[LS_DATA_AT], ls[LS_STAMP_AT] = 24, 16, 8
-    ls[LS_FB_ID_L], ls[LS_FB_ID_R] = proto.feedback_id(l), proto.feedback_id(r)
-    ls[LS_FB_CRC_L], ls[LS_FB_CRC_R] = crc_after_id(proto.feedback_id(l)), crc_after_id(proto.feedback_id(r))
-    ls[LS_CMD_ID_L], ls[LS_CMD_ID_R] = proto.command_id(l), proto.command_id(r)
-    ls[LS_CMD_CRC_L], ls[LS_CMD_CRC_R] = crc_after_id(proto.command_id(l)), crc_after_id(proto.command_id(r))
-    ls[LS_SYNC_ID], ls[LS_SYNC_CRC] = proto.sync_id, crc_after_id(proto.sync_id)
-    ls[LS_ALIVE_L], ls[LS_ALIVE_R] = alive
-    ls[LS_SESSION_L], ls[LS_SESSION_R] = sessions
-    ls[LS_RAW_L], ls[LS_RAW_R] = raw
-    ls[LS_COUNTS_L], ls[LS_COUNTS_R] = counts
-    ls[LS_WIDTH], ls[LS_LIMIT_RAW], ls[LS_MAX_STAMP_AGE] = proto.counts_width_bits, voltage_raw_limit(proto), 10**9
-    ls[LS_ENABLE] = 1
+    ls = lane_state((24, 16, 8), (proto.feedback_id(l), proto.feedback_id(r)), (proto.command_id(l), proto.command_id(r)),
+                    proto.sync_id, proto.counts_width_bits, voltage_raw_limit(proto), 10**9)
+    carry(ls, alive, sessions, raw, counts)
     return ls
 
 
@@ -182,7 +149,7 @@ def test_the_plain_cycle_is_the_python_paths_bit_for_bit(kernel: Any, cycles: li
         assert fo[FO_CURRENT_L] * 0.01 == want_fb[1] and fo[FO_STATE_R] == want_fb[2] and bool(fo[FO_FRESH_L]) == want_fb[3]
         assert [fo[FO_APPLIED_L], fo[FO_APPLIED_R]] == want_fb[4]
         assert fo[FO_RECEIVED] == MONO0 - 40_000  # the later answer's stamp, on the monotonic clock
-        assert (ls[LS_ALIVE_L], ls[LS_ALIVE_R]) == tuple(py.alive)
+        assert carried(ls)[0] == tuple(py.alive)
 
 
 def _not_plain_cases(proto: ProtocolConfig) -> dict[str, tuple[bytes, int]]:
