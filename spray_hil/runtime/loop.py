@@ -293,15 +293,8 @@ class ControlLoop(LoopSafety):
         late_ns = 0
         if k > run.k0 and got_feedback:
             self._check_drives(run.fb, start_ns)
-            # the drives sampled when this SYNC left: a wake-up or a preemption before its write put the
-            # sample off the grid, and the observer propagates over the interval the samples really ended
-            sent_ns = run.fb.sync_sent_ns
-            late_ns = sent_ns - (run.t0_ns + k * self.period_ns)
-            if late_ns >= self.period_ns // 2:
-                run.late_samples += 1
-            delay = sent_ns - run.wake_ns  # from the wake-up that sent it to its write
-            if 0 <= delay < self.period_ns // 2:
-                run.send_delay_ns += (delay - run.send_delay_ns) * SEND_DELAY_GAIN
+            late_ns, send_delay = self._sample_timing(run, k, run.fb.sync_sent_ns)
+            self._book_sample_timing(run, late_ns, send_delay)
         run.wake_ns = start_ns
         # SYNC k+1, which carries this command, leaves the usual delay after this wake-up
         out = self._control(run, got_feedback, start_ns, late_ns, start_ns - deadline_ns + run.send_delay_ns)
@@ -319,12 +312,8 @@ class ControlLoop(LoopSafety):
         is missing or stale, a drive is in FAULT); nothing was changed, :meth:`_period` runs it.
         """
         period = self.period_ns
-        sent_ns = lane.sync_sent_ns
-        late_ns = sent_ns - (run.t0_ns + k * period)
-        send_delay = run.send_delay_ns
-        delay = sent_ns - run.wake_ns
-        if 0 <= delay < period // 2:
-            send_delay += (delay - send_delay) * SEND_DELAY_GAIN
+        # what the Python path books before its step, booked only once the lane has taken the cycle
+        late_ns, send_delay = self._sample_timing(run, k, lane.sync_sent_ns)
         try:
             if not lane.step(k, k * period, late_ns, start_ns - deadline_ns + send_delay):
                 return False
@@ -333,19 +322,14 @@ class ControlLoop(LoopSafety):
         fb = run.fb = lane.feedback(k)
         self._last_feedback_ns = fb.received_ns
         run.missed = 0
-        if late_ns >= period // 2:
-            run.late_samples += 1
-        run.send_delay_ns = send_delay
+        self._book_sample_timing(run, late_ns, send_delay)
         run.wake_ns = start_ns
         if k % self._health_every == 0:
             self._check_heartbeats(start_ns)
         out = lane.output()
         if lane.held:
             run.stale_commands += 1
-        if out[FLAT_NONFINITE]:
-            raise SafetyStop("controller", FLAT_FAULT, start_ns)
-        self._check_estimate(run, out, start_ns)
-        run.command = WheelCommand(out[0], out[1])
+        self._judge_output(run, out, start_ns, measured=True)
         run.k += 1
         if run.k < run.n:
             next_deadline_ns = run.t0_ns + run.k * period
@@ -464,12 +448,36 @@ class ControlLoop(LoopSafety):
             if run.k > run.k0 and DriveOutput.HELD in applied:
                 run.stale_commands += 1
         out = self._step(run.k * self.period_ns, run.fb.counts if got_feedback else None, applied, late_ns, next_late_ns)
+        self._judge_output(run, out, start_ns, got_feedback)
+        return out
+
+    def _judge_output(self, run: LoopRun, out: list[float], start_ns: int, measured: bool) -> None:
+        """The step's output ``out`` judged — a non-finite one, or (on a measured cycle) a diverged
+        estimate, is a safety stop before anything is sent — and made the command to send."""
         if out[FLAT_NONFINITE]:
             raise SafetyStop("controller", FLAT_FAULT, start_ns)
-        if got_feedback:
+        if measured:
             self._check_estimate(run, out, start_ns)
         run.command = WheelCommand(out[0], out[1])
-        return out
+
+    def _sample_timing(self, run: LoopRun, k: int, sent_ns: int) -> tuple[int, float]:
+        """Sample k's time after its deadline, and the wake-up → write delay's moving average with its SYNC's.
+
+        The drives sampled when the SYNC left (``sent_ns``): a wake-up or a preemption before its write
+        put the sample off the grid, and the observer propagates over the interval the samples really ended.
+        """
+        late_ns = sent_ns - (run.t0_ns + k * self.period_ns)
+        send_delay = run.send_delay_ns
+        delay = sent_ns - run.wake_ns  # from the wake-up that sent it to its write
+        if 0 <= delay < self.period_ns // 2:
+            send_delay += (delay - send_delay) * SEND_DELAY_GAIN
+        return late_ns, send_delay
+
+    def _book_sample_timing(self, run: LoopRun, late_ns: int, send_delay_ns: float) -> None:
+        """:meth:`_sample_timing`'s figures into the run: a sample half a period late or more counted."""
+        if late_ns >= self.period_ns // 2:
+            run.late_samples += 1
+        run.send_delay_ns = send_delay_ns
 
     def _record(self, run: LoopRun, k: int, deadline_ns: int, start_ns: int, got_feedback: bool, out: list[float]) -> None:
         """Sample k's timing, its row to the books and the sinks (:class:`~spray_hil.runtime.cycle_books.CycleBooks`),
